@@ -1,0 +1,528 @@
+"""One registry of frozen encoders under evaluation: spec string -> :class:`Encoder`.
+
+Every evaluation (objectness, k-NN, K̄, pictures, Meta-World behaviour cloning) takes an *encoder spec* and
+calls :func:`load_encoder`. Nothing is ever downloaded: timm models are built with ``pretrained=False`` and
+weights only come from local files.
+
+Spec grammar (``slotmim-eval encoders`` prints this list)::
+
+    timm:<arch>                      any timm architecture, random init (seeded, default seed 0)
+    timm:<arch>@<weights file>       local weights in timm form (.safetensors, .pth, .pt, .bin):
+                                     DINO, iBOT, MAE, DINOv2, our exported teacher backbone, ...
+    slotmim:<checkpoint or export>   our SlotMIM training checkpoint (teacher backbone + projector +
+                                     prototypes, so prototype maps and K̄ work), or the timm-loadable
+                                     safetensors written by ``slotmim-train export`` (backbone only)
+
+Weight files may wrap the state dict (``model`` / ``state_dict`` / ``teacher`` / ``target_encoder`` keys, as
+MAE, iBOT and DINO save them) and may prefix keys with ``module.``, ``backbone.`` or ``encoder.``; both are
+unwrapped. timm's own checkpoint filter then converts the original DINOv2/MAE layouts and resamples position
+embeddings to ``img_size``. Missing backbone weights are an error (one line naming the file and a key), never
+a silently random layer.
+
+Encoder API (an ``nn.Module`` in eval mode with ``requires_grad`` off everywhere)::
+
+    enc = load_encoder("timm:vit_small_patch16_224", device="cpu", img_size=224)
+    enc.embed_dim, enc.patch_size, enc.num_prefix_tokens, enc.num_heads, enc.img_size, enc.grid_size
+    enc.mean, enc.std                      # normalisation the encoder applies itself (tuples of 3 floats)
+    enc.forward_tokens(images)             # images: float B×3×H×W in [0, 1], H = W = img_size
+                                           # -> B×(prefix+N)×D, all output tokens after the final norm
+    enc.last_attention(images)             # -> B×heads×N: CLS -> patch attention of the last block
+    enc.tokens_and_attention(images)       # both from one forward pass
+    enc.pooled(images, pool="cls"|"mean")  # -> B×D image features (see :meth:`Encoder.pooled`)
+    enc.has_prototypes                     # True for SlotMIM checkpoints
+    enc.prototype_scores(images)           # -> B×C×h×w cosine scores, projected patch tokens vs prototypes
+    enc.describe()                         # dict for result files: spec, kind, arch, weights, ...
+
+All methods run under ``torch.inference_mode``; call ``enc.to(device)`` freely. Images are normalised
+inside (``mean``/``std``), so callers hand over plain [0, 1] RGB.
+
+Mean/std are ImageNet's for every kind: the pre-training methods this project compares (DINO, iBOT, MAE,
+DINOv2, SlotMIM) all train with them, whereas timm's ``pretrained_cfg`` describes timm's hub weights (e.g.
+0.5/0.5 for augreg ViTs), which are never used here. Pass ``mean=``/``std=`` to override.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from evals.errors import EvalInputError
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+# Keys under which training scripts nest the backbone state dict, tried in this order (DINO saves both
+# "student" and "teacher": the teacher is the one evaluated, as in DINO's own eval scripts).
+_WRAPPER_KEYS = ("teacher", "target_encoder", "model_ema", "state_dict", "model", "module", "backbone", "encoder")
+_KEY_PREFIXES = ("module.", "backbone.", "encoder.", "_orig_mod.")
+
+
+class Encoder(nn.Module):
+    """A frozen image encoder with the uniform API described in the module docstring."""
+
+    def __init__(
+        self,
+        backbone: nn.Module,
+        *,
+        spec: str,
+        kind: str,
+        arch: str,
+        weights: Optional[str],
+        img_size: int,
+        mean: Sequence[float] = IMAGENET_MEAN,
+        std: Sequence[float] = IMAGENET_STD,
+        prototype_head: Optional[nn.Module] = None,
+        info: Optional[dict] = None,
+    ) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.prototype_head = prototype_head
+        self.spec = spec
+        self.kind = kind
+        self.arch = arch
+        self.weights = weights
+        self.img_size = int(img_size)
+        self.mean = tuple(float(v) for v in mean)
+        self.std = tuple(float(v) for v in std)
+        self.info = dict(info or {})
+        self.register_buffer("_mean", torch.tensor(self.mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("_std", torch.tensor(self.std).view(1, 3, 1, 1), persistent=False)
+
+        self.is_vit = hasattr(backbone, "blocks") and hasattr(backbone, "patch_embed")
+        if self.is_vit:
+            ps = backbone.patch_embed.patch_size
+            self.patch_size = int(ps[0] if isinstance(ps, (tuple, list)) else ps)
+            self.num_prefix_tokens = int(getattr(backbone, "num_prefix_tokens", 1))
+            self.embed_dim = int(backbone.embed_dim)
+            attn = getattr(backbone.blocks[-1], "attn", None)
+            self.num_heads = int(getattr(attn, "num_heads", 0))
+            self.has_cls_token = getattr(backbone, "cls_token", None) is not None
+        else:  # CNNs and other timm families: tokens are the flattened last feature map
+            self.patch_size = int(backbone.feature_info[-1]["reduction"]) if hasattr(backbone, "feature_info") else 32
+            self.num_prefix_tokens = 0
+            self.embed_dim = int(getattr(backbone, "num_features"))
+            self.num_heads = 0
+            self.has_cls_token = False
+        self.grid_size = (self.img_size // self.patch_size, self.img_size // self.patch_size)
+        self.eval()
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def has_prototypes(self) -> bool:
+        return self.prototype_head is not None
+
+    @property
+    def num_prototypes(self) -> int:
+        return int(getattr(self.prototype_head, "num_prototypes", 0)) if self.prototype_head is not None else 0
+
+    @property
+    def device(self) -> torch.device:
+        return self._mean.device
+
+    def train(self, mode: bool = True) -> "Encoder":
+        # Frozen: dropout / drop-path stay off whatever a caller does.
+        return super().train(False)
+
+    def describe(self) -> dict:
+        out = {
+            "spec": self.spec,
+            "kind": self.kind,
+            "arch": self.arch,
+            "weights": self.weights,
+            "img_size": self.img_size,
+            "patch_size": self.patch_size,
+            "embed_dim": self.embed_dim,
+            "num_heads": self.num_heads,
+            "num_prefix_tokens": self.num_prefix_tokens,
+            "num_prototypes": self.num_prototypes,
+        }
+        out.update(self.info)
+        return out
+
+    def normalize(self, images: torch.Tensor) -> torch.Tensor:
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(f"expected images B×3×H×W, got {tuple(images.shape)}")
+        if images.shape[-2:] != (self.img_size, self.img_size):
+            raise ValueError(
+                f"encoder {self.spec} was built for {self.img_size}×{self.img_size} inputs, got "
+                f"{images.shape[-2]}×{images.shape[-1]}; resize first or load it with img_size="
+                f"{images.shape[-1]}"
+            )
+        images = images.to(self.device, torch.float32)
+        return (images - self._mean) / self._std
+
+    # ------------------------------------------------------------------ API
+    @torch.inference_mode()
+    def forward_tokens(self, images: torch.Tensor) -> torch.Tensor:
+        """All output tokens (prefix tokens first), after the backbone's final norm."""
+        return self._tokens(self.normalize(images))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:  # nn.Module convention
+        return self.forward_tokens(images)
+
+    @torch.inference_mode()
+    def last_attention(self, images: torch.Tensor) -> torch.Tensor:
+        """CLS -> patch attention of the last block, B×heads×N (rows sum to <= 1: prefix columns dropped)."""
+        return self.tokens_and_attention(images)[1]
+
+    @torch.inference_mode()
+    def tokens_and_attention(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(tokens, attention) from a single forward pass."""
+        self._require_attention()
+        x = self.normalize(images)
+        last_attn_module = self.backbone.blocks[-1].attn
+        captured: dict[str, torch.Tensor] = {}
+
+        def grab_input(_module, args):
+            captured["x"] = args[0]
+
+        handle = last_attn_module.register_forward_pre_hook(grab_input)
+        try:
+            tokens = self._tokens(x)
+        finally:
+            handle.remove()
+        attention = _cls_attention(last_attn_module, captured["x"], self.num_prefix_tokens)
+        return tokens, attention
+
+    @torch.inference_mode()
+    def pooled(self, images: torch.Tensor, pool: str = "cls") -> torch.Tensor:
+        """Image features B×D.
+
+        ``cls``: the normed CLS token (DINO's k-NN). ``mean``: the backbone's final norm applied to the mean
+        of the last block's patch tokens (global pooling as in MAE's and the SlotMIM reference's k-NN, which
+        load the final norm into ``fc_norm``). Non-ViT backbones: ``mean`` is global average pooling.
+        """
+        x = self.normalize(images)
+        if not self.is_vit:
+            feats = self.backbone.forward_features(x)
+            return feats.mean(dim=(-2, -1)) if feats.dim() == 4 else feats.mean(1)
+        if pool == "cls":
+            if not self.has_cls_token:
+                raise EvalInputError(f"encoder {self.spec} has no CLS token; use pool 'mean'")
+            return self._tokens(x)[:, 0]
+        if pool == "mean":
+            pre_norm = self._tokens(x, final_norm=False)
+            fc_norm = getattr(self.backbone, "fc_norm", None)
+            final = fc_norm if fc_norm is not None and not isinstance(fc_norm, nn.Identity) else self.backbone.norm
+            return final(pre_norm[:, self.num_prefix_tokens :].mean(1))
+        raise EvalInputError(f"unknown pooling {pool!r}; expected 'cls' or 'mean'")
+
+    @torch.inference_mode()
+    def prototype_scores(self, images: torch.Tensor) -> torch.Tensor:
+        """B×C×h×w cosine similarities between projected patch tokens and the prototypes (SlotMIM only)."""
+        if self.prototype_head is None:
+            raise EvalInputError(
+                f"encoder {self.spec} has no prototypes; prototype maps and K̄ need a SlotMIM checkpoint "
+                "(slotmim:<checkpoint>)"
+            )
+        return self.prototype_head(self.normalize(images))
+
+    # ------------------------------------------------------------------ internals
+    def _tokens(self, x: torch.Tensor, final_norm: bool = True) -> torch.Tensor:
+        bb = self.backbone
+        if not self.is_vit:
+            feats = bb.forward_features(x)
+            return feats.flatten(2).transpose(1, 2) if feats.dim() == 4 else feats
+        if final_norm:
+            return bb.forward_features(x)
+        norm = bb.norm
+        bb.norm = nn.Identity()
+        try:
+            return bb.forward_features(x)
+        finally:
+            bb.norm = norm
+
+    def _require_attention(self) -> None:
+        attn = getattr(self.backbone.blocks[-1], "attn", None) if self.is_vit else None
+        if attn is None or not hasattr(attn, "qkv") or not self.has_cls_token:
+            raise EvalInputError(
+                f"encoder {self.spec} ({self.arch}) has no CLS self-attention in its last block; attention maps "
+                "need a timm VisionTransformer with a CLS token"
+            )
+
+
+def _cls_attention(attn: nn.Module, x: torch.Tensor, num_prefix_tokens: int) -> torch.Tensor:
+    """Recompute the last block's softmax attention for the CLS query only (DINO's get_last_selfattention)."""
+    batch, num_tokens, _ = x.shape
+    num_heads, head_dim = attn.num_heads, attn.head_dim
+    qkv = attn.qkv(x).reshape(batch, num_tokens, 3, num_heads, head_dim).permute(2, 0, 3, 1, 4)
+    q, k = qkv[0], qkv[1]
+    q, k = attn.q_norm(q), attn.k_norm(k)
+    logits = (q[:, :, :1] * attn.scale) @ k.transpose(-2, -1)  # B×heads×1×tokens
+    weights = logits.softmax(dim=-1)[:, :, 0]
+    return weights[:, :, num_prefix_tokens:]
+
+
+# ---------------------------------------------------------------------- weight files
+def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
+    """Load a local weight file and unwrap it to a flat ``name -> tensor`` dict."""
+    path = Path(path)
+    if not path.is_file():
+        raise EvalInputError(f"weights file {path} does not exist; pass an existing local file (nothing is downloaded)")
+    suffix = path.suffix.lower()
+    if suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        try:
+            state = load_file(str(path), device="cpu")
+        except Exception as exc:  # corrupt / not safetensors
+            raise EvalInputError(f"weights file {path} is not a readable safetensors file ({exc})") from None
+    elif suffix in (".pth", ".pt", ".bin", ".ckpt"):
+        try:
+            state = torch.load(str(path), map_location="cpu", weights_only=True)
+        except Exception:
+            # DINO/iBOT training checkpoints pickle an argparse Namespace next to the weights; these are local
+            # files the user chose to evaluate.
+            try:
+                state = torch.load(str(path), map_location="cpu", weights_only=False)
+            except Exception as exc:
+                raise EvalInputError(f"weights file {path} could not be read by torch.load ({exc})") from None
+    else:
+        raise EvalInputError(
+            f"weights file {path} has suffix {suffix or '(none)'}; expected .safetensors, .pth, .pt, .bin or .ckpt"
+        )
+    return unwrap_state_dict(state, path)
+
+
+def unwrap_state_dict(state, path: Path | str = "<memory>") -> dict[str, torch.Tensor]:
+    for _ in range(3):  # nested wrappers, e.g. {"teacher": {"backbone.x": ...}} or {"model": {"module.x": ...}}
+        if not isinstance(state, dict):
+            break
+        if any(isinstance(v, torch.Tensor) for v in state.values()) and not any(
+            k in state and isinstance(state[k], dict) for k in _WRAPPER_KEYS
+        ):
+            break
+        for key in _WRAPPER_KEYS:
+            if key in state and isinstance(state[key], dict):
+                state = state[key]
+                break
+        else:
+            break
+    if not isinstance(state, dict) or not any(isinstance(v, torch.Tensor) for v in state.values()):
+        raise EvalInputError(f"weights file {path} holds no tensor state dict (looked under {', '.join(_WRAPPER_KEYS)})")
+    state = {k: v for k, v in state.items() if isinstance(v, torch.Tensor)}
+    changed = True
+    while changed:
+        changed = False
+        for prefix in _KEY_PREFIXES:
+            matching = [k for k in state if k.startswith(prefix)]
+            if matching and len(matching) >= 0.5 * len(state):
+                # keep only the prefixed part: e.g. iBOT's "backbone." next to its "head." entries
+                state = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+                changed = True
+    return state
+
+
+def load_timm_weights(model: nn.Module, state: dict[str, torch.Tensor], path: Path | str) -> dict:
+    """Load ``state`` into a timm model; error on missing backbone weights, report what was unused."""
+    state = {k: v for k, v in state.items() if not k.startswith("head.")}  # classifier heads are not evaluated
+    try:
+        from timm.models.vision_transformer import VisionTransformer, checkpoint_filter_fn
+
+        if isinstance(model, VisionTransformer):
+            state = checkpoint_filter_fn(state, model)  # DINOv2/original-layout conversion, pos-embed resampling
+    except Exception as exc:
+        raise EvalInputError(f"weights file {path} does not fit {type(model).__name__}: {exc}") from None
+    own = model.state_dict()
+    mismatched = [k for k, v in state.items() if k in own and own[k].shape != v.shape]
+    if mismatched:
+        k = mismatched[0]
+        raise EvalInputError(
+            f"weights file {path} does not match the architecture: {k} has shape {tuple(state[k].shape)}, the model "
+            f"expects {tuple(own[k].shape)} ({len(mismatched)} mismatched tensors); check the arch in the spec"
+        )
+    result = model.load_state_dict(state, strict=False)
+    missing = [k for k in result.missing_keys if not k.startswith(("head.", "fc_norm.", "head_drop"))]
+    if missing:
+        raise EvalInputError(
+            f"weights file {path} lacks {len(missing)} backbone tensors of the architecture (first: {missing[0]}); "
+            "check the arch in the spec or the file's format"
+        )
+    return {"unexpected_keys": len(result.unexpected_keys), "loaded_tensors": len(state) - len(result.unexpected_keys)}
+
+
+# ---------------------------------------------------------------------- registry
+LoaderFn = Callable[..., Encoder]
+ENCODER_KINDS: dict[str, tuple[LoaderFn, str]] = {}
+
+
+def register_encoder_kind(name: str, description: str) -> Callable[[LoaderFn], LoaderFn]:
+    def wrap(fn: LoaderFn) -> LoaderFn:
+        ENCODER_KINDS[name] = (fn, description)
+        return fn
+
+    return wrap
+
+
+def list_encoder_kinds() -> dict[str, str]:
+    return {name: desc for name, (_, desc) in ENCODER_KINDS.items()}
+
+
+def load_encoder(
+    spec: str,
+    device: str | torch.device = "cpu",
+    img_size: int = 224,
+    *,
+    seed: int = 0,
+    mean: Optional[Sequence[float]] = None,
+    std: Optional[Sequence[float]] = None,
+) -> Encoder:
+    """Resolve an encoder spec (see module docstring) to a frozen :class:`Encoder` on ``device``."""
+    if not isinstance(spec, str) or ":" not in spec:
+        raise EvalInputError(
+            f"bad encoder spec {spec!r}; expected one of {', '.join(k + ':...' for k in ENCODER_KINDS)} "
+            "(e.g. timm:vit_small_patch16_224 or slotmim:runs/x/checkpoint.pth)"
+        )
+    kind, _, rest = spec.partition(":")
+    if kind not in ENCODER_KINDS:
+        raise EvalInputError(
+            f"bad encoder spec {spec!r}: unknown kind {kind!r}; known kinds: {', '.join(sorted(ENCODER_KINDS))}"
+        )
+    if not rest:
+        raise EvalInputError(f"bad encoder spec {spec!r}: nothing after '{kind}:'")
+    loader, _ = ENCODER_KINDS[kind]
+    enc = loader(spec, rest, img_size=img_size, seed=seed)
+    if mean is not None or std is not None:
+        enc.mean = tuple(mean or enc.mean)
+        enc.std = tuple(std or enc.std)
+        enc._mean.copy_(torch.tensor(enc.mean).view(1, 3, 1, 1))
+        enc._std.copy_(torch.tensor(enc.std).view(1, 3, 1, 1))
+    return enc.to(device)
+
+
+def _create_timm(arch: str, img_size: int, seed: int, spec: str) -> nn.Module:
+    import timm
+
+    if not timm.is_model(arch):
+        close = timm.list_models(f"*{arch.split('_')[0]}*")[:5]
+        hint = f" (similar: {', '.join(close)})" if close else ""
+        raise EvalInputError(f"bad encoder spec {spec!r}: timm has no architecture {arch!r}{hint}")
+    kwargs = {"pretrained": False, "num_classes": 0}
+    # Random init must be reproducible: fork the global RNG so callers' streams are untouched.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        try:
+            model = timm.create_model(arch, img_size=img_size, **kwargs)
+        except TypeError:  # families without an img_size argument (CNNs)
+            model = timm.create_model(arch, **kwargs)
+    return model
+
+
+@register_encoder_kind("timm", "timm:<arch> random init, or timm:<arch>@<local weights> (DINO/iBOT/MAE/DINOv2 in timm form)")
+def _load_timm(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
+    arch, sep, weights = rest.partition("@")
+    if sep and not weights:
+        raise EvalInputError(f"bad encoder spec {spec!r}: nothing after '@' (expected a local weights file)")
+    model = _create_timm(arch, img_size, seed, spec)
+    info: dict = {"init": "random", "seed": seed}
+    if weights:
+        state = read_state_dict(Path(weights))
+        info = {"init": "weights", **load_timm_weights(model, state, weights)}
+    return Encoder(model, spec=spec, kind="timm", arch=arch, weights=weights or None, img_size=img_size, info=info)
+
+
+class _TeacherPrototypeHead(nn.Module):
+    """Adapter around a SlotMIM teacher: normalised images -> B×C×h×w prototype cosine scores."""
+
+    def __init__(self, teacher: nn.Module) -> None:
+        super().__init__()
+        self.teacher = teacher
+        self.num_prototypes = int(getattr(teacher, "num_prototypes", teacher.prototypes.shape[0]))
+
+    def forward(self, normalized_images: torch.Tensor) -> torch.Tensor:
+        return self.teacher.prototype_scores(normalized_images)
+
+
+@register_encoder_kind("slotmim", "slotmim:<checkpoint> (teacher + prototypes) or slotmim:<export.safetensors> (backbone)")
+def _load_slotmim(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
+    path = Path(rest)
+    if not path.exists():
+        raise EvalInputError(f"SlotMIM checkpoint {path} does not exist; pass a file written by slotmim-train")
+    if path.is_dir():
+        candidates = sorted(path.glob("checkpoint*.pt*")) or sorted(path.glob("*.pt*"))
+        if not candidates:
+            raise EvalInputError(f"SlotMIM run folder {path} holds no checkpoint*.pt[h] file; pass the checkpoint file")
+        path = candidates[-1]
+    if path.suffix == ".safetensors":
+        return _load_slotmim_export(spec, path, img_size=img_size)
+    try:
+        from slotmim.checkpoint import load_teacher
+    except ImportError as exc:
+        raise EvalInputError(f"cannot load {path}: the slotmim package is missing load_teacher ({exc})") from None
+    try:
+        teacher = load_teacher(str(path), map_location="cpu")
+    except (FileNotFoundError, KeyError, RuntimeError, ValueError) as exc:
+        raise EvalInputError(f"{path} is not a readable SlotMIM checkpoint ({exc})") from None
+    backbone = teacher.backbone
+    grid_img = getattr(getattr(backbone, "patch_embed", None), "img_size", None)
+    trained_size = int(grid_img[0]) if isinstance(grid_img, (tuple, list)) else img_size
+    if trained_size != img_size:
+        raise EvalInputError(
+            f"SlotMIM checkpoint {path} was built for {trained_size}px inputs; evaluate at img_size={trained_size}"
+        )
+    arch = str(getattr(teacher, "arch", None) or getattr(backbone, "default_cfg", {}).get("architecture", "vit"))
+    info = {"init": "slotmim-checkpoint"}
+    for attr in ("epoch", "recipe", "catalog", "preset"):
+        value = getattr(teacher, attr, None)
+        if isinstance(value, (str, int, float)):
+            info[attr] = value
+    return Encoder(
+        backbone,
+        spec=spec,
+        kind="slotmim",
+        arch=arch,
+        weights=str(path),
+        img_size=img_size,
+        prototype_head=_TeacherPrototypeHead(teacher),
+        info=info,
+    )
+
+
+def _load_slotmim_export(spec: str, path: Path, *, img_size: int) -> Encoder:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as handle:
+        metadata = handle.metadata() or {}
+    arch = metadata.get("arch") or metadata.get("architecture") or metadata.get("model_name")
+    if not arch:
+        raise EvalInputError(
+            f"exported file {path} carries no 'arch' metadata; load it as timm:<arch>@{path} instead"
+        )
+    model = _create_timm(arch, img_size, 0, spec)
+    info = {"init": "slotmim-export", **load_timm_weights(model, read_state_dict(path), path)}
+    return Encoder(model, spec=spec, kind="slotmim", arch=arch, weights=str(path), img_size=img_size, info=info)
+
+
+@contextlib.contextmanager
+def torch_threads(num_threads: Optional[int]):
+    """Temporarily set torch's intra-op threads (None: leave as is)."""
+    if not num_threads:
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(int(num_threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+__all__ = [
+    "Encoder",
+    "ENCODER_KINDS",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "list_encoder_kinds",
+    "load_encoder",
+    "read_state_dict",
+    "register_encoder_kind",
+    "torch_threads",
+    "unwrap_state_dict",
+]
