@@ -1,0 +1,275 @@
+"""The `builders` command line: list, sample-data, build, query, stats, verify."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, SpinnerColumn, TextColumn,
+                           TimeElapsedColumn, TimeRemainingColumn)
+from rich.table import Table
+from rich.text import Text
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Build, query and check pre-training datasets (Parquet catalogs + webdataset shards).")
+console = Console(stderr=True)
+out_console = Console()
+
+
+def default_data_root() -> Path:
+    return Path(os.environ.get("SLOTMIM_DATA", "datasets"))
+
+
+def default_out() -> Path:
+    return Path(os.environ.get("SLOTMIM_CATALOGS", "catalogs"))
+
+
+def fail(message: str, code: int = 2) -> None:
+    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+class RateColumn(ProgressColumn):
+    def render(self, task) -> Text:
+        speed = task.finished_speed or task.speed
+        return Text(f"{speed:,.0f} img/s" if speed else "- img/s", style="progress.data.speed")
+
+
+class RichReporter:
+    def __init__(self):
+        self.progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                                 MofNCompleteColumn(), RateColumn(), TimeElapsedColumn(), TextColumn("ETA"),
+                                 TimeRemainingColumn(), console=console, transient=False)
+        self.task = None
+
+    def __enter__(self):
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.progress.stop()
+
+    def phase(self, name, total=None):
+        self.task = self.progress.add_task(name, total=total)
+
+    def advance(self, n):
+        if self.task is not None and n:
+            self.progress.advance(self.task, n)
+
+    def done(self):
+        if self.task is not None:
+            t = self.progress.tasks[self.task]
+            self.progress.update(self.task, total=t.completed)
+            self.progress.stop_task(self.task)
+
+    def message(self, text):
+        self.progress.console.print(text)
+
+
+def build_dir_for(name: str, out: Path) -> Path:
+    path = Path(name)
+    if (path / "build.json").is_file():
+        return path
+    d = out / name
+    if not (d / "build.json").is_file() or not (d / "catalog.parquet").is_file():
+        fail(f"no complete build named {name!r} under {out} (missing {d / 'build.json'}); "
+             f"run `builders build {name}` or pass --out")
+    return d
+
+
+@app.command("list")
+def list_cmd(data_root: Path = typer.Option(None, help="Raw-data root [env SLOTMIM_DATA, default ./datasets]")):
+    """The recipes and sources that exist, their sizes and where each expects its raw data."""
+    from .recipes import all_recipes
+    from .sources import get_source, source_names
+
+    data_root = data_root or default_data_root()
+    t = Table(title="recipes", title_justify="left")
+    for col in ("recipe", "images", "type", "sources", "description"):
+        t.add_column(col)
+    for name, r in sorted(all_recipes().items()):
+        srcs = ", ".join(f"{c.source}[{'+'.join(c.splits or ())}]" if c.splits else c.source for c in r.components)
+        t.add_row(name, f"{r.size:,}" if r.size else "all", r.type, srcs, r.description)
+    out_console.print(t)
+    s = Table(title=f"sources (data root: {data_root})", title_justify="left")
+    for col in ("source", "kind", "expects", "present"):
+        s.add_column(col)
+    for name in source_names():
+        src = get_source(name)
+        present = (data_root / src.dirname).is_dir()
+        s.add_row(name, src.kind, src.layout, "[green]yes[/]" if present else "[dim]no[/]")
+    out_console.print(s)
+
+
+@app.command("sample-data")
+def sample_data_cmd(directory: Path = typer.Argument(..., help="Folder to create (must be new or empty)")):
+    """Write the embedded sample raw tree (ImageNet, COCO and VOC layouts), generated procedurally."""
+    from .sample_data import write_sample_tree
+    try:
+        with console.status(f"writing the sample tree to {directory}"):
+            counts = write_sample_tree(directory)
+    except FileExistsError as exc:
+        fail(str(exc))
+    console.print(f"wrote {sum(counts.values())} images to {directory}: "
+                  + ", ".join(f"{k} {v}" for k, v in counts.items()))
+
+
+@app.command()
+def build(
+    recipe: str = typer.Argument(..., help="Recipe name (see `builders list`) or path to a recipe .toml"),
+    data_root: Optional[Path] = typer.Option(None, help="Raw-data root [env SLOTMIM_DATA, default ./datasets]"),
+    out: Optional[Path] = typer.Option(None, help="Output root [env SLOTMIM_CATALOGS, default ./catalogs]"),
+    workers: int = typer.Option(0, min=0, help="Worker processes, each writing whole shards (0 = all cores)"),
+    seed: int = typer.Option(0, help="Sampling seed: the sample is a function of (seed, id) only"),
+    size: Optional[int] = typer.Option(None, help="Build a smaller subset (nested in every larger one)"),
+    max_side: int = typer.Option(512, min=0, help="Shorter side of stored images at most this (0 = originals)"),
+    shard_size_mb: Optional[float] = typer.Option(None, help="Target shard size in MB [default: 1000, or the recipe's]"),
+    quality: int = typer.Option(90, min=1, max=100, help="JPEG quality of re-encoded images"),
+    name: Optional[str] = typer.Option(None, help="Output folder name (default: the recipe name)"),
+):
+    """Build a recipe into OUT/NAME/{catalog.parquet, shards/, build.json, rejects.parquet}."""
+    from .build import BuildError, BuildOptions
+    from .build import build as run_build
+
+    opts = BuildOptions(recipe=recipe, data_root=data_root or default_data_root(), out=out or default_out(),
+                        workers=workers, seed=seed, size=size, max_side=max_side, shard_size_mb=shard_size_mb,
+                        quality=quality, name=name)
+    try:
+        with RichReporter() as rep:
+            info = run_build(opts, rep)
+    except BuildError as exc:
+        fail(str(exc))
+    out_dir = opts.out / (name or info["recipe"])
+    rej = sum(info["rejects"].values())
+    console.print(f"[bold green]built[/] {info['recipe']}: {info['images']:,} images in {len(info['shards'])} shards "
+                  f"({info['timings']['total_s']:.1f} s, {info['passthrough']:,} passed through) -> {out_dir}")
+    if rej:
+        console.print(f"[yellow]{rej} rejected[/] ({', '.join(f'{k}: {v}' for k, v in info['rejects'].items())}); "
+                      f"see {out_dir / 'rejects.parquet'}")
+    for msg in info.get("warnings", []):
+        console.print(f"[yellow]warning:[/] {msg}")
+
+
+@app.command()
+def query(
+    sql: str = typer.Argument(..., help="SQL; every built catalog is a view (inet-241k -> inet_241k), "
+                                        "plus `catalogs`, the union of all with a `catalog` column"),
+    out: Optional[Path] = typer.Option(None, help="Output root holding the builds [env SLOTMIM_CATALOGS]"),
+    format: str = typer.Option("table", "--format", "-f", help="table, csv, json or parquet"),
+    output: Optional[Path] = typer.Option(None, "--output", "-o", help="Write the result here (needed for parquet)"),
+    max_rows: int = typer.Option(100, help="Rows shown in table format"),
+):
+    """Run a read-only DuckDB query over the built catalogs."""
+    from .query import QueryError, run
+
+    if format not in ("table", "csv", "json", "parquet"):
+        fail(f"--format {format!r}: expected table, csv, json or parquet")
+    if format == "parquet" and output is None:
+        fail("--format parquet needs --output FILE.parquet")
+    out = out or default_out()
+    try:
+        rel = run(sql, out)
+    except QueryError as exc:
+        fail(str(exc))
+    if rel is None:
+        return
+    if format == "parquet":
+        tmp = output.with_name(f".{output.name}.tmp")
+        rel.write_parquet(str(tmp))
+        os.replace(tmp, output)
+        console.print(f"wrote {output}")
+        return
+    tbl = rel.arrow()
+    if hasattr(tbl, "read_all"):
+        tbl = tbl.read_all()
+    if format == "table":
+        t = Table(*tbl.column_names)
+        for row in tbl.slice(0, max_rows).to_pylist():
+            t.add_row(*("" if v is None else str(v) for v in row.values()))
+        target = Console(file=open(output, "w")) if output else out_console
+        target.print(t)
+        if tbl.num_rows > max_rows:
+            console.print(f"({tbl.num_rows:,} rows, {max_rows} shown; --max-rows or --format csv for all)")
+        return
+    stream = open(output, "w", newline="") if output else sys.stdout
+    if format == "csv":
+        import csv
+        w = csv.writer(stream)
+        w.writerow(tbl.column_names)
+        for row in tbl.to_pylist():
+            w.writerow(["" if v is None else v for v in row.values()])
+    else:
+        json.dump(tbl.to_pylist(), stream, default=str, indent=1)
+        stream.write("\n")
+    if output:
+        stream.close()
+
+
+@app.command()
+def stats(
+    name: str = typer.Argument(..., help="A built recipe (folder under --out) or a build folder"),
+    out: Optional[Path] = typer.Option(None, help="Output root [env SLOTMIM_CATALOGS]"),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables"),
+):
+    """The paper's Table 1 columns (#Image, #Obj/Img, #Class, Type, Video) and size summaries."""
+    from .stats import catalog_stats
+
+    d = build_dir_for(name, out or default_out())
+    st = catalog_stats(d)
+    if as_json:
+        out_console.print_json(json.dumps(st, default=str))
+        return
+    t = Table(title=f"{st['name']}  (paper Table 1 columns)", title_justify="left")
+    for col in st["table1"]:
+        t.add_column(col)
+    t.add_row(*[("--" if v is None else ("✓" if v is True else "✗" if v is False else f"{v:,}" if isinstance(v, int) else str(v)))
+                for v in st["table1"].values()])
+    out_console.print(t)
+    r = st["resolution"]
+    out_console.print(f"original size: mean {r['orig_mean'][0]:.0f}x{r['orig_mean'][1]:.0f}, median "
+                      f"{r['orig_median'][0]:.0f}x{r['orig_median'][1]:.0f}, shortest side >= {r['orig_min_side']}, "
+                      f"longest side <= {r['orig_max_side']}; stored mean {r['stored_mean'][0]:.0f}x{r['stored_mean'][1]:.0f}; "
+                      f"bytes {st['bytes']['total']:,} ({st['bytes']['mean']:,.0f} per image)")
+    s = Table(title="per source", title_justify="left")
+    for col in ("source", "split", "images", "#Obj/Img", "#Class", "bytes"):
+        s.add_column(col)
+    for p in st["per_source"]:
+        s.add_row(p["source"], p["split"], f"{p['images']:,}", "--" if p["obj_per_img"] is None else f"{p['obj_per_img']:.1f}",
+                  str(p["classes"] or "--"), f"{p['bytes']:,}")
+    out_console.print(s)
+    if st["rejects"]:
+        out_console.print("rejects: " + ", ".join(f"{k} {v}" for k, v in st["rejects"].items()))
+
+
+@app.command()
+def verify(
+    name: str = typer.Argument(..., help="A built recipe (folder under --out) or a build folder"),
+    out: Optional[Path] = typer.Option(None, help="Output root [env SLOTMIM_CATALOGS]"),
+):
+    """Re-read every shard: each row's member at its offset, sha256 of its bytes, counts vs build.json."""
+    from .verify import verify as run_verify
+
+    d = build_dir_for(name, out or default_out())
+    info = json.loads((d / "build.json").read_text())
+    with RichReporter() as rep:
+        rep.phase(f"verifying {len(info['shards'])} shards", total=info["images"])
+        problems = run_verify(d, rep.advance)
+        rep.done()
+    if problems:
+        for p in problems[:50]:
+            console.print(f"[red]mismatch:[/] {p}", highlight=False)
+        fail(f"{d}: {len(problems)} problem(s) found", code=1)
+    console.print(f"[bold green]ok[/] {d}: {info['images']:,} images in {len(info['shards'])} shards match the catalog")
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,49 @@
+"""`builders stats`: the paper's Table 1 columns and size summaries of one catalog, all by SQL."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import duckdb
+
+
+def _q(con, sql: str, path: Path):
+    return con.execute(sql.replace("CAT", "read_parquet(?)"), [str(path)])
+
+
+def catalog_stats(build_dir: Path) -> dict:
+    path = build_dir / "catalog.parquet"
+    info = json.loads((build_dir / "build.json").read_text())
+    con = duckdb.connect(":memory:")
+    row = _q(con, """
+        SELECT count(*), avg(num_objects), count(num_objects), count(DISTINCT label),
+               count(video_uid) > 0, count(DISTINCT video_uid),
+               avg(orig_width), avg(orig_height), median(orig_width), median(orig_height),
+               min(least(orig_width, orig_height)), max(greatest(orig_width, orig_height)),
+               avg(width), avg(height), sum(size), avg(size)
+        FROM CAT""", path).fetchone()
+    (n, obj, n_obj, n_cls, video, n_videos, ow, oh, mw, mh, min_side, max_side, w, h, total, mean) = row
+    per_source = _q(con, """
+        SELECT source, source_split, count(*) AS images, avg(num_objects) AS obj_per_img,
+               count(DISTINCT label) AS classes, sum(size) AS bytes
+        FROM CAT GROUP BY ALL ORDER BY source, source_split""", path).fetchall()
+    return {
+        "name": build_dir.name,
+        "table1": {
+            "#Image": n,
+            "#Obj/Img": round(obj, 1) if n_obj else None,
+            "#Class": n_cls or None,
+            "Type": info.get("recipe_type") or None,
+            "Video": bool(video),
+        },
+        "videos": n_videos,
+        "resolution": {"orig_mean": [ow, oh], "orig_median": [mw, mh], "orig_min_side": min_side,
+                       "orig_max_side": max_side, "stored_mean": [w, h]},
+        "bytes": {"total": total, "mean": mean},
+        "per_source": [dict(zip(("source", "split", "images", "obj_per_img", "classes", "bytes"), r))
+                       for r in per_source],
+        "rejects": info.get("rejects", {}),
+        "duplicates_removed": info.get("duplicates_removed", 0),
+        "sources": info.get("sources", {}),
+    }
