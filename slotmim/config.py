@@ -1,0 +1,228 @@
+"""Training configuration: typed sections filled from a preset TOML, then from CLI overrides.
+
+Every field has the paper's value as its default where the paper gives one; the presets in
+`slotmim/presets/` restate the values per setting with the source of each. Unknown keys are errors,
+so a typo in a preset or in `--set` cannot be silently ignored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from slotmim.errors import SlotMIMError
+
+PRESET_DIR = Path(__file__).parent / "presets"
+
+
+@dataclass
+class ModelConfig:
+    arch: str = "vit_base_patch16_224"  # any timm VisionTransformer name
+    img_size: int = 224
+    patch_size: int | None = None  # None: the arch's own patch size
+    depth: int | None = None  # None: the arch's own depth (override only for tiny test models)
+    drop_path_rate: float = 0.1  # student only; the teacher has none
+    projector_hidden_dim: int = 2048  # appendix A.1: 3-layer MLP, hidden 2048, out 256
+    projector_layers: int = 3
+    out_dim: int = 256
+    predictor_hidden_dim: int = 4096  # appendix A.1 (the reference code uses 2048)
+    num_prototypes: int = 1024  # appendix A.1: 512 for COCO+, 1024 otherwise
+
+
+@dataclass
+class LossConfig:
+    use_within: bool = True  # L_patch^within (iBOT MIM loss)
+    use_cross: bool = True  # L_patch^cross (ROI-aligned cross-view loss)
+    use_slot: bool = True  # L_slot (slot InfoNCE)
+    within_weight: float = 0.5  # lambda_1, Sec. 4.2
+    cross_weight: float = 0.5  # lambda_1, Sec. 4.2
+    slot_weight: float = 1.0  # lambda_2, Sec. 4.2
+    slot_scale_2tau: bool = False  # multiply L_slot by 2*tau (MoCo-v3 habit of the reference code)
+    student_temp: float = 0.1
+    teacher_temp: float = 0.07
+    warmup_teacher_temp: float = 0.04
+    warmup_teacher_temp_epochs: float = 30.0
+    slot_temp: float = 0.2
+    teacher_assign: str = "center"  # "center" (default) or "sinkhorn"
+    center_momentum: float = 0.9
+    sinkhorn_iters: int = 3
+    roi_output_size: int | None = None  # None: the patch grid size
+
+
+@dataclass
+class MaskConfig:
+    enabled: bool = True
+    ratio_min: float = 0.1  # appendix A.1: r ~ U(0.3 - 0.2, 0.3 + 0.2)
+    ratio_max: float = 0.5
+    min_patches: int = 16  # BEiT/iBOT blockwise masking, min block size
+    aspect_min: float = 0.3  # aspect log-uniform in (0.3, 1/0.3)
+
+
+@dataclass
+class ViewConfig:
+    crop_scale: tuple[float, float] = (0.08, 1.0)
+    crop_ratio: tuple[float, float] = (3 / 4, 4 / 3)
+    min_overlap: float = 0.01  # second crop must share this fraction of the smaller crop's area
+    flip_p: float = 0.5
+    jitter: tuple[float, float, float, float] = (0.4, 0.4, 0.2, 0.1)
+    jitter_p: float = 0.8
+    grayscale_p: float = 0.2
+    blur_p: tuple[float, float] = (1.0, 0.1)  # view 1, view 2
+    solarize_p: tuple[float, float] = (0.0, 0.2)
+
+
+@dataclass
+class OptimConfig:
+    base_lr: float = 1.5e-4  # lr = base_lr * batch_size / 256
+    min_lr: float = 2e-6
+    warmup_epochs: float = 10.0
+    weight_decay: float = 0.04  # cosine from weight_decay to weight_decay_end
+    weight_decay_end: float = 0.4
+    betas: tuple[float, float] = (0.9, 0.999)
+    clip_grad: float = 0.3  # 0 disables
+    clip_per_param: bool = True  # DINO/iBOT clip each parameter's gradient norm separately
+    freeze_prototypes_epochs: float = 3.0
+    teacher_momentum: float = 0.996  # cosine to 1.0 per iteration
+
+
+@dataclass
+class TrainConfig:
+    epochs: float = 800.0
+    max_steps: int | None = None  # when set, the run (and every schedule) spans this many steps
+    batch_size: int = 1024  # global, over all ranks
+    precision: str = "bf16"  # "bf16", "fp16" (with a grad scaler) or "fp32"; CPU always runs fp32
+    seed: int = 0
+    num_workers: int = 8
+    shuffle_buffer: int = 2000
+    checkpoint_every: int = 1000  # steps
+    log_every: int = 20  # steps, for the text log when there is no progress bar
+
+
+SECTIONS = {
+    "model": ModelConfig,
+    "loss": LossConfig,
+    "mask": MaskConfig,
+    "views": ViewConfig,
+    "optim": OptimConfig,
+    "train": TrainConfig,
+}
+
+
+@dataclass
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    mask: MaskConfig = field(default_factory=MaskConfig)
+    views: ViewConfig = field(default_factory=ViewConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    preset: str = ""
+    description: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "config") -> "Config":
+        cfg = cls()
+        cfg.update(data, where)
+        return cfg
+
+    def update(self, data: dict[str, Any], where: str) -> None:
+        for key, value in data.items():
+            if key in ("preset", "description"):
+                setattr(self, key, str(value))
+                continue
+            if key == "base":
+                continue
+            if key not in SECTIONS or not isinstance(value, dict):
+                raise SlotMIMError(f"{where}: unknown section {key!r}; expected one of {sorted(SECTIONS)}")
+            section = getattr(self, key)
+            for name, item in value.items():
+                _set_field(section, name, item, f"{where}: [{key}]")
+        self.validate(where)
+
+    def validate(self, where: str) -> None:
+        if self.loss.teacher_assign not in ("center", "sinkhorn"):
+            raise SlotMIMError(f"{where}: loss.teacher_assign must be 'center' or 'sinkhorn', got {self.loss.teacher_assign!r}")
+        if self.train.precision not in ("bf16", "fp16", "fp32"):
+            raise SlotMIMError(f"{where}: train.precision must be bf16, fp16 or fp32, got {self.train.precision!r}")
+        if not (self.loss.use_within or self.loss.use_cross or self.loss.use_slot):
+            raise SlotMIMError(f"{where}: every loss is switched off; enable one of loss.use_within/use_cross/use_slot")
+        if self.loss.use_within and not self.mask.enabled:
+            raise SlotMIMError(f"{where}: loss.use_within needs mask.enabled (the within-view loss is computed on masked patches)")
+        if not 0 <= self.mask.ratio_min <= self.mask.ratio_max < 1:
+            raise SlotMIMError(f"{where}: need 0 <= mask.ratio_min <= mask.ratio_max < 1")
+        if self.train.batch_size < 1:
+            raise SlotMIMError(f"{where}: train.batch_size must be positive, got {self.train.batch_size}")
+
+
+def _set_field(section: Any, name: str, value: Any, where: str) -> None:
+    fields = {f.name: f for f in dataclasses.fields(section)}
+    if name not in fields:
+        raise SlotMIMError(f"{where}: unknown key {name!r}; expected one of {sorted(fields)}")
+    current = getattr(section, name)
+    if isinstance(current, tuple) or (current is None and isinstance(value, list)):
+        value = tuple(value)
+    elif isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise SlotMIMError(f"{where}: {name} must be true or false, got {value!r}")
+    elif isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    elif current is not None and value is not None and not isinstance(value, type(current)):
+        raise SlotMIMError(f"{where}: {name} must be a {type(current).__name__}, got {value!r}")
+    setattr(section, name, value)
+
+
+# ---------------------------------------------------------------------------------------------
+# Presets: a registry of TOML files; a preset may name a `base` preset whose values it overrides.
+
+
+def list_presets() -> dict[str, str]:
+    """Preset name -> one-line description."""
+    out = {}
+    for path in sorted(PRESET_DIR.glob("*.toml")):
+        with path.open("rb") as f:
+            out[path.stem] = tomllib.load(f).get("description", "")
+    return out
+
+
+def _preset_chain(name: str, seen: tuple[str, ...] = ()) -> list[dict[str, Any]]:
+    path = PRESET_DIR / f"{name}.toml"
+    if not path.is_file():
+        known = ", ".join(sorted(list_presets()))
+        raise SlotMIMError(f"unknown preset {name!r}; known presets: {known}")
+    if name in seen:
+        raise SlotMIMError(f"preset {name!r}: circular `base` chain {' -> '.join(seen + (name,))}")
+    with path.open("rb") as f:
+        data = tomllib.load(f)
+    chain = _preset_chain(data["base"], seen + (name,)) if "base" in data else []
+    return chain + [data]
+
+
+def load_preset(name: str) -> Config:
+    cfg = Config()
+    for data in _preset_chain(name):
+        cfg.update({k: v for k, v in data.items() if k != "description"}, f"preset {name}")
+    cfg.preset = name
+    cfg.description = list_presets().get(name, "")
+    return cfg
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """`section.key=value` (value in TOML syntax, bare words read as strings) -> nested dict."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise SlotMIMError(f"--set {text!r}: expected SECTION.KEY=VALUE, e.g. --set model.img_size=96")
+    dotted, raw = text.split("=", 1)
+    section, key = dotted.strip().split(".", 1)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return {section: {key: value}}

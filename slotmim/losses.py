@@ -1,0 +1,127 @@
+"""SlotMIM losses (Sec. 4.2) as small, separately tested functions.
+
+Notation: B images, N patches per image, C prototypes, D feature dim. "Scores" are cosine
+similarities between projected patch features and prototypes, before any temperature.
+
+- `teacher_assignments` / `sinkhorn_knopp`: the teacher's soft targets q (centering or SK).
+- `within_view_loss`: iBOT's MIM loss, masked student patches predict the teacher's q of the same patch.
+- `cross_view_loss`: cross-entropy between ROI-aligned teacher q of one view and student p of the other.
+- `attentive_pool`: slots = prototype-weighted averages of patch features (prototypes as queries).
+- `slot_contrastive_loss`: InfoNCE on slots, the same prototype in the other view as positive.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+
+
+def _dist_on() -> bool:
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+def teacher_assignments(scores: torch.Tensor, center: torch.Tensor, temp: float) -> torch.Tensor:
+    """DINO centering + sharpening: softmax((scores - center) / temp) over the last (prototype) axis."""
+    return F.softmax((scores.float() - center) / temp, dim=-1)
+
+
+@torch.no_grad()
+def sinkhorn_knopp(scores: torch.Tensor, temp: float, n_iters: int = 3) -> torch.Tensor:
+    """Sinkhorn-Knopp targets (SwAV; DINOv2's form) for scores [M, C], balanced over all ranks' M.
+
+    Returns [M, C] rows that sum to 1. With cosine scores (<= 1) exp(scores / temp) cannot overflow
+    in fp32 for temp >= 0.012, so no max-subtraction (which would need a cross-rank max) is needed.
+    """
+    q = torch.exp(scores.float() / temp).t()  # C x M
+    num_prototypes = q.shape[0]
+    num_samples = torch.tensor(q.shape[1], device=q.device, dtype=torch.float32)
+    total = q.sum()
+    if _dist_on():
+        dist.all_reduce(num_samples)
+        dist.all_reduce(total)
+    q /= total
+    for _ in range(n_iters):
+        row_sums = q.sum(dim=1, keepdim=True)
+        if _dist_on():
+            dist.all_reduce(row_sums)
+        q /= row_sums
+        q /= num_prototypes
+        q /= q.sum(dim=0, keepdim=True)
+        q /= num_samples
+    q *= num_samples
+    return q.t()
+
+
+def within_view_loss(
+    student_scores: torch.Tensor, teacher_probs: torch.Tensor, mask: torch.Tensor, student_temp: float
+) -> torch.Tensor:
+    """iBOT patch loss: per image, mean cross-entropy over its masked patches; then mean over images.
+
+    student_scores, teacher_probs: [B, N, C]; mask: [B, N] bool (True = masked for the student).
+    """
+    log_p = F.log_softmax(student_scores.float() / student_temp, dim=-1)
+    ce = -(teacher_probs * log_p).sum(dim=-1)  # B x N
+    mask = mask.float()
+    per_image = (ce * mask).sum(dim=1) / mask.sum(dim=1).clamp(min=1.0)
+    return per_image.mean()
+
+
+def cross_view_loss(student_scores: torch.Tensor, teacher_probs: torch.Tensor, student_temp: float) -> torch.Tensor:
+    """Eq. (1): mean over matched (ROI-aligned) cells of -sum_c q_teacher log p_student.
+
+    student_scores, teacher_probs: [..., C] for the same matched cells.
+    """
+    log_p = F.log_softmax(student_scores.float() / student_temp, dim=-1)
+    return -(teacher_probs * log_p).sum(dim=-1).mean()
+
+
+def attentive_pool(features: torch.Tensor, scores: torch.Tensor, temp: float, eps: float = 1e-6) -> torch.Tensor:
+    """Slots [B, C, D]: for each prototype, the attention-weighted mean of patch features.
+
+    The attention is a softmax over *prototypes* (slot-attention style, so prototypes compete for
+    patches) at temperature `temp`, then normalised over patches (SlotCon's grouping).
+    features: [B, N, D]; scores: [B, N, C].
+    """
+    attn = F.softmax(scores.float() / temp, dim=-1) + eps  # B x N x C
+    attn = attn / attn.sum(dim=1, keepdim=True)
+    return torch.einsum("bnc,bnd->bcd", attn, features.float())
+
+
+def present_prototypes(scores: torch.Tensor) -> torch.Tensor:
+    """[B, C] bool: prototype c is the argmax of at least one patch of the image (Sec. 4.2)."""
+    batch, _, num_prototypes = scores.shape
+    winners = scores.argmax(dim=-1)  # B x N
+    present = torch.zeros(batch, num_prototypes, dtype=torch.bool, device=scores.device)
+    present.scatter_(1, winners, True)
+    return present
+
+
+def slot_pairs(query_present: torch.Tensor, key_present: torch.Tensor, key_offset: int = 0):
+    """Index the slot pairs of one direction.
+
+    Keys are every present slot of the key view, flattened in (image, prototype) order; queries are
+    the slots present in both views. Returns (query_flat_index [Q] into B*C, positive [Q] into the
+    key list shifted by `key_offset`, the position of this rank's keys in the gathered key list).
+    """
+    both = (query_present & key_present).flatten()
+    query_index = both.nonzero().squeeze(1)
+    key_rank = torch.cumsum(key_present.flatten().long(), dim=0) - 1  # position among present keys
+    positive = key_rank[query_index] + key_offset
+    return query_index, positive
+
+
+def slot_contrastive_loss(
+    queries: torch.Tensor, keys: torch.Tensor, positive: torch.Tensor, temp: float, scale_2tau: bool = False
+) -> torch.Tensor:
+    """Eq. (2): InfoNCE of predicted student slots against (gathered) teacher slots.
+
+    queries: [Q, D] student slots after the predictor; keys: [K, D] every present teacher slot of the
+    other view in the global batch; positive: [Q] index of each query's own slot in `keys`.
+    Both sides are L2-normalised (cosine logits). Mean over the Q positive pairs (1/K in Eq. 2).
+    """
+    if queries.shape[0] == 0:
+        return queries.sum() * 0.0
+    logits = F.normalize(queries.float(), dim=-1) @ F.normalize(keys.float(), dim=-1).t() / temp
+    loss = F.cross_entropy(logits, positive)
+    return loss * (2 * temp) if scale_2tau else loss

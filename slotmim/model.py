@@ -1,0 +1,307 @@
+"""Student, teacher and the SlotMIM wiring (Sec. 4.2, Fig. 5).
+
+- `SlotMIMStudent`: timm ViT with a learnable mask token and drop-path, projector g, prototypes,
+  and (when the slot loss is on) the predictor h applied to the student's slots.
+- `SlotMIMTeacher`: the EMA copy of backbone, projector and prototypes; no masking, no drop-path.
+  It is also what evaluation loads (`slotmim.checkpoint.load_teacher`).
+- `SlotMIM`: holds both plus the centering state and computes the symmetrised loss of a batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import timm
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from slotmim import distributed
+from slotmim.alignment import align_to_overlap
+from slotmim.config import Config, ModelConfig
+from slotmim.losses import (
+    attentive_pool,
+    cross_view_loss,
+    present_prototypes,
+    sinkhorn_knopp,
+    slot_contrastive_loss,
+    slot_pairs,
+    teacher_assignments,
+    within_view_loss,
+)
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def timm_kwargs(cfg: ModelConfig) -> dict:
+    """The keyword arguments (besides the name) that rebuild the backbone with timm.create_model."""
+    kwargs: dict = {"img_size": cfg.img_size}
+    if cfg.patch_size is not None:
+        kwargs["patch_size"] = cfg.patch_size
+    if cfg.depth is not None:
+        kwargs["depth"] = cfg.depth
+    return kwargs
+
+
+def create_backbone(cfg: ModelConfig, drop_path_rate: float = 0.0) -> nn.Module:
+    model = timm.create_model(cfg.arch, pretrained=False, num_classes=0, drop_path_rate=drop_path_rate, **timm_kwargs(cfg))
+    if not hasattr(model, "patch_embed") or not hasattr(model, "blocks"):
+        raise ValueError(f"{cfg.arch} is not a timm VisionTransformer")
+    return model
+
+
+def mae_init_(backbone: nn.Module) -> None:
+    """MAE-style init (the reference code's choice): xavier-uniform linears, patch embedding as a linear."""
+    for module in backbone.modules():
+        if isinstance(module, nn.Linear):
+            nn.init.xavier_uniform_(module.weight)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.LayerNorm):
+            nn.init.ones_(module.weight)
+            nn.init.zeros_(module.bias)
+    weight = backbone.patch_embed.proj.weight
+    nn.init.xavier_uniform_(weight.view(weight.shape[0], -1))
+    if getattr(backbone, "cls_token", None) is not None:
+        nn.init.normal_(backbone.cls_token, std=0.02)
+
+
+def mlp(in_dim: int, hidden_dim: int, out_dim: int, num_layers: int) -> nn.Sequential:
+    """Linear-GELU stack without normalisation (the DINO/iBOT head's MLP part)."""
+    layers: list[nn.Module] = []
+    dim = in_dim
+    for _ in range(num_layers - 1):
+        layers += [nn.Linear(dim, hidden_dim), nn.GELU()]
+        dim = hidden_dim
+    layers.append(nn.Linear(dim, out_dim))
+    head = nn.Sequential(*layers)
+    for module in head.modules():
+        if isinstance(module, nn.Linear):
+            nn.init.trunc_normal_(module.weight, std=0.02)
+            nn.init.zeros_(module.bias)
+    return head
+
+
+class Prototypes(nn.Module):
+    """C learnable vectors; `forward` gives cosine scores of features against them."""
+
+    def __init__(self, num_prototypes: int, dim: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(num_prototypes, dim))
+
+    def normalized(self) -> torch.Tensor:
+        return F.normalize(self.weight, dim=-1)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return F.normalize(features, dim=-1) @ self.normalized().t().to(features.dtype)
+
+
+def patch_tokens(backbone: nn.Module, images: torch.Tensor, mask: torch.Tensor | None = None,
+                 mask_token: torch.Tensor | None = None) -> torch.Tensor:
+    """timm ViT forward_features with masked patch embeddings replaced; returns the normed patch tokens."""
+    x = backbone.patch_embed(images)  # B x N x E
+    if mask is not None:
+        x = torch.where(mask.flatten(1).unsqueeze(-1), mask_token.to(x.dtype), x)
+    x = backbone._pos_embed(x)
+    x = backbone.patch_drop(x)
+    x = backbone.norm_pre(x)
+    x = backbone.blocks(x)
+    x = backbone.norm(x)
+    return x[:, backbone.num_prefix_tokens:]
+
+
+class SlotMIMTeacher(nn.Module):
+    """EMA teacher: backbone + projector + prototypes. Inputs are ImageNet-normalised float images."""
+
+    def __init__(self, backbone: nn.Module, projector: nn.Module, prototype_layer: Prototypes):
+        super().__init__()
+        self.backbone = backbone
+        self.projector = projector
+        self.prototype_layer = prototype_layer
+
+    @property
+    def patch_size(self) -> int:
+        return int(self.backbone.patch_embed.patch_size[0])
+
+    @property
+    def embed_dim(self) -> int:
+        return int(self.backbone.embed_dim)
+
+    @property
+    def num_prototypes(self) -> int:
+        return int(self.prototype_layer.weight.shape[0])
+
+    @property
+    def prototypes(self) -> torch.Tensor:
+        """[C, out_dim] L2-normalised prototypes."""
+        return self.prototype_layer.normalized()
+
+    def heads(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Projected patch features [B, N, D] and their prototype scores [B, N, C]."""
+        features = self.projector(patch_tokens(self.backbone, images))
+        return features, self.prototype_layer(features)
+
+    def prototype_scores(self, images: torch.Tensor) -> torch.Tensor:
+        """Cosine scores [B, C, H/ps, W/ps] of projected patch tokens vs prototypes (no temperature)."""
+        _, scores = self.heads(images)
+        batch, _, height, width = images.shape
+        grid_h, grid_w = height // self.patch_size, width // self.patch_size
+        return scores.transpose(1, 2).reshape(batch, -1, grid_h, grid_w)
+
+
+class SlotMIMStudent(nn.Module):
+    def __init__(self, cfg: Config):
+        super().__init__()
+        m = cfg.model
+        self.backbone = create_backbone(m, drop_path_rate=m.drop_path_rate)
+        mae_init_(self.backbone)
+        embed_dim = self.backbone.embed_dim
+        self.mask_token = nn.Parameter(torch.zeros(1, embed_dim)) if cfg.mask.enabled else None
+        if self.mask_token is not None:
+            nn.init.normal_(self.mask_token, std=0.02)
+        self.projector = mlp(embed_dim, m.projector_hidden_dim, m.out_dim, m.projector_layers)
+        self.prototype_layer = Prototypes(m.num_prototypes, m.out_dim)
+        self.predictor = mlp(m.out_dim, m.predictor_hidden_dim, m.out_dim, 2) if cfg.loss.use_slot else None
+
+    def forward(self, images: torch.Tensor, mask: torch.Tensor | None = None,
+                slot_index: torch.Tensor | None = None, pool_temp: float = 0.07) -> dict[str, torch.Tensor]:
+        """Scores [B, N, C]; with `slot_index` (flat indices into B*C) also the predicted slots [Q, D]."""
+        tokens = patch_tokens(self.backbone, images, mask if self.mask_token is not None else None, self.mask_token)
+        features = self.projector(tokens)
+        out = {"scores": self.prototype_layer(features)}
+        if self.predictor is not None and slot_index is not None:
+            slots = attentive_pool(features, out["scores"], pool_temp)  # B x C x D
+            out["slots"] = self.predictor(slots.flatten(0, 1)[slot_index].to(features.dtype))
+        return out
+
+
+def build_teacher(cfg: Config) -> SlotMIMTeacher:
+    """An untrained teacher of the configured shape (to load weights into)."""
+    m = cfg.model
+    backbone = create_backbone(m, 0.0)
+    return SlotMIMTeacher(backbone, mlp(backbone.embed_dim, m.projector_hidden_dim, m.out_dim, m.projector_layers),
+                          Prototypes(m.num_prototypes, m.out_dim))
+
+
+@torch.no_grad()
+def ema_update(teacher: nn.Module, student: nn.Module, momentum: float) -> None:
+    """teacher <- momentum * teacher + (1 - momentum) * student, for every teacher parameter."""
+    student_params = dict(student.named_parameters())
+    t_params = [p for _, p in teacher.named_parameters()]
+    s_params = [student_params[name].detach() for name, _ in teacher.named_parameters()]
+    torch._foreach_mul_(t_params, momentum)
+    torch._foreach_add_(t_params, s_params, alpha=1.0 - momentum)
+
+
+@dataclass
+class Views:
+    """One batch of two views as the loader gives it (uint8 images are normalised on the device)."""
+
+    images: torch.Tensor  # 2B x 3 x S x S float, normalised; view 1 then view 2
+    masks: torch.Tensor | None  # 2B x gh x gw bool
+    crops: torch.Tensor  # 2B x 4 normalised crop boxes in the source image
+    flips: torch.Tensor  # 2B bool
+
+    @property
+    def batch(self) -> int:
+        return self.images.shape[0] // 2
+
+
+class SlotMIM(nn.Module):
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        self.student = SlotMIMStudent(cfg)
+        self.teacher = build_teacher(cfg)
+        student_state = self.student.state_dict()
+        self.teacher.load_state_dict({k: student_state[k] for k in self.teacher.state_dict()})
+        self.teacher.requires_grad_(False)
+        self.register_buffer("center", torch.zeros(cfg.model.num_prototypes))
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.teacher.eval()
+        return self
+
+    def losses(self, views: Views, teacher_temp: float, student: nn.Module | None = None) -> dict[str, torch.Tensor]:
+        """The symmetrised loss L(v1~, v2) + L(v2~, v1) of Sec. 4.2 and its parts.
+
+        `student` is the callable to run the student through (its DDP wrapper during training).
+        """
+        cfg = self.cfg.loss
+        student = student if student is not None else self.student
+        batch = views.batch
+        grid = views.images.shape[-1] // self.teacher.patch_size
+        num_prototypes = self.cfg.model.num_prototypes
+
+        with torch.no_grad():
+            t_features, t_scores = self.teacher.heads(views.images)  # 2B x N x D, 2B x N x C
+            t_scores = t_scores.float()
+            present = present_prototypes(t_scores)  # 2B x C
+            t_probs = self._assign(t_scores.flatten(0, 1), teacher_temp).view_as(t_scores)
+
+        slot_index = None
+        if cfg.use_slot:
+            with torch.no_grad():
+                t_slots = attentive_pool(t_features, t_scores, teacher_temp)  # 2B x C x D
+                present_1, present_2 = present[:batch], present[batch:]
+                keys_1, offset_1 = distributed.gather_rows(t_slots[:batch].flatten(0, 1)[present_1.flatten()])
+                keys_2, offset_2 = distributed.gather_rows(t_slots[batch:].flatten(0, 1)[present_2.flatten()])
+                query_1, positive_12 = slot_pairs(present_1, present_2, offset_2)
+                query_2, positive_21 = slot_pairs(present_2, present_1, offset_1)
+                slot_index = torch.cat([query_1, query_2 + batch * num_prototypes])
+
+        out = student(views.images, views.masks, slot_index, teacher_temp)
+        s_scores = out["scores"]
+        zero = s_scores.new_zeros((), dtype=torch.float32)
+        parts = {"within": zero, "cross": zero, "slot": zero}
+
+        if cfg.use_within:
+            masks = views.masks.flatten(1)
+            parts["within"] = sum(
+                within_view_loss(s_scores[v], t_probs[v], masks[v], cfg.student_temp)
+                for v in (slice(0, batch), slice(batch, 2 * batch))
+            )
+        if cfg.use_cross:
+            out_size = cfg.roi_output_size or grid
+            s_map = s_scores.float().transpose(1, 2).reshape(2 * batch, num_prototypes, grid, grid)
+            t_map = t_scores.transpose(1, 2).reshape(2 * batch, num_prototypes, grid, grid)
+            other = torch.cat([views.crops[batch:], views.crops[:batch]])
+            s_aligned = align_to_overlap(s_map, views.crops, views.flips, other, out_size)
+            with torch.no_grad():
+                t_aligned = align_to_overlap(t_map, views.crops, views.flips, other, out_size)
+                t_aligned = t_aligned.permute(0, 2, 3, 1).reshape(-1, num_prototypes)
+                t_aligned = self._assign(t_aligned, teacher_temp).view(2 * batch, out_size, out_size, num_prototypes)
+            s_aligned = s_aligned.permute(0, 2, 3, 1)
+            # student view 1 against teacher view 2, and the other way round
+            parts["cross"] = cross_view_loss(s_aligned[:batch], t_aligned[batch:], cfg.student_temp) + cross_view_loss(
+                s_aligned[batch:], t_aligned[:batch], cfg.student_temp
+            )
+        if cfg.use_slot:
+            queries = out["slots"]
+            parts["slot"] = slot_contrastive_loss(
+                queries[: len(query_1)], keys_2, positive_12, cfg.slot_temp, cfg.slot_scale_2tau
+            ) + slot_contrastive_loss(queries[len(query_1):], keys_1, positive_21, cfg.slot_temp, cfg.slot_scale_2tau)
+
+        total = cfg.within_weight * parts["within"] + cfg.cross_weight * parts["cross"] + cfg.slot_weight * parts["slot"]
+        with torch.no_grad():
+            batch_center = distributed.all_reduce_mean(t_scores.mean(dim=(0, 1)))
+        return {
+            "loss": total,
+            "loss_within": parts["within"].detach(),
+            "loss_cross": parts["cross"].detach(),
+            "loss_slot": parts["slot"].detach(),
+            "slots_per_image": present.sum(dim=1).float().mean(),
+            "batch_center": batch_center,
+        }
+
+    def _assign(self, scores: torch.Tensor, teacher_temp: float) -> torch.Tensor:
+        if self.cfg.loss.teacher_assign == "sinkhorn":
+            return sinkhorn_knopp(scores, teacher_temp, self.cfg.loss.sinkhorn_iters)
+        return teacher_assignments(scores, self.center, teacher_temp)
+
+    @torch.no_grad()
+    def update_center(self, batch_center: torch.Tensor) -> None:
+        m = self.cfg.loss.center_momentum
+        self.center.mul_(m).add_(batch_center, alpha=1 - m)
