@@ -175,7 +175,7 @@ class Encoder(nn.Module):
     @torch.inference_mode()
     def tokens_and_attention(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(tokens, attention) from a single forward pass."""
-        self._require_attention()
+        self.require_attention()
         x = self.normalize(images)
         last_attn_module = self.backbone.blocks[-1].attn
         captured: dict[str, torch.Tensor] = {}
@@ -239,7 +239,7 @@ class Encoder(nn.Module):
         finally:
             bb.norm = norm
 
-    def _require_attention(self) -> None:
+    def require_attention(self) -> None:
         attn = getattr(self.backbone.blocks[-1], "attn", None) if self.is_vit else None
         if attn is None or not hasattr(attn, "qkv") or not self.has_cls_token:
             raise EvalInputError(

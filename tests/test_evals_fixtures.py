@@ -1,0 +1,191 @@
+"""Generated Pascal VOC 2012 trees (real VOCdevkit layout, palette PNGs, VOC colormap) with known masks.
+
+Used by the evals tests; scenes are rectangles whose geometry the tests control exactly, so oracle maps and
+hand-computed Jaccard values are possible. (The project's `builders sample-data` writes a VOC tree too; this
+one exists for exact control: patch-aligned objects, void rings of known width.)
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import tarfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+VOID = 255
+
+
+def voc_colormap(n: int = 256) -> np.ndarray:
+    """The standard VOC palette (bit-interleaved class index -> RGB)."""
+    cmap = np.zeros((n, 3), dtype=np.uint8)
+    for i in range(n):
+        r = g = b = 0
+        c = i
+        for j in range(8):
+            r |= ((c >> 0) & 1) << (7 - j)
+            g |= ((c >> 1) & 1) << (7 - j)
+            b |= ((c >> 2) & 1) << (7 - j)
+            c >>= 3
+        cmap[i] = (r, g, b)
+    return cmap
+
+
+@dataclass
+class Box:
+    """An object: VOC class index, box (x0, y0, x1, y1) in pixels of the stored image, fill colour."""
+
+    cls: int
+    box: tuple[int, int, int, int]
+    color: tuple[int, int, int]
+
+
+def save_palette_png(labels: np.ndarray, path: Path) -> None:
+    img = Image.fromarray(labels.astype(np.uint8), mode="P")
+    img.putpalette(voc_colormap().ravel().tolist())
+    img.save(path)
+
+
+def render_scene(objects: list[Box], size: tuple[int, int], void_width: int, background=(128, 128, 128)):
+    """RGB image, class map, instance map; void is a ring of ``void_width`` px inside each box's border."""
+    width, height = size
+    rgb = np.empty((height, width, 3), dtype=np.uint8)
+    rgb[:] = background
+    classes = np.zeros((height, width), dtype=np.uint8)
+    instances = np.zeros((height, width), dtype=np.uint8)
+    for instance_id, obj in enumerate(objects, start=1):
+        x0, y0, x1, y1 = obj.box
+        rgb[y0:y1, x0:x1] = obj.color
+        classes[y0:y1, x0:x1] = obj.cls
+        instances[y0:y1, x0:x1] = instance_id
+    for obj in objects:  # void drawn after all fills, like VOC's border strokes
+        x0, y0, x1, y1 = obj.box
+        if void_width:
+            ring = np.zeros((height, width), dtype=bool)
+            ring[y0:y1, x0:x1] = True
+            ring[y0 + void_width : y1 - void_width, x0 + void_width : x1 - void_width] = False
+            classes[ring] = VOID
+            instances[ring] = VOID
+    return rgb, classes, instances
+
+
+def write_voc_tree(root: Path, scenes: dict[str, list[Box]], size=(448, 448), void_width: int = 4) -> Path:
+    """Write ``root/voc/VOCdevkit/VOC2012`` with the given scenes as the ``val`` split; returns the data root."""
+    voc = Path(root) / "voc" / "VOCdevkit" / "VOC2012"
+    for sub in ("JPEGImages", "SegmentationClass", "SegmentationObject", "ImageSets/Segmentation"):
+        (voc / sub).mkdir(parents=True, exist_ok=True)
+    for image_id, objects in scenes.items():
+        rgb, classes, instances = render_scene(objects, size, void_width)
+        Image.fromarray(rgb).save(voc / "JPEGImages" / f"{image_id}.jpg", quality=95)
+        save_palette_png(classes, voc / "SegmentationClass" / f"{image_id}.png")
+        save_palette_png(instances, voc / "SegmentationObject" / f"{image_id}.png")
+    (voc / "ImageSets" / "Segmentation" / "val.txt").write_text("".join(f"{i}\n" for i in scenes))
+    return Path(root)
+
+
+# Patch-aligned scenes: boxes at multiples of 32 px in a 448×448 image, i.e. of 16 px after the 224 resize.
+RED, GREEN, BLUE = (230, 20, 20), (20, 230, 20), (20, 20, 230)
+ORACLE_SCENES = {
+    "2007_000001": [Box(8, (64, 96, 224, 288), RED)],  # cat: 5×6 patches at 224
+    "2007_000002": [Box(12, (32, 32, 160, 160), GREEN), Box(7, (256, 224, 416, 416), BLUE)],  # dog, car
+    "2007_000003": [Box(15, (0, 0, 96, 448), RED), Box(3, (288, 64, 448, 192), GREEN)],  # person, bird
+}
+
+
+def random_scenes(count: int, size=(480, 360), seed: int = 0) -> dict[str, list[Box]]:
+    """Non-square images with 1-3 random boxes each (unaligned), for end-to-end runs of real encoders."""
+    rng = np.random.default_rng(seed)
+    width, height = size
+    scenes = {}
+    for i in range(count):
+        objects = []
+        for _ in range(int(rng.integers(1, 4))):
+            w, h = int(rng.integers(60, 200)), int(rng.integers(60, 200))
+            x0, y0 = int(rng.integers(0, width - w)), int(rng.integers(0, height - h))
+            objects.append(Box(int(rng.integers(1, 21)), (x0, y0, x0 + w, y0 + h), tuple(int(v) for v in rng.integers(0, 256, 3))))
+        scenes[f"2008_{i:06d}"] = objects
+    return scenes
+
+
+# ---------------------------------------------------------------------- labelled toy catalogs
+def _jpeg_bytes(rgb: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=90)
+    return buf.getvalue()
+
+
+def write_toy_catalog(out_dir: Path, images: list[np.ndarray], labels: list[str | None], name: str = "toy") -> Path:
+    """A catalog in the builders' contract: ``out_dir/name/catalog.parquet`` + one webdataset tar shard.
+
+    Offsets/sizes point at the JPEG member's bytes inside the tar, as the builders write them.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    recipe_dir = Path(out_dir) / name
+    shard_dir = recipe_dir / "shards"
+    shard_dir.mkdir(parents=True, exist_ok=True)
+    shard_name = f"{name}-000000.tar"
+    rows = []
+    with tarfile.open(shard_dir / shard_name, "w", format=tarfile.USTAR_FORMAT) as tar:
+        for i, (rgb, label) in enumerate(zip(images, labels)):
+            key = f"{i:08d}"
+            data = _jpeg_bytes(rgb)
+            meta = json.dumps({"id": f"toy/{key}", "label": label}).encode()
+            info = tarfile.TarInfo(f"{key}.jpg")
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+            offset = tar.members[-1].offset_data
+            minfo = tarfile.TarInfo(f"{key}.json")
+            minfo.size = len(meta)
+            tar.addfile(minfo, io.BytesIO(meta))
+            rows.append(
+                {
+                    "id": f"toy/{key}",
+                    "source": "toy",
+                    "source_split": "train",
+                    "source_path": f"toy/{key}.jpg",
+                    "label": label,
+                    "width": rgb.shape[1],
+                    "height": rgb.shape[0],
+                    "shard": shard_name,
+                    "key": key,
+                    "offset": offset,
+                    "size": len(data),
+                }
+            )
+    table = pa.Table.from_pylist(
+        rows,
+        schema=pa.schema(
+            [
+                ("id", pa.string()),
+                ("source", pa.string()),
+                ("source_split", pa.string()),
+                ("source_path", pa.string()),
+                ("label", pa.string()),
+                ("width", pa.int32()),
+                ("height", pa.int32()),
+                ("shard", pa.string()),
+                ("key", pa.string()),
+                ("offset", pa.int64()),
+                ("size", pa.int64()),
+            ]
+        ),
+    )
+    pq.write_table(table, recipe_dir / "catalog.parquet")
+    return recipe_dir
+
+
+def separable_images(count_per_class: int, classes: list[tuple[int, int, int]], seed: int = 0, size: int = 96):
+    """Images of flat class colours with mild noise: trivially separable by any encoder's features."""
+    rng = np.random.default_rng(seed)
+    images, labels = [], []
+    for class_index, color in enumerate(classes):
+        for _ in range(count_per_class):
+            noise = rng.integers(-12, 13, size=(size, size, 3))
+            images.append(np.clip(np.array(color)[None, None, :] + noise, 0, 255).astype(np.uint8))
+            labels.append(f"n{class_index:08d}")
+    return images, labels
