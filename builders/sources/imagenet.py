@@ -13,6 +13,13 @@ from .base import LayoutError, Record, Source
 IMAGE_EXTS = (".jpeg", ".jpg", ".png")
 
 
+def _is_dir(entry: os.DirEntry) -> bool:
+    try:
+        return entry.is_dir()
+    except OSError:  # a symlink loop: keep it, the build records it as unreadable
+        return False
+
+
 @register
 class ImageNet(Source):
     name = "imagenet"
@@ -47,7 +54,7 @@ class ImageNet(Source):
             for wnid in sorted(e.name for e in os.scandir(split_dir) if e.is_dir()):
                 names = sorted(
                     e.name for e in os.scandir(split_dir / wnid)
-                    if e.name.lower().endswith(IMAGE_EXTS) and e.is_file()
+                    if e.name.lower().endswith(IMAGE_EXTS) and not _is_dir(e)
                 )
                 for fname in names:
                     stem = fname.rsplit(".", 1)[0]
