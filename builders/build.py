@@ -331,6 +331,8 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
         shutil.rmtree(shard_dir, ignore_errors=True)
     parts_dir.mkdir(parents=True, exist_ok=True)
     shard_dir.mkdir(parents=True, exist_ok=True)
+    for stale in [*shard_dir.glob(".*.tmp-*"), *parts_dir.glob(".*.tmp-*"), *out_dir.glob(".*.tmp-*")]:
+        stale.unlink(missing_ok=True)  # left by a killed run; never mistaken for a finished file
     (state / "plan.json").write_text(json.dumps({"digest": digest, "params": params,
                                                  "shards": len(shards)}, indent=1))
 
