@@ -9,9 +9,14 @@ Spec grammar (``slotmim-eval encoders`` prints this list)::
     timm:<arch>                      any timm architecture, random init (seeded, default seed 0)
     timm:<arch>@<weights file>       local weights in timm form (.safetensors, .pth, .pt, .bin):
                                      DINO, iBOT, MAE, DINOv2, our exported teacher backbone, ...
-    slotmim:<checkpoint or export>   our SlotMIM training checkpoint (teacher backbone + projector +
-                                     prototypes, so prototype maps and K̄ work), or the timm-loadable
-                                     safetensors written by ``slotmim-train export`` (backbone only)
+    slotmim:<run dir | .pt | .safetensors>
+                                     our SlotMIM teacher via ``slotmim.checkpoint.load_teacher``: a run folder
+                                     (its checkpoints/last.pt), a training checkpoint, or the export of
+                                     ``slotmim-train export`` with its ``.heads.safetensors`` beside it
+                                     (backbone + projector + prototypes: prototype maps and K̄ work); an
+                                     export without the heads file loads as a plain backbone. A teacher
+                                     trained at another size is rebuilt at ``img_size`` (position
+                                     embeddings resampled).
 
 Weight files may wrap the state dict (``model`` / ``state_dict`` / ``teacher`` / ``target_encoder`` keys, as
 MAE, iBOT and DINO save them) and may prefix keys with ``module.``, ``backbone.`` or ``encoder.``; both are
@@ -434,50 +439,62 @@ class _TeacherPrototypeHead(nn.Module):
     def __init__(self, teacher: nn.Module) -> None:
         super().__init__()
         self.teacher = teacher
-        self.num_prototypes = int(getattr(teacher, "num_prototypes", teacher.prototypes.shape[0]))
+        self.num_prototypes = int(teacher.num_prototypes)
 
     def forward(self, normalized_images: torch.Tensor) -> torch.Tensor:
         return self.teacher.prototype_scores(normalized_images)
 
 
-@register_encoder_kind("slotmim", "slotmim:<checkpoint> (teacher + prototypes) or slotmim:<export.safetensors> (backbone)")
+def _backbone_arch(backbone: nn.Module) -> str:
+    cfg = getattr(backbone, "pretrained_cfg", None) or getattr(backbone, "default_cfg", None) or {}
+    return str(cfg.get("architecture") or type(backbone).__name__)
+
+
+def _rebuild_at_size(backbone: nn.Module, img_size: int, spec: str) -> nn.Module:
+    """Same ViT at another input size: position embeddings resampled by timm's checkpoint filter."""
+    import timm
+
+    kwargs = {"img_size": img_size, "patch_size": int(backbone.patch_embed.patch_size[0]), "depth": len(backbone.blocks)}
+    model = timm.create_model(_backbone_arch(backbone), pretrained=False, num_classes=0, **kwargs)
+    load_timm_weights(model, backbone.state_dict(), spec)
+    return model.eval()
+
+
+@register_encoder_kind(
+    "slotmim", "slotmim:<run dir | checkpoint .pt | export .safetensors> (with its .heads.safetensors: prototypes too)"
+)
 def _load_slotmim(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
     path = Path(rest)
     if not path.exists():
-        raise EvalInputError(f"SlotMIM checkpoint {path} does not exist; pass a file written by slotmim-train")
+        raise EvalInputError(f"SlotMIM checkpoint {path} does not exist; pass a run folder, checkpoint or export of slotmim-train")
     if path.is_dir():
-        candidates = sorted(path.glob("checkpoint*.pt*")) or sorted(path.glob("*.pt*"))
-        if not candidates:
-            raise EvalInputError(f"SlotMIM run folder {path} holds no checkpoint*.pt[h] file; pass the checkpoint file")
-        path = candidates[-1]
-    if path.suffix == ".safetensors":
-        return _load_slotmim_export(spec, path, img_size=img_size)
+        candidates = [path / "checkpoints" / "last.pt", path / "last.pt"]
+        found = [c for c in candidates if c.is_file()] or sorted(path.glob("checkpoints/*.pt"))
+        if not found:
+            raise EvalInputError(f"SlotMIM run folder {path} holds no checkpoints/last.pt; pass the checkpoint file")
+        path = found[0]
     try:
-        from slotmim.checkpoint import load_teacher
+        from slotmim.checkpoint import heads_path, load_teacher
+        from slotmim.errors import SlotMIMError
     except ImportError as exc:
-        raise EvalInputError(f"cannot load {path}: the slotmim package is missing load_teacher ({exc})") from None
+        raise EvalInputError(f"cannot load {path}: the slotmim package lacks its checkpoint API ({exc})") from None
+    if path.name.endswith(".safetensors") and not heads_path(path).is_file():
+        return _load_slotmim_export(spec, path, img_size=img_size)  # backbone only: no prototypes
     try:
-        teacher = load_teacher(str(path), map_location="cpu")
-    except (FileNotFoundError, KeyError, RuntimeError, ValueError) as exc:
-        raise EvalInputError(f"{path} is not a readable SlotMIM checkpoint ({exc})") from None
+        teacher = load_teacher(path, map_location="cpu")
+    except SlotMIMError as exc:
+        raise EvalInputError(str(exc)) from None
     backbone = teacher.backbone
-    grid_img = getattr(getattr(backbone, "patch_embed", None), "img_size", None)
-    trained_size = int(grid_img[0]) if isinstance(grid_img, (tuple, list)) else img_size
+    info: dict = {"init": "slotmim-checkpoint"}
+    trained_size = int(backbone.patch_embed.img_size[0])
     if trained_size != img_size:
-        raise EvalInputError(
-            f"SlotMIM checkpoint {path} was built for {trained_size}px inputs; evaluate at img_size={trained_size}"
-        )
-    arch = str(getattr(teacher, "arch", None) or getattr(backbone, "default_cfg", {}).get("architecture", "vit"))
-    info = {"init": "slotmim-checkpoint"}
-    for attr in ("epoch", "recipe", "catalog", "preset"):
-        value = getattr(teacher, attr, None)
-        if isinstance(value, (str, int, float)):
-            info[attr] = value
+        teacher.backbone = backbone = _rebuild_at_size(backbone, img_size, str(path))
+        info["trained_img_size"] = trained_size
     return Encoder(
         backbone,
         spec=spec,
         kind="slotmim",
-        arch=arch,
+        arch=_backbone_arch(backbone),
         weights=str(path),
         img_size=img_size,
         prototype_head=_TeacherPrototypeHead(teacher),
@@ -486,17 +503,23 @@ def _load_slotmim(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
 
 
 def _load_slotmim_export(spec: str, path: Path, *, img_size: int) -> Encoder:
+    import json
+
     from safetensors import safe_open
 
     with safe_open(str(path), framework="pt") as handle:
         metadata = handle.metadata() or {}
-    arch = metadata.get("arch") or metadata.get("architecture") or metadata.get("model_name")
+    arch = metadata.get("timm_model")
     if not arch:
-        raise EvalInputError(
-            f"exported file {path} carries no 'arch' metadata; load it as timm:<arch>@{path} instead"
-        )
-    model = _create_timm(arch, img_size, 0, spec)
+        raise EvalInputError(f"{path} carries no 'timm_model' metadata (not a slotmim-train export); load it as timm:<arch>@{path}")
+    kwargs = json.loads(metadata.get("timm_kwargs") or "{}")
+    kwargs["img_size"] = img_size
+    import timm
+
+    model = timm.create_model(arch, pretrained=False, num_classes=0, **kwargs)
     info = {"init": "slotmim-export", **load_timm_weights(model, read_state_dict(path), path)}
+    if metadata.get("step"):
+        info["step"] = int(metadata["step"])
     return Encoder(model, spec=spec, kind="slotmim", arch=arch, weights=str(path), img_size=img_size, info=info)
 
 

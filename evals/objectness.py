@@ -339,3 +339,35 @@ def evaluate_objectness(
         images_per_s=len(dataset) / seconds if seconds > 0 else float("inf"),
         **summary,
     )
+
+
+def kbar_over_catalog(
+    encoder: Encoder,
+    rows: "CatalogRows",
+    batch_size: int = 64,
+    workers: int = 0,
+    progress: Optional[Callable[[int, int], None]] = None,
+) -> dict:
+    """K̄: mean number of active prototypes (argmax of >= 1 patch) per image over a catalog."""
+    from evals.catalogs import CatalogImages
+
+    if not encoder.has_prototypes:
+        raise EvalInputError(f"K̄ needs prototypes; encoder {encoder.spec} has none (use a slotmim:<checkpoint> encoder)")
+    dataset = CatalogImages(rows, encoder.img_size)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers)
+    counts = []
+    start = time.perf_counter()
+    for _, images, _ in loader:
+        counts.append(active_prototypes(encoder.prototype_scores(images.float().div_(255.0))).cpu())
+        if progress is not None:
+            progress(sum(len(c) for c in counts), len(dataset))
+    active = torch.cat(counts).double()
+    return {
+        "kbar": float(active.mean()),
+        "kbar_std": float(active.std()) if len(active) > 1 else 0.0,
+        "kbar_min": int(active.min()),
+        "kbar_max": int(active.max()),
+        "num_images": len(dataset),
+        "num_prototypes": encoder.num_prototypes,
+        "seconds": time.perf_counter() - start,
+    }

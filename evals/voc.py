@@ -40,7 +40,7 @@ def find_voc_root(path: Path | str) -> Path:
             return candidate
     raise EvalInputError(
         f"no Pascal VOC 2012 tree under {path}: expected {path}/voc/VOCdevkit/VOC2012/{{JPEGImages,"
-        "SegmentationClass,SegmentationObject,ImageSets/Segmentation/val.txt}}; pass --voc-root pointing at it"
+        "SegmentationClass,SegmentationObject,ImageSets/Segmentation/val.txt}; pass --voc-root pointing at it"
     )
 
 

@@ -137,8 +137,8 @@ def write_toy_catalog(out_dir: Path, images: list[np.ndarray], labels: list[str 
             meta = json.dumps({"id": f"toy/{key}", "label": label}).encode()
             info = tarfile.TarInfo(f"{key}.jpg")
             info.size = len(data)
+            offset = tar.offset + tarfile.BLOCKSIZE  # one 512-byte USTAR header precedes the data
             tar.addfile(info, io.BytesIO(data))
-            offset = tar.members[-1].offset_data
             minfo = tarfile.TarInfo(f"{key}.json")
             minfo.size = len(meta)
             tar.addfile(minfo, io.BytesIO(meta))

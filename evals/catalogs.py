@@ -1,0 +1,169 @@
+"""Images from a built catalog (``catalogs/<recipe>/catalog.parquet`` + ``shards/*.tar``).
+
+Rows point at the JPEG bytes inside their webdataset tar (``shard``, ``offset``, ``size``), so an image is
+one ``pread``; tars are opened lazily, once per worker process. An optional SQL ``where`` clause (DuckDB over
+the Parquet file) selects rows, e.g. ``source = 'imagenet' AND source_split = 'val'``.
+
+The evaluation transform is DINO's k-NN one: resize the shorter side to ``img_size · 256/224`` (bicubic),
+centre-crop ``img_size``.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+from PIL import Image
+
+from evals.errors import EvalInputError
+
+REQUIRED_COLUMNS = ("id", "shard", "offset", "size")
+
+
+def resolve_catalog(path: Path | str) -> Path:
+    """``DIR/<recipe>`` or ``DIR/<recipe>/catalog.parquet`` -> the Parquet file."""
+    path = Path(path)
+    candidate = path / "catalog.parquet" if path.is_dir() else path
+    if not candidate.is_file():
+        raise EvalInputError(
+            f"no catalog at {path}: expected a folder holding catalog.parquet and shards/ (written by "
+            "`builders build RECIPE --out DIR`) or the catalog.parquet file itself"
+        )
+    return candidate
+
+
+@dataclass
+class CatalogRows:
+    path: Path
+    ids: list[str]
+    shards: list[str]
+    offsets: np.ndarray
+    sizes: np.ndarray
+    labels: Optional[list[Optional[str]]]
+    skipped_unlabelled: int = 0
+
+
+def read_catalog(
+    path: Path | str, *, require_labels: bool = False, where: Optional[str] = None, limit: Optional[int] = None
+) -> CatalogRows:
+    parquet = resolve_catalog(path)
+    try:
+        schema = pq.read_schema(parquet)
+    except Exception as exc:
+        raise EvalInputError(f"catalog {parquet} is not a readable Parquet file ({exc})") from None
+    missing = [c for c in REQUIRED_COLUMNS if c not in schema.names]
+    if missing:
+        raise EvalInputError(f"catalog {parquet} lacks columns {', '.join(missing)}; rebuild it with `builders build`")
+    has_label = "label" in schema.names
+    columns = list(REQUIRED_COLUMNS) + (["label"] if has_label else [])
+    if where:
+        import duckdb
+
+        quoted = ", ".join(f'"{c}"' for c in columns)
+        query = f"SELECT {quoted} FROM read_parquet(?) WHERE {where}"
+        try:
+            table = duckdb.execute(query, [str(parquet)]).fetch_arrow_table()
+        except duckdb.Error as exc:
+            raise EvalInputError(f"bad --where clause {where!r} for {parquet}: {str(exc).splitlines()[0]}") from None
+    else:
+        table = pq.read_table(parquet, columns=columns)
+    if limit is not None:
+        table = table.slice(0, int(limit))
+    data = table.to_pydict()
+    labels = data.get("label")
+    skipped = 0
+    if require_labels:
+        if labels is None or all(v is None for v in labels):
+            raise EvalInputError(
+                f"catalog {parquet} has no labels (column 'label' {'missing' if labels is None else 'empty'}); "
+                "k-NN needs labelled train and test catalogs, e.g. an ImageNet-style recipe"
+            )
+        keep = [i for i, v in enumerate(labels) if v is not None]
+        skipped = len(labels) - len(keep)
+        data = {k: [v[i] for i in keep] for k, v in data.items()}
+        labels = data["label"]
+    if not data["id"]:
+        raise EvalInputError(f"catalog {parquet} selects no images{' with --where ' + repr(where) if where else ''}")
+    return CatalogRows(
+        path=parquet,
+        ids=data["id"],
+        shards=data["shard"],
+        offsets=np.asarray(data["offset"], dtype=np.int64),
+        sizes=np.asarray(data["size"], dtype=np.int64),
+        labels=labels,
+        skipped_unlabelled=skipped,
+    )
+
+
+def resize_center_crop(img: Image.Image, img_size: int, resize_ratio: float = 256 / 224) -> Image.Image:
+    """Shorter side to round(img_size · resize_ratio), bicubic; centre crop img_size × img_size."""
+    short = int(round(img_size * resize_ratio))
+    w, h = img.size
+    scale = short / min(w, h)
+    new_w, new_h = max(img_size, int(round(w * scale))), max(img_size, int(round(h * scale)))
+    img.draft("RGB", (new_w, new_h))  # JPEG DCT-domain downscale when the image is >= 2x larger
+    img = img.convert("RGB").resize((new_w, new_h), Image.BICUBIC)
+    left, top = (new_w - img_size) // 2, (new_h - img_size) // 2
+    return img.crop((left, top, left + img_size, top + img_size))
+
+
+class CatalogImages(torch.utils.data.Dataset):
+    """Items: (index, uint8 3×S×S image, label index or -1)."""
+
+    def __init__(self, rows: CatalogRows, img_size: int = 224, class_to_index: Optional[dict[str, int]] = None) -> None:
+        self.rows = rows
+        self.img_size = int(img_size)
+        self.shard_dir = rows.path.parent / "shards"
+        self.class_to_index = class_to_index or {}
+        self._fds: dict[str, int] = {}
+        self._pid = os.getpid()
+        missing = sorted({s for s in rows.shards if not (self.shard_dir / s).is_file()})
+        if missing:
+            raise EvalInputError(
+                f"catalog {rows.path}: {len(missing)} shard(s) missing under {self.shard_dir} (first: {missing[0]})"
+            )
+
+    def __len__(self) -> int:
+        return len(self.rows.ids)
+
+    def read_bytes(self, index: int) -> bytes:
+        if os.getpid() != self._pid:  # forked worker: its own descriptors
+            self._fds, self._pid = {}, os.getpid()
+        shard = self.rows.shards[index]
+        fd = self._fds.get(shard)
+        if fd is None:
+            fd = self._fds[shard] = os.open(self.shard_dir / shard, os.O_RDONLY)
+        size = int(self.rows.sizes[index])
+        data = os.pread(fd, size, int(self.rows.offsets[index]))
+        if len(data) != size:
+            raise EvalInputError(f"shard {self.shard_dir / shard} is truncated at image {self.rows.ids[index]}")
+        return data
+
+    def load(self, index: int) -> Image.Image:
+        try:
+            return resize_center_crop(Image.open(io.BytesIO(self.read_bytes(index))), self.img_size)
+        except (OSError, SyntaxError) as exc:
+            raise EvalInputError(
+                f"image {self.rows.ids[index]} in {self.rows.shards[index]} does not decode ({exc}); "
+                "check offsets with `builders verify`"
+            ) from None
+
+    def __getitem__(self, index: int):
+        image = torch.from_numpy(np.array(self.load(index), dtype=np.uint8)).permute(2, 0, 1).contiguous()
+        label = -1
+        if self.rows.labels is not None:
+            label = self.class_to_index.get(self.rows.labels[index], -1)
+        return index, image, label
+
+    def __del__(self) -> None:
+        for fd in getattr(self, "_fds", {}).values():
+            try:
+                os.close(fd)
+            except OSError:
+                pass

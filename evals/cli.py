@@ -1,0 +1,372 @@
+"""The ``slotmim-eval`` command line: objectness, kbar, knn, maps, segments, report, encoders.
+
+Every evaluation writes one result JSON (schema in docs/evals.md, :mod:`evals.results`); ``report`` turns a
+folder of them into tables and the objectness-vs-success scatter. Bad input ends with one ``error:`` line and
+exit status 2.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import re
+import sys
+from pathlib import Path
+from typing import Callable, List, Optional
+
+import typer
+from rich.console import Console
+
+from evals.errors import EvalInputError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Evaluate frozen encoders: VOC objectness (Jaccard, K̄), weighted k-NN, pictures, and reports.",
+)
+console = Console(stderr=True)
+
+ENCODER_HELP = "encoder spec: timm:<arch>, timm:<arch>@<weights file>, slotmim:<run|checkpoint|export> (see `slotmim-eval encoders`)"
+
+
+def default_data_root() -> Path:
+    return Path(os.environ.get("SLOTMIM_DATA", "datasets"))
+
+
+def default_results_dir() -> Path:
+    return Path(os.environ.get("SLOTMIM_RESULTS", "runs/evals"))
+
+
+def fail(message: str, code: int = 2) -> None:
+    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True, markup=True)
+    raise typer.Exit(code)
+
+
+def friendly(fn: Callable) -> Callable:
+    """Turn EvalInputError (and the training package's own input errors) into one line + exit 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except EvalInputError as exc:
+            fail(str(exc))
+        except ImportError as exc:
+            if "slotmim" in str(exc):
+                fail(f"the slotmim package is not importable ({exc})")
+            raise
+
+    return wrapper
+
+
+def slug(text: str) -> str:
+    text = re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-")
+    return text[-80:] or "encoder"
+
+
+class Progress:
+    """Small rich progress bar on stderr (silent when stderr is not a terminal)."""
+
+    def __init__(self, enabled: Optional[bool] = None) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
+
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.bar = RichProgress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                                console=console, transient=True, disable=not self.enabled)
+        self.tasks: dict[str, int] = {}
+
+    def __enter__(self) -> "Progress":
+        self.bar.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.stop()
+
+    def callback(self, name: str) -> Callable[[int, int], None]:
+        def update(done: int, total: int) -> None:
+            if name not in self.tasks:
+                self.tasks[name] = self.bar.add_task(name, total=total)
+            self.bar.update(self.tasks[name], completed=done)
+
+        return update
+
+
+def _load(encoder: str, img_size: int, device: str, threads: Optional[int]):
+    import torch
+
+    from evals.encoders import load_encoder
+
+    if threads:
+        torch.set_num_threads(threads)
+    return load_encoder(encoder, device=device, img_size=img_size)
+
+
+def _labels(enc, method: Optional[str], pretrain_dataset: Optional[str]) -> tuple[str, str]:
+    from evals.results import infer_method
+
+    return method or infer_method(enc.describe()), pretrain_dataset or enc.info.get("pretrain_dataset") or "unknown"
+
+
+# ---------------------------------------------------------------------- commands
+@app.command("encoders")
+def encoders_command() -> None:
+    """List the encoder kinds the registry resolves, with examples."""
+    from evals.encoders import list_encoder_kinds
+
+    for kind, description in list_encoder_kinds().items():
+        typer.echo(f"{kind:<8} {description}")
+    typer.echo("examples: timm:vit_small_patch16_224   timm:vit_base_patch16_224@weights/dino_vitb16.pth   "
+               "slotmim:runs/cocoplus/checkpoints/last.pt")
+
+
+@app.command("objectness")
+@friendly
+def objectness_command(
+    encoder: str = typer.Option(..., "--encoder", "-e", help=ENCODER_HELP),
+    voc_root: Path = typer.Option(None, "--voc-root", help="data root holding voc/VOCdevkit/VOC2012 (or that folder itself) [default: $SLOTMIM_DATA or datasets]"),
+    split: str = typer.Option("val", help="ImageSets/Segmentation split"),
+    img_size: int = typer.Option(224, help="images and masks are resized to this square size"),
+    maps: str = typer.Option("auto", help="auto (prototypes for SlotMIM, else attention), attention or prototypes"),
+    fraction: Optional[float] = typer.Option(None, help="attention mass kept per map [default: 0.9 heads, 0.99 prototypes]"),
+    score_threshold: float = typer.Option(1.0, help="prototype maps: minimum assignment mass (in patches) to be a candidate"),
+    temperature: float = typer.Option(0.07, help="prototype maps: softmax temperature over prototypes"),
+    batch_size: int = typer.Option(32),
+    workers: int = typer.Option(0, help="DataLoader worker processes for JPEG/PNG decoding"),
+    limit: Optional[int] = typer.Option(None, help="only the first N images of the split"),
+    method: Optional[str] = typer.Option(None, help="method label for reports [default: slotmim / random-init / weights file stem]"),
+    pretrain_dataset: Optional[str] = typer.Option(None, help="pre-training dataset label for reports, e.g. coco-plus"),
+    seed: Optional[int] = typer.Option(None, help="pre-training seed label for reports"),
+    out: Optional[Path] = typer.Option(None, help="result JSON [default: runs/evals/objectness-<encoder>.json]"),
+    per_image: bool = typer.Option(False, help="also store per-image Jaccard in the result file"),
+    device: str = typer.Option("cpu"),
+    threads: Optional[int] = typer.Option(None, help="torch intra-op threads"),
+) -> None:
+    """Jaccard index of attention heads / prototype maps on Pascal VOC 2012 (void-correct and void-buggy)."""
+    from evals.objectness import evaluate_objectness
+    from evals.results import make_record, write_result
+    from evals.voc import VOCSegmentation
+
+    dataset = VOCSegmentation(voc_root or default_data_root(), split=split, size=img_size, limit=limit)
+    enc = _load(encoder, img_size, device, threads)
+    method, pretrain_dataset = _labels(enc, method, pretrain_dataset)
+    with Progress() as progress:
+        result = evaluate_objectness(enc, dataset, maps=maps, fraction=fraction, batch_size=batch_size, workers=workers,
+                                     score_threshold=score_threshold, temperature=temperature,
+                                     progress=progress.callback(f"objectness {split}"))
+    task = f"voc2012-{split}"
+    common = dict(method=method, pretrain_dataset=pretrain_dataset, task=task, seed=seed, map_kind=result.map_kind,
+                  fraction=result.fraction)
+    records = [
+        make_record("objectness", encoder, "jaccard", result.jaccard, num_items=result.num_images_scored, **common),
+        make_record("objectness", encoder, "jaccard_void_bug", result.jaccard_void_bug, num_items=result.num_images_scored, **common),
+        make_record("objectness", encoder, "instance_jaccard", result.instance_jaccard, num_items=result.num_instances, **common),
+        make_record("objectness", encoder, "instance_jaccard_void_bug", result.instance_jaccard_void_bug, num_items=result.num_instances, **common),
+    ]
+    if result.kbar is not None:
+        records.append(make_record("objectness", encoder, "kbar", result.kbar, unit="count", num_items=result.num_images, **common))
+    out = out or default_results_dir() / f"objectness-{slug(encoder)}.json"
+    details = result.to_dict(with_per_image=per_image)
+    write_result(out, "objectness", records, encoder_info=enc.describe(), details=details,
+                 config={"voc_root": str(dataset.root), "split": split, "img_size": img_size, "maps": maps,
+                         "fraction": result.fraction, "score_threshold": score_threshold, "temperature": temperature,
+                         "limit": limit})
+    typer.echo(
+        f"{encoder}: Jaccard {result.jaccard:.2f} (void-buggy {result.jaccard_void_bug:.2f}), per-instance "
+        f"{result.instance_jaccard:.2f} ({result.instance_jaccard_void_bug:.2f}) over {result.num_images} images, "
+        f"{result.map_kind} maps, mass {result.fraction}"
+        + (f", K̄ {result.kbar:.2f}" if result.kbar is not None else "")
+        + f"; {result.seconds:.1f} s, {result.images_per_s:.1f} img/s -> {out}"
+    )
+
+
+@app.command("kbar")
+@friendly
+def kbar_command(
+    encoder: str = typer.Option(..., "--encoder", "-e", help=ENCODER_HELP),
+    catalog: Path = typer.Option(..., help="catalog folder (DIR/<recipe>) or its catalog.parquet"),
+    where: Optional[str] = typer.Option(None, help="SQL filter over catalog columns, e.g. \"source = 'coco'\""),
+    limit: Optional[int] = typer.Option(None, help="only the first N selected images"),
+    img_size: int = typer.Option(224),
+    batch_size: int = typer.Option(32),
+    workers: int = typer.Option(0),
+    method: Optional[str] = typer.Option(None),
+    pretrain_dataset: Optional[str] = typer.Option(None),
+    seed: Optional[int] = typer.Option(None),
+    out: Optional[Path] = typer.Option(None, help="result JSON [default: runs/evals/kbar-<encoder>.json]"),
+    device: str = typer.Option("cpu"),
+    threads: Optional[int] = typer.Option(None),
+) -> None:
+    """K̄: average number of active prototypes per image over any catalog (SlotMIM encoders)."""
+    from evals.catalogs import read_catalog
+    from evals.objectness import kbar_over_catalog
+    from evals.results import make_record, write_result
+
+    rows = read_catalog(catalog, where=where, limit=limit)
+    enc = _load(encoder, img_size, device, threads)
+    method, pretrain_dataset = _labels(enc, method, pretrain_dataset)
+    with Progress() as progress:
+        stats = kbar_over_catalog(enc, rows, batch_size, workers, progress.callback("K̄"))
+    task = rows.path.parent.name
+    record = make_record("kbar", encoder, "kbar", stats["kbar"], method=method, pretrain_dataset=pretrain_dataset,
+                         task=task, seed=seed, unit="count", num_items=stats["num_images"])
+    out = out or default_results_dir() / f"kbar-{slug(task)}-{slug(encoder)}.json"
+    write_result(out, "kbar", [record], encoder_info=enc.describe(), details=stats,
+                 config={"catalog": str(rows.path), "where": where, "limit": limit, "img_size": img_size})
+    typer.echo(f"{encoder}: K̄ {stats['kbar']:.2f} (min {stats['kbar_min']}, max {stats['kbar_max']}) over "
+               f"{stats['num_images']} images of {task} -> {out}")
+
+
+@app.command("knn")
+@friendly
+def knn_command(
+    encoder: str = typer.Option(..., "--encoder", "-e", help=ENCODER_HELP),
+    train: Path = typer.Option(..., help="labelled train catalog (DIR/<recipe> or catalog.parquet)"),
+    test: Path = typer.Option(..., help="labelled test catalog"),
+    train_where: Optional[str] = typer.Option(None, help="SQL filter for the train catalog"),
+    test_where: Optional[str] = typer.Option(None, help="SQL filter for the test catalog"),
+    limit_train: Optional[int] = typer.Option(None),
+    limit_test: Optional[int] = typer.Option(None),
+    k: int = typer.Option(20, help="neighbours"),
+    temperature: float = typer.Option(0.07, help="vote weight exp(similarity / T)"),
+    pool: str = typer.Option("cls", help="cls (CLS token) or mean (mean-pooled patch tokens)"),
+    img_size: int = typer.Option(224),
+    batch_size: int = typer.Option(64),
+    workers: int = typer.Option(0),
+    method: Optional[str] = typer.Option(None),
+    pretrain_dataset: Optional[str] = typer.Option(None),
+    seed: Optional[int] = typer.Option(None),
+    task: Optional[str] = typer.Option(None, help="task label [default: the test catalog's folder name]"),
+    out: Optional[Path] = typer.Option(None, help="result JSON [default: runs/evals/knn-<task>-<encoder>.json]"),
+    device: str = typer.Option("cpu"),
+    threads: Optional[int] = typer.Option(None),
+) -> None:
+    """Weighted k-NN (DINO voting) of frozen features with labelled train/test catalogs."""
+    from evals.catalogs import read_catalog
+    from evals.knn import evaluate_knn
+    from evals.results import make_record, write_result
+
+    if pool not in ("cls", "mean"):
+        raise EvalInputError(f"--pool {pool!r}: expected cls or mean")
+    if k < 1 or temperature <= 0:
+        raise EvalInputError(f"--k must be >= 1 and --temperature > 0 (got k={k}, T={temperature})")
+    train_rows = read_catalog(train, require_labels=True, where=train_where, limit=limit_train)
+    test_rows = read_catalog(test, require_labels=True, where=test_where, limit=limit_test)
+    enc = _load(encoder, img_size, device, threads)
+    method, pretrain_dataset = _labels(enc, method, pretrain_dataset)
+    with Progress() as progress:
+        result = evaluate_knn(enc, train_rows, test_rows, k=k, temperature=temperature, pool=pool,
+                              batch_size=batch_size, workers=workers,
+                              progress=lambda stage, done, total: progress.callback(f"features {stage}")(done, total))
+    task = task or test_rows.path.parent.name
+    common = dict(method=method, pretrain_dataset=pretrain_dataset, task=task, seed=seed, k=result.k, pool=pool,
+                  temperature=temperature, num_items=result.num_test)
+    records = [make_record("knn", encoder, "top1", result.top1, **common),
+               make_record("knn", encoder, "top5", result.top5, **common)]
+    out = out or default_results_dir() / f"knn-{slug(task)}-{slug(encoder)}.json"
+    write_result(out, "knn", records, encoder_info=enc.describe(), details=result.to_dict(),
+                 config={"train": str(train_rows.path), "test": str(test_rows.path), "train_where": train_where,
+                         "test_where": test_where, "img_size": img_size})
+    typer.echo(f"{encoder}: {result.k}-NN top-1 {result.top1:.2f}, top-5 {result.top5:.2f} ({pool} features, "
+               f"{result.num_train} train / {result.num_test} test, {result.num_classes} classes) -> {out}")
+    if result.test_unseen_labels:
+        console.print(f"[yellow]note:[/] {result.test_unseen_labels} test images carry labels absent from the train catalog (counted wrong)")
+
+
+def _picture_images(voc_root: Optional[Path], catalog: Optional[Path], where: Optional[str], split: str,
+                    num_images: int, img_size: int):
+    """uint8 images (+ class masks for VOC) for the picture commands."""
+    import torch
+
+    if catalog is not None:
+        from evals.catalogs import CatalogImages, read_catalog
+
+        ds = CatalogImages(read_catalog(catalog, where=where, limit=num_images), img_size)
+        images = torch.stack([ds[i][1] for i in range(len(ds))])
+        return images, None, list(ds.rows.ids)
+    from evals.voc import VOCSegmentation
+
+    ds = VOCSegmentation(voc_root or default_data_root(), split=split, size=img_size, limit=num_images)
+    items = [ds[i] for i in range(len(ds))]
+    return torch.stack([it[1] for it in items]), torch.stack([it[2] for it in items]), list(ds.ids)
+
+
+@app.command("maps")
+@friendly
+def maps_command(
+    encoder: str = typer.Option(..., "--encoder", "-e", help=ENCODER_HELP),
+    voc_root: Optional[Path] = typer.Option(None, help="VOC tree to draw images (and masks) from [default: $SLOTMIM_DATA or datasets]"),
+    catalog: Optional[Path] = typer.Option(None, help="draw images from a catalog instead of VOC"),
+    where: Optional[str] = typer.Option(None, help="SQL filter for --catalog"),
+    split: str = typer.Option("val"),
+    num_images: int = typer.Option(6, help="rows of the grid"),
+    maps: str = typer.Option("auto", help="auto, attention (heads) or prototypes"),
+    columns: int = typer.Option(6, help="map columns per image (heads, or the heaviest prototypes)"),
+    fraction: Optional[float] = typer.Option(None, help="mass kept in the outlined masks [default: 0.9 / 0.99]"),
+    img_size: int = typer.Option(224),
+    out: Path = typer.Option(Path("runs/evals/maps.png"), help="PNG to write"),
+    device: str = typer.Option("cpu"),
+    threads: Optional[int] = typer.Option(None),
+) -> None:
+    """PNG grid of attention / prototype maps over images (the paper's Fig. 1d and 4a)."""
+    from evals.pictures import map_grid
+
+    images, masks, ids = _picture_images(voc_root, catalog, where, split, num_images, img_size)
+    enc = _load(encoder, img_size, device, threads)
+    path = map_grid(enc, images, out, kind=maps, columns=columns, fraction=fraction, class_masks=masks, titles=ids)
+    typer.echo(f"wrote {path}")
+
+
+@app.command("segments")
+@friendly
+def segments_command(
+    encoder: str = typer.Option(..., "--encoder", "-e", help=ENCODER_HELP + " (needs prototypes)"),
+    voc_root: Optional[Path] = typer.Option(None, help="VOC tree to retrieve segments from [default: $SLOTMIM_DATA or datasets]"),
+    catalog: Optional[Path] = typer.Option(None, help="retrieve from a catalog instead (e.g. COCO val2017)"),
+    where: Optional[str] = typer.Option(None),
+    split: str = typer.Option("val"),
+    num_images: int = typer.Option(200, help="images searched"),
+    prototypes: Optional[str] = typer.Option(None, help="comma-separated prototype indices [default: the most used]"),
+    num_prototypes: int = typer.Option(8, help="columns when --prototypes is not given"),
+    top: int = typer.Option(5, help="segments per prototype"),
+    img_size: int = typer.Option(224),
+    batch_size: int = typer.Option(32),
+    out: Path = typer.Option(Path("runs/evals/segments.png")),
+    device: str = typer.Option("cpu"),
+    threads: Optional[int] = typer.Option(None),
+) -> None:
+    """Top segments retrieved per prototype (the paper's Fig. 4b)."""
+    from evals.pictures import prototype_segments
+
+    images, _, ids = _picture_images(voc_root, catalog, where, split, num_images, img_size)
+    enc = _load(encoder, img_size, device, threads)
+    chosen = None
+    if prototypes:
+        try:
+            chosen = [int(p) for p in prototypes.split(",") if p.strip()]
+        except ValueError:
+            raise EvalInputError(f"--prototypes {prototypes!r}: expected comma-separated integers") from None
+    path = prototype_segments(enc, images, out, prototypes=chosen, num_prototypes=num_prototypes, top=top,
+                              batch_size=batch_size)
+    typer.echo(f"wrote {path}")
+
+
+@app.command("report")
+@friendly
+def report_command(
+    results: List[Path] = typer.Argument(None, help="result JSON files or folders searched recursively [default: runs/]"),
+    out: Path = typer.Option(Path("runs/report"), help="folder for report.md, CSV tables and the scatter PNG"),
+    objectness_metric: str = typer.Option("jaccard", help="x axis of the scatter: jaccard, jaccard_void_bug, instance_jaccard"),
+    success_metric: str = typer.Option("success_rate", help="manipulation metric on the y axis"),
+) -> None:
+    """Collect result JSONs into per-dataset tables (Markdown + CSV) and the objectness-vs-success scatter."""
+    from evals.report import build_report
+
+    summary = build_report(results or [Path("runs")], out, objectness_metric=objectness_metric,
+                           success_metric=success_metric)
+    typer.echo(f"{summary['num_records']} records from {summary['num_files']} files -> {summary['markdown']}")
+    for line in summary["notes"]:
+        typer.echo(line)
+
+
+# Commands registered by other modules of the package (one line each) go below.

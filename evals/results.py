@@ -1,0 +1,190 @@
+"""Result files: the one JSON format every evaluation writes and ``slotmim-eval report`` reads.
+
+A result file (schema ``slotmim-eval/result/v1``, documented in docs/evals.md) is a JSON object::
+
+    {"schema": "slotmim-eval/result/v1", "kind": "objectness", "created": "...Z",
+     "encoder": {...Encoder.describe()...}, "config": {...}, "details": {...},
+     "records": [{"kind": "objectness", "encoder": "timm:vit_small_patch16_224@dino.pth",
+                  "method": "dino", "pretrain_dataset": "coco-plus", "task": "voc2012-val",
+                  "seed": null, "metric": "jaccard", "value": 42.5, "unit": "percent",
+                  "num_items": 1449}, ...]}
+
+Records are flat and self-contained (each repeats encoder/method/dataset), so the report needs nothing else.
+For hand-written or foreign results the reader also accepts a bare list of records, a single record
+object, or JSON Lines with one record per line.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+from pathlib import Path
+from typing import Any, Iterable, Optional
+
+from evals.errors import EvalInputError
+
+SCHEMA = "slotmim-eval/result/v1"
+REQUIRED_FIELDS = ("kind", "encoder", "metric", "value")
+GROUP_FIELDS = ("kind", "encoder", "method", "pretrain_dataset", "task", "seed", "metric")
+KNOWN_UNITS = ("percent", "fraction", "count", "seconds")
+
+
+def infer_method(encoder_info: dict) -> str:
+    """Default method label: slotmim for our checkpoints, random-init for unweighted timm, else the file stem."""
+    if encoder_info.get("kind") == "slotmim":
+        return "slotmim"
+    weights = encoder_info.get("weights")
+    if not weights:
+        return "random-init"
+    return Path(weights).stem
+
+
+def make_record(
+    kind: str,
+    encoder: str,
+    metric: str,
+    value: float,
+    *,
+    method: str,
+    pretrain_dataset: str,
+    task: str,
+    seed: Optional[int] = None,
+    unit: str = "percent",
+    **extra: Any,
+) -> dict:
+    record = {
+        "kind": kind,
+        "encoder": encoder,
+        "method": method,
+        "pretrain_dataset": pretrain_dataset,
+        "task": task,
+        "seed": seed,
+        "metric": metric,
+        "value": None if value is None or (isinstance(value, float) and math.isnan(value)) else float(value),
+        "unit": unit,
+    }
+    record.update(extra)
+    return record
+
+
+def write_result(
+    path: Path | str,
+    kind: str,
+    records: list[dict],
+    *,
+    encoder_info: Optional[dict] = None,
+    config: Optional[dict] = None,
+    details: Optional[dict] = None,
+) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "schema": SCHEMA,
+        "kind": kind,
+        "created": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "encoder": encoder_info or {},
+        "config": config or {},
+        "details": details or {},
+        "records": records,
+    }
+    for record in records:
+        validate_record(record, path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=False, default=_json_default) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def _json_default(obj):
+    if hasattr(obj, "item"):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def validate_record(record: Any, where: Path | str) -> dict:
+    if not isinstance(record, dict):
+        raise EvalInputError(f"{where}: a result record must be a JSON object, got {type(record).__name__}")
+    missing = [f for f in REQUIRED_FIELDS if f not in record]
+    if missing:
+        raise EvalInputError(f"{where}: result record lacks {', '.join(missing)} (see docs/evals.md for the schema)")
+    value = record["value"]
+    if value is not None and not isinstance(value, (int, float)):
+        raise EvalInputError(f"{where}: record value for {record['metric']!r} must be a number or null, got {value!r}")
+    seed = record.get("seed")
+    if seed is not None and not isinstance(seed, int):
+        raise EvalInputError(f"{where}: record seed must be an integer or null, got {seed!r}")
+    return record
+
+
+def read_records(path: Path | str) -> list[dict]:
+    """Records of one result file (any of the accepted shapes), each tagged with its ``source_file``."""
+    path = Path(path)
+    text = path.read_text()
+    try:
+        payload = json.loads(text)
+    except json.JSONDecodeError:
+        try:
+            payload = [json.loads(line) for line in text.splitlines() if line.strip()]
+        except json.JSONDecodeError as exc:
+            raise EvalInputError(f"{path} is neither JSON nor JSON Lines ({exc.msg} at line {exc.lineno})") from None
+    if isinstance(payload, dict) and "records" in payload:
+        records = payload["records"]
+        if not isinstance(records, list):
+            raise EvalInputError(f"{path}: 'records' must be a list")
+    elif isinstance(payload, dict):
+        records = [payload]
+    elif isinstance(payload, list):
+        records = payload
+    else:
+        raise EvalInputError(f"{path}: expected a result object, a list of records or JSON Lines")
+    out = []
+    for record in records:
+        validate_record(record, path)
+        record = dict(record)
+        record.setdefault("method", "unknown")
+        record.setdefault("pretrain_dataset", "unknown")
+        record.setdefault("task", "")
+        record.setdefault("seed", None)
+        record.setdefault("unit", "")
+        record["source_file"] = str(path)
+        out.append(record)
+    return out
+
+
+def collect_result_files(paths: Iterable[Path | str]) -> list[Path]:
+    """Result files named directly, or found recursively (``*.json``, ``*.jsonl``) under folders."""
+    files: list[Path] = []
+    for item in paths:
+        item = Path(item)
+        if item.is_dir():
+            files.extend(sorted(p for p in item.rglob("*") if p.suffix in (".json", ".jsonl") and p.is_file()))
+        elif item.is_file():
+            files.append(item)
+        else:
+            raise EvalInputError(f"result path {item} does not exist; pass result JSON files or folders holding them")
+    return files
+
+
+def load_all_records(paths: Iterable[Path | str]) -> tuple[list[dict], list[str]]:
+    """(records, skipped) over the files: JSON files that are not results (e.g. build.json) are skipped."""
+    records, skipped = [], []
+    for path in collect_result_files(paths):
+        try:
+            payload_head = path.read_text()[:4096]
+        except (OSError, UnicodeDecodeError):
+            skipped.append(f"{path} (unreadable)")
+            continue
+        if path.suffix == ".json" and '"schema"' in payload_head and SCHEMA not in payload_head:
+            skipped.append(f"{path} (other schema)")
+            continue
+        try:
+            records.extend(read_records(path))
+        except EvalInputError as exc:
+            if path.suffix == ".json" and SCHEMA not in payload_head:
+                skipped.append(f"{path} (not a result file)")
+                continue
+            raise exc
+    return records, skipped
