@@ -49,6 +49,7 @@ class BuildOptions:
     max_side: int = 512
     shard_size_mb: float | None = None  # None: the recipe's default, else 1000
     quality: int = 90
+    decode_check: bool = False  # fully decode pass-through JPEGs too (slower; see images.py)
     name: str | None = None  # output folder name; default: the recipe's name
 
 
@@ -62,6 +63,7 @@ class ShardTask:
     data_root: str
     max_side: int
     quality: int
+    decode_check: bool
     shard_dir: str
     parts_dir: str
 
@@ -208,7 +210,7 @@ def run_shard(task: ShardTask) -> ShardResult:
     pending = 0
     try:
         for rec, payload in _load(task):
-            stored = images.process(payload, task.max_side, task.quality)
+            stored = images.process(payload, task.max_side, task.quality, task.decode_check)
             if isinstance(stored, Reject):
                 reasons[stored.reason] += 1
                 rejects.append({"id": rec.id, "source": rec.source, "source_path": rec.source_path,
@@ -315,7 +317,7 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
     shards = plan_shards(records, est, opts.shard_size_mb)
     params = {"recipe": recipe.name, "recipe_file": Path(recipe.path).name, "seed": opts.seed,
               "size": opts.size, "max_side": opts.max_side, "quality": opts.quality,
-              "shard_size_mb": opts.shard_size_mb, "data_root": str(root.resolve()),
+              "decode_check": opts.decode_check, "shard_size_mb": opts.shard_size_mb, "data_root": str(root.resolve()),
               "builders_version": __version__}
     digest = plan_digest(params, shards)
 
@@ -358,7 +360,7 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
     t1 = time.perf_counter()
     options = {name: src.options for name, src in sources.items()}
     shard_tasks = [ShardTask(i, n, k, recs, options, str(root), opts.max_side, opts.quality,
-                             str(shard_dir), str(parts_dir)) for i, n, k, recs in tasks]
+                             opts.decode_check, str(shard_dir), str(parts_dir)) for i, n, k, recs in tasks]
     results += _execute(shard_tasks, workers, rep)
     rep.done()
     timings["write_s"] = time.perf_counter() - t1

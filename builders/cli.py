@@ -130,6 +130,7 @@ def build(
     max_side: int = typer.Option(512, min=0, help="Shorter side of stored images at most this (0 = originals)"),
     shard_size_mb: Optional[float] = typer.Option(None, help="Target shard size in MB [default: 1000, or the recipe's]"),
     quality: int = typer.Option(90, min=1, max=100, help="JPEG quality of re-encoded images"),
+    decode_check: bool = typer.Option(False, help="Fully decode passed-through JPEGs too (default: marker check)"),
     name: Optional[str] = typer.Option(None, help="Output folder name (default: the recipe name)"),
 ):
     """Build a recipe into OUT/NAME/{catalog.parquet, shards/, build.json, rejects.parquet}."""
@@ -138,7 +139,7 @@ def build(
 
     opts = BuildOptions(recipe=recipe, data_root=data_root or default_data_root(), out=out or default_out(),
                         workers=workers, seed=seed, size=size, max_side=max_side, shard_size_mb=shard_size_mb,
-                        quality=quality, name=name)
+                        quality=quality, decode_check=decode_check, name=name)
     try:
         with RichReporter() as rep:
             info = run_build(opts, rep)

@@ -4,8 +4,8 @@ Rules (the contract of every stored image):
 * stored images are RGB JPEGs whose shorter side is at most `max_side` (0 keeps the original size);
 * EXIF orientation is applied, so width/height are the upright dimensions;
 * CMYK, palette, LA/RGBA (composited on white), grayscale and 16-bit images are converted to 8-bit RGB;
-* a JPEG that is already RGB, upright and small enough is passed through byte for byte (after a cheap
-  1/8-scale decode that proves it is complete), which is several times faster than re-encoding;
+* a JPEG that is already RGB, upright and small enough is passed through byte for byte (after checking
+  its markers: header and end-of-image), which is many times faster than re-encoding;
 * anything unreadable becomes a Reject with a short reason, never an exception.
 """
 
@@ -72,7 +72,7 @@ def _orientation(img: Image.Image) -> int:
         return 1
 
 
-def process(payload: Payload, max_side: int = 512, quality: int = 90) -> Stored | Reject:
+def process(payload: Payload, max_side: int = 512, quality: int = 90, decode_check: bool = False) -> Stored | Reject:
     if isinstance(payload, Reject):
         return payload
     try:
@@ -80,7 +80,7 @@ def process(payload: Payload, max_side: int = 512, quality: int = 90) -> Stored 
             warnings.simplefilter("error", Image.DecompressionBombWarning)
             if isinstance(payload, Image.Image):
                 return _encode(payload, payload.size, max_side, quality)
-            return _process_bytes(payload, max_side, quality)
+            return _process_bytes(payload, max_side, quality, decode_check)
     except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
         return Reject("decompression bomb", str(exc).split(".")[0])
     except UnidentifiedImageError:
@@ -91,7 +91,7 @@ def process(payload: Payload, max_side: int = 512, quality: int = 90) -> Stored 
         return Reject(reason, msg[:200])
 
 
-def _process_bytes(data: bytes, max_side: int, quality: int) -> Stored | Reject:
+def _process_bytes(data: bytes, max_side: int, quality: int, decode_check: bool) -> Stored | Reject:
     if not data:
         return Reject("empty file")
     img = Image.open(io.BytesIO(data))
@@ -101,11 +101,14 @@ def _process_bytes(data: bytes, max_side: int, quality: int) -> Stored | Reject:
         orig_size = orig_size[::-1]
     if img.format == "JPEG" and img.mode == "RGB" and orientation == 1 and \
             target_size(*img.size, max_side) == img.size:
-        # Pass-through: prove the file decodes to the end (cheaply, at 1/8 scale) and keep its bytes.
+        # Pass-through: the header parsed (PIL read every marker segment up to the scan) and the file
+        # ends with the end-of-image marker, so it is neither empty, nor foreign, nor truncated. A full
+        # decode would cost 4x more than the whole pass-through (entropy decoding dominates even at
+        # 1/8 scale); `decode_check=True` (`builders build --decode-check`) asks for it anyway.
         if not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
             return Reject("truncated image", "JPEG has no end-of-image marker")
-        img.draft("RGB", (max(1, img.size[0] // 8), max(1, img.size[1] // 8)))
-        img.load()
+        if decode_check:
+            img.load()
         return Stored(data, orig_size[0], orig_size[1], orig_size[0], orig_size[1], True)
     if img.format == "JPEG":
         # Let libjpeg do most of the downscale (DCT scaling); the resize below finishes the job.
