@@ -9,6 +9,9 @@ from pathlib import Path
 
 import pytest
 
+# Offscreen MuJoCo rendering on CPU (Mesa EGL; scripts/bootstrap installs it) unless the user chose.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
