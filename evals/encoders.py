@@ -36,6 +36,7 @@ Encoder API (an ``nn.Module`` in eval mode with ``requires_grad`` off everywhere
     enc.pooled(images, pool="cls"|"mean")  # -> B×D image features (see :meth:`Encoder.pooled`)
     enc.has_prototypes                     # True for SlotMIM checkpoints
     enc.prototype_scores(images)           # -> B×C×h×w cosine scores, projected patch tokens vs prototypes
+    enc.prototype_features(images)         # -> (B×N×D normalised projected tokens, scores, C×D prototypes)
     enc.describe()                         # dict for result files: spec, kind, arch, weights, ...
 
 All methods run under ``torch.inference_mode``; call ``enc.to(device)`` freely. Images are normalised
@@ -228,6 +229,14 @@ class Encoder(nn.Module):
                 "(slotmim:<checkpoint>)"
             )
         return self.prototype_head(self.normalize(images))
+
+    @torch.inference_mode()
+    def prototype_features(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(projected patch features B×N×D L2-normalised, scores B×C×h×w, prototypes C×D) for slot pooling."""
+        if self.prototype_head is None:
+            self.prototype_scores(images)  # raises the one-line error
+        features, scores = self.prototype_head.features_and_scores(self.normalize(images))
+        return features, scores, self.prototype_head.prototypes()
 
     # ------------------------------------------------------------------ internals
     def _tokens(self, x: torch.Tensor, final_norm: bool = True) -> torch.Tensor:
@@ -443,6 +452,16 @@ class _TeacherPrototypeHead(nn.Module):
 
     def forward(self, normalized_images: torch.Tensor) -> torch.Tensor:
         return self.teacher.prototype_scores(normalized_images)
+
+    def features_and_scores(self, normalized_images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        features, scores = self.teacher.heads(normalized_images)  # B×N×D projected tokens, B×N×C cosines
+        batch, _, height, width = normalized_images.shape
+        patch = self.teacher.patch_size
+        scores = scores.transpose(1, 2).reshape(batch, -1, height // patch, width // patch)
+        return F.normalize(features.float(), dim=-1), scores
+
+    def prototypes(self) -> torch.Tensor:
+        return F.normalize(self.teacher.prototypes.float(), dim=-1)
 
 
 def _backbone_arch(backbone: nn.Module) -> str:

@@ -32,6 +32,21 @@ VOID_LABEL = 255
 BACKGROUND_LABEL = 0
 
 
+def voc_colormap(n: int = 256) -> np.ndarray:
+    """The VOC palette: class index -> RGB (bits of the index interleaved over the channels); 255 is void."""
+    cmap = np.zeros((n, 3), dtype=np.uint8)
+    for i in range(n):
+        r = g = b = 0
+        c = i
+        for j in range(8):
+            r |= ((c >> 0) & 1) << (7 - j)
+            g |= ((c >> 1) & 1) << (7 - j)
+            b |= ((c >> 2) & 1) << (7 - j)
+            c >>= 3
+        cmap[i] = (r, g, b)
+    return cmap
+
+
 def find_voc_root(path: Path | str) -> Path:
     """Resolve the VOC2012 folder from the data root, ``voc/``, ``VOCdevkit/`` or ``VOC2012/`` itself."""
     path = Path(path)
