@@ -145,6 +145,9 @@ def build(
             info = run_build(opts, rep)
     except BuildError as exc:
         fail(str(exc))
+    except KeyboardInterrupt:
+        console.print("[yellow]interrupted[/]: finished shards are kept; rerun the same command to resume")
+        raise typer.Exit(130)
     out_dir = opts.out / (name or info["recipe"])
     rej = sum(info["rejects"].values())
     console.print(f"[bold green]built[/] {info['recipe']}: {info['images']:,} images in {len(info['shards'])} shards "
