@@ -1,16 +1,20 @@
 """ILSVRC-2012: `imagenet/train/<wnid>/*.JPEG` (1,281,167 images, 1,000 classes); `val/<wnid>/*.JPEG`
-optional (the usual class-folder layout of the 50,000 validation images)."""
+optional (the usual class-folder layout of the 50,000 validation images).
+
+Options: `listing = "FILE"` reads the file names from a listing (paths relative to `imagenet/`, e.g.
+`train/n01440764/n01440764_10026.JPEG`) instead of walking the class folders.
+"""
 
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from . import register
+from ._files import IMAGE_EXTS, listing_path, read_listing
 from .base import LayoutError, Record, Source
-
-IMAGE_EXTS = (".jpeg", ".jpg", ".png")
 
 
 def _is_dir(entry: os.DirEntry) -> bool:
@@ -31,6 +35,8 @@ class ImageNet(Source):
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
         super().check(root, splits)
+        if listing_path(root, self.options, self.name):
+            return
         for split in splits:
             split_dir = root / split
             if not split_dir.is_dir():
@@ -47,22 +53,42 @@ class ImageNet(Source):
         base = root / "train" if (root / "train").is_dir() else root / "val"
         return sorted(e.name for e in os.scandir(base) if e.is_dir())
 
+    def _files(self, root: Path, split: str, listed: list[str] | None) -> Iterator[tuple[str, str]]:
+        """(wnid, file name) of a split, sorted."""
+        if listed is not None:
+            for rel in listed:
+                wnid, _, fname = rel.partition("/")
+                if fname and "/" not in fname:
+                    yield sys.intern(wnid), fname
+            return
+        split_dir = root / split
+        for wnid in sorted(e.name for e in os.scandir(split_dir) if e.is_dir()):
+            names = sorted(e.name for e in os.scandir(split_dir / wnid)
+                           if e.name.lower().endswith(IMAGE_EXTS) and not _is_dir(e))
+            for fname in names:
+                yield wnid, fname
+
     def records(self, root: Path, splits: Iterable[str]) -> Iterator[Record]:
-        index = {wnid: i for i, wnid in enumerate(self.class_names(root))}
+        splits = list(splits)
+        listing = listing_path(root, self.options, self.name)
+        listed: dict[str, list[str]] = {}
+        if listing:
+            for split in {*splits, "train"}:
+                listed[split] = read_listing(listing, split)
+            base = listed["train"] or listed.get("val") or []
+            wnids = sorted({rel.partition("/")[0] for rel in base})
+        else:
+            wnids = self.class_names(root)
+        index = {wnid: i for i, wnid in enumerate(wnids)}
         for split in splits:
-            split_dir = root / split
-            for wnid in sorted(e.name for e in os.scandir(split_dir) if e.is_dir()):
-                names = sorted(
-                    e.name for e in os.scandir(split_dir / wnid)
-                    if e.name.lower().endswith(IMAGE_EXTS) and not _is_dir(e)
+            prefix = f"{self.dirname}/{split}/"
+            id_prefix = f"imagenet/{split}/"
+            for wnid, fname in self._files(root, split, listed.get(split) if listing else None):
+                yield Record(
+                    id=id_prefix + fname.rsplit(".", 1)[0],
+                    source="imagenet",
+                    source_split=split,
+                    source_path=f"{prefix}{wnid}/{fname}",
+                    label=wnid,
+                    label_index=index.get(wnid),
                 )
-                for fname in names:
-                    stem = fname.rsplit(".", 1)[0]
-                    yield Record(
-                        id=f"imagenet/{split}/{stem}",
-                        source="imagenet",
-                        source_split=split,
-                        source_path=f"{self.dirname}/{split}/{wnid}/{fname}",
-                        label=wnid,
-                        label_index=index.get(wnid),
-                    )
