@@ -99,7 +99,7 @@ class TrainConfig:
     precision: str = "bf16"  # "bf16", "fp16" (with a grad scaler) or "fp32"; CPU always runs fp32
     seed: int = 0
     num_workers: int = 8
-    shuffle_buffer: int = 2000
+    shuffle_buffer: int = 1000  # samples (raw JPEG bytes) per loader worker
     checkpoint_every: int = 1000  # steps
     log_every: int = 20  # steps, for the text log when there is no progress bar
 

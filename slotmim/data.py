@@ -1,0 +1,263 @@
+"""Catalog-driven loader: shard list from the catalog, shards streamed with webdataset.
+
+Epoch length comes from the catalog's row count: steps_per_epoch = rows // global_batch. Each
+rank's DataLoader workers play *roles*; role r of rank k produces the batches of steps r, r+W,
+r+2W, ... of the epoch (W workers; DataLoader takes batches from its workers in turn). Per epoch the
+shard list is shuffled with (seed, epoch) and dealt out over all (rank, role) streams; a stream
+whose shards run out before its quota resamples shards at random, so every rank sees the same
+number of steps. Samples pass a seeded shuffle buffer; corrupt ones are skipped and counted.
+
+Exact resume: each batch reports, per role, how many samples its stream has consumed. The loop
+keeps the latest count per role in its checkpoint; on resume role r skips that many raw samples
+(no decoding) and the augmentation of a batch depends only on (seed, epoch, rank, step), so the
+resumed run sees bit-identical batches as long as world size and worker count are unchanged.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+import webdataset as wds
+from PIL import Image
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from slotmim.config import Config
+from slotmim.errors import SlotMIMError
+from slotmim.masking import BlockMasking
+from slotmim.views import TwoViewTransform
+
+CATALOG_FILE = "catalog.parquet"
+
+
+# ---------------------------------------------------------------------------------------------
+# Catalog
+
+
+@dataclass
+class Catalog:
+    path: Path  # the catalog.parquet
+    shard_dir: Path
+    shards: list[tuple[str, int]]  # (absolute shard path, rows in it), sorted by name
+    num_rows: int
+
+    @property
+    def name(self) -> str:
+        return self.path.parent.name
+
+
+def resolve_catalog(arg: str | os.PathLike) -> Path:
+    """A catalog path (the .parquet or its folder) or a recipe name under $SLOTMIM_CATALOGS."""
+    path = Path(arg)
+    if path.is_dir():
+        path = path / CATALOG_FILE
+    if path.is_file():
+        return path
+    root = Path(os.environ.get("SLOTMIM_CATALOGS", "catalogs"))
+    named = root / str(arg) / CATALOG_FILE
+    if named.is_file() and os.sep not in str(arg):
+        return named
+    raise SlotMIMError(
+        f"catalog {arg!s} not found: expected a catalog.parquet, a folder holding one, or a recipe name "
+        f"built under {root}/ (looked for {named}); build it with `builders build {Path(arg).name or arg}`"
+    )
+
+
+def open_catalog(arg: str | os.PathLike) -> Catalog:
+    path = resolve_catalog(arg)
+    try:
+        table = pq.read_table(path, columns=["shard"])
+    except Exception as exc:
+        raise SlotMIMError(f"catalog {path} could not be read as Parquet with a 'shard' column ({exc})") from exc
+    shard_dir = path.parent / "shards"
+    counts: dict[str, int] = {}
+    for name in table.column("shard").to_pylist():
+        if name is None:
+            raise SlotMIMError(f"catalog {path} has rows without a shard; rebuild it with `builders build`")
+        counts[name] = counts.get(name, 0) + 1
+    if not counts:
+        raise SlotMIMError(f"catalog {path} has no rows (empty shard list); nothing to train on")
+    missing = [n for n in sorted(counts) if not (shard_dir / n).is_file()]
+    if missing:
+        raise SlotMIMError(
+            f"catalog {path}: {len(missing)} of {len(counts)} shards missing under {shard_dir} (first: {missing[0]}); "
+            f"rebuild or copy the shards folder"
+        )
+    shards = [(str(shard_dir / n), counts[n]) for n in sorted(counts)]
+    return Catalog(path=path, shard_dir=shard_dir, shards=shards, num_rows=table.num_rows)
+
+
+# ---------------------------------------------------------------------------------------------
+# Stream
+
+
+@dataclass
+class StreamPlan:
+    """Where a rank's stream starts: the epoch, the step in it, and per-role consumed samples."""
+
+    epoch: int = 0
+    start_step: int = 0
+    cursors: dict[int, int] = field(default_factory=dict)  # role -> raw samples consumed this epoch
+    corrupt: dict[int, int] = field(default_factory=dict)  # role -> corrupt samples this epoch
+
+
+def _seed(*parts: Any) -> str:
+    return "-".join(str(p) for p in parts)
+
+
+class _Skipped(Exception):
+    pass
+
+
+class TwoViewStream(IterableDataset):
+    """Yields this rank's batches of one epoch (from `plan.start_step` on), as dicts of tensors."""
+
+    def __init__(self, shards: list[str], cfg: Config, steps_per_epoch: int, batch_size: int,
+                 rank: int, world_size: int, plan: StreamPlan):
+        self.shards = shards
+        self.steps_per_epoch = steps_per_epoch
+        self.batch_size = batch_size
+        self.rank, self.world_size = rank, world_size
+        self.plan = plan
+        self.seed = cfg.train.seed
+        self.shuffle_buffer = cfg.train.shuffle_buffer
+        grid = cfg.model.img_size // (cfg.model.patch_size or _arch_patch_size(cfg.model.arch))
+        masking = None
+        if cfg.mask.enabled:
+            masking = BlockMasking((grid, grid), cfg.mask.ratio_min, cfg.mask.ratio_max, cfg.mask.min_patches,
+                                   cfg.mask.aspect_min)
+        self.grid = grid
+        self.transform = TwoViewTransform(cfg.views, cfg.model.img_size, masking)
+
+    # -- which shards and steps a role owns
+    def _role(self) -> tuple[int, int]:
+        info = get_worker_info()
+        num_workers = info.num_workers if info is not None else 1
+        worker = info.id if info is not None else 0
+        # the DataLoader asks worker 0 first, so worker 0 must own the resume step
+        return (worker + self.plan.start_step) % num_workers, num_workers
+
+    def _raw_samples(self, role: int, num_workers: int) -> Iterator[dict]:
+        epoch = self.plan.epoch
+        order = list(self.shards)
+        random.Random(_seed(self.seed, "shards", epoch)).shuffle(order)
+        streams = self.world_size * num_workers
+        own = order[self.rank * num_workers + role:: streams]
+        rng = random.Random(_seed(self.seed, "stream", epoch, self.rank, role))
+        while True:
+            shard = own.pop(0) if own else rng.choice(self.shards)  # resample once own shards are spent
+            for sample in wds.tarfile_to_samples(handler=self._tar_error)(iter([{"url": shard}])):
+                yield sample
+
+    def _tar_error(self, exc: Exception) -> bool:
+        warnings.warn(f"skipping unreadable shard data: {exc}")
+        self._tar_errors += 1
+        return True
+
+    def _shuffled(self, samples: Iterator[dict], rng: random.Random) -> Iterator[dict]:
+        buffer: list[dict] = []
+        for sample in samples:
+            if len(buffer) < self.shuffle_buffer:
+                buffer.append(sample)
+                if len(buffer) < self.shuffle_buffer:
+                    continue
+            index = rng.randrange(len(buffer))
+            buffer[index], sample = sample, buffer[index]
+            yield sample
+        # the stream is infinite; this point is not reached
+
+    def _decode(self, sample: dict, rng: random.Random):
+        jpeg = sample.get("jpg") or sample.get("jpeg")
+        if not jpeg:
+            raise _Skipped()
+        try:
+            return self.transform(jpeg, rng)
+        except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:  # corrupt or truncated JPEG
+            raise _Skipped() from exc
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        role, num_workers = self._role()
+        self._tar_errors = 0
+        epoch = self.plan.epoch
+        cursor = self.plan.cursors.get(role, 0)
+        corrupt = self.plan.corrupt.get(role, 0)
+        stream = self._shuffled(self._raw_samples(role, num_workers), random.Random(_seed(self.seed, "shuffle", epoch, self.rank, role)))
+        for _ in range(cursor):  # exact resume: skip what this role already consumed, without decoding
+            next(stream)
+        first = self.plan.start_step - (self.plan.start_step % num_workers) + role
+        if first < self.plan.start_step:
+            first += num_workers
+        for step in range(first, self.steps_per_epoch, num_workers):
+            items = []
+            while len(items) < self.batch_size:
+                sample = next(stream)
+                cursor += 1
+                rng = random.Random(_seed(self.seed, "aug", epoch, self.rank, step, len(items)))
+                try:
+                    items.append(self._decode(sample, rng))
+                except _Skipped:
+                    corrupt += 1
+            yield self._collate(items, step, role, cursor, corrupt + self._tar_errors)
+
+    def _collate(self, items, step: int, role: int, cursor: int, corrupt: int) -> dict[str, torch.Tensor]:
+        batch = {
+            "view1": torch.stack([it.views[0] for it in items]),
+            "view2": torch.stack([it.views[1] for it in items]),
+            "crop1": torch.tensor([it.crops[0] for it in items], dtype=torch.float32),
+            "crop2": torch.tensor([it.crops[1] for it in items], dtype=torch.float32),
+            "flip1": torch.tensor([it.flips[0] for it in items]),
+            "flip2": torch.tensor([it.flips[1] for it in items]),
+            "step": torch.tensor(step),
+            "role": torch.tensor(role),
+            "cursor": torch.tensor(cursor),
+            "corrupt": torch.tensor(corrupt),
+        }
+        if items[0].masks is not None:
+            batch["mask1"] = torch.from_numpy(np.stack([it.masks[0] for it in items]))
+            batch["mask2"] = torch.from_numpy(np.stack([it.masks[1] for it in items]))
+        return batch
+
+
+def _arch_patch_size(arch: str) -> int:
+    import re
+
+    match = re.search(r"patch(\d+)", arch)
+    if not match:
+        raise SlotMIMError(f"cannot tell the patch size of {arch!r}; set model.patch_size in the preset")
+    return int(match.group(1))
+
+
+def steps_per_epoch(catalog: Catalog, global_batch: int) -> int:
+    steps = catalog.num_rows // global_batch
+    if steps == 0:
+        raise SlotMIMError(
+            f"catalog {catalog.path} has {catalog.num_rows} rows, fewer than one global batch of {global_batch}; "
+            f"lower --batch-size"
+        )
+    return steps
+
+
+def make_loader(catalog: Catalog, cfg: Config, rank: int, world_size: int, plan: StreamPlan,
+                num_workers: int | None = None) -> DataLoader:
+    """The DataLoader over one epoch of this rank's batches, from `plan.start_step` on."""
+    per_rank = cfg.train.batch_size // world_size
+    dataset = TwoViewStream([s for s, _ in catalog.shards], cfg, steps_per_epoch(catalog, cfg.train.batch_size),
+                            per_rank, rank, world_size, plan)
+    workers = cfg.train.num_workers if num_workers is None else num_workers
+    return DataLoader(
+        dataset,
+        batch_size=None,
+        num_workers=workers,
+        pin_memory=torch.cuda.is_available(),
+        prefetch_factor=2 if workers > 0 else None,
+        persistent_workers=False,
+        # a private generator, so creating the loader never draws from the training RNG
+        generator=torch.Generator().manual_seed(cfg.train.seed),
+    )

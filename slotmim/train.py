@@ -1,0 +1,274 @@
+"""The training loop: it only loops (model.py computes the loss, data.py feeds the batches)."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import random
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.nn.parallel import DistributedDataParallel
+
+from slotmim import distributed
+from slotmim.checkpoint import CHECKPOINT_FORMAT, read_checkpoint, rng_state, save_atomic, set_rng_state
+from slotmim.config import Config
+from slotmim.data import StreamPlan, make_loader, open_catalog, steps_per_epoch
+from slotmim.errors import SlotMIMError
+from slotmim.metrics import MetricsLog, RunningMean, StepTimer, memory_gb
+from slotmim.model import IMAGENET_MEAN, IMAGENET_STD, SlotMIM, Views, ema_update
+from slotmim.schedules import Schedules
+
+# Values that may change between a run and its --resume without changing what is computed
+# (num_workers does change the data order; the loader then warns and restarts the epoch's stream).
+RESUMABLE_CHANGES = {"train.epochs", "train.max_steps", "train.checkpoint_every", "train.log_every", "train.num_workers"}
+
+
+@dataclass
+class TrainState:
+    step: int = 0
+    skipped_steps: int = 0
+    cursors: dict[int, int] = dataclasses.field(default_factory=dict)
+    corrupt: dict[int, int] = dataclasses.field(default_factory=dict)
+    corrupt_total: int = 0  # corrupt samples of finished epochs
+    kbar: RunningMean = dataclasses.field(default_factory=RunningMean)
+    num_workers: int = 0
+    world_size: int = 1
+
+
+def param_groups(module: nn.Module) -> list[dict[str, Any]]:
+    """DINO's rule: no weight decay on biases and 1-d parameters (norms, mask token rows stay 2-d)."""
+    decay, no_decay = [], []
+    for name, param in module.named_parameters():
+        if not param.requires_grad:
+            continue
+        (no_decay if name.endswith(".bias") or param.ndim == 1 else decay).append(param)
+    return [{"params": decay, "apply_wd": True}, {"params": no_decay, "apply_wd": False, "weight_decay": 0.0}]
+
+
+@torch.no_grad()
+def clip_gradients(params: list[torch.Tensor], max_norm: float, per_param: bool) -> float:
+    """Clip (each parameter's, as DINO/iBOT do, or the global) gradient norm; return the global norm before."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return 0.0
+    norms = torch._foreach_norm(grads)
+    total = torch.linalg.vector_norm(torch.stack(norms)).item()
+    if max_norm > 0:
+        if per_param:
+            for g, n in zip(grads, norms):
+                g.mul_(torch.clamp(max_norm / (n + 1e-6), max=1.0))
+        elif total > max_norm:
+            torch._foreach_mul_(grads, max_norm / (total + 1e-6))
+    return total
+
+
+def to_views(batch: dict[str, torch.Tensor], device: torch.device) -> Views:
+    images = torch.cat([batch["view1"], batch["view2"]]).to(device, non_blocking=True)
+    mean = torch.tensor(IMAGENET_MEAN, device=device).view(1, 3, 1, 1) * 255
+    std = torch.tensor(IMAGENET_STD, device=device).view(1, 3, 1, 1) * 255
+    images = (images.float() - mean) / std
+    masks = torch.cat([batch["mask1"], batch["mask2"]]).to(device) if "mask1" in batch else None
+    crops = torch.cat([batch["crop1"], batch["crop2"]]).to(device)
+    flips = torch.cat([batch["flip1"], batch["flip2"]]).to(device)
+    return Views(images=images, masks=masks, crops=crops, flips=flips)
+
+
+def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
+    out = []
+    for key in sorted(set(a) | set(b)):
+        name = f"{prefix}{key}"
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += config_differences(va, vb, name + ".")
+        elif (list(va) if isinstance(va, tuple) else va) != (list(vb) if isinstance(vb, tuple) else vb):
+            out.append(name)
+    return out
+
+
+def autocast_for(cfg: Config, device: torch.device):
+    if device.type != "cuda" or cfg.train.precision == "fp32":
+        return contextlib.nullcontext()  # CPU trains in fp32
+    dtype = torch.bfloat16 if cfg.train.precision == "bf16" else torch.float16
+    return torch.autocast("cuda", dtype=dtype)
+
+
+def train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool = False, stop_at: int | None = None) -> dict[str, Any]:
+    """Train (or continue) a run in `out_dir`; returns a summary of the last step."""
+    device = distributed.setup()
+    try:
+        return _train(cfg, catalog_arg, Path(out_dir), resume, stop_at, device)
+    finally:
+        distributed.teardown()
+
+
+def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: int | None,
+           device: torch.device) -> dict[str, Any]:
+    rank, world = distributed.rank(), distributed.world_size()
+    if cfg.train.batch_size % world:
+        raise SlotMIMError(f"batch size {cfg.train.batch_size} is not divisible by the {world} processes; pick a multiple")
+    catalog = open_catalog(catalog_arg)
+    ckpt_path = out_dir / "checkpoints" / "last.pt"
+    ckpt = None
+    if resume:
+        if not ckpt_path.is_file():
+            raise SlotMIMError(f"--resume: no checkpoint at {ckpt_path}; start without --resume or point --out at the run")
+        ckpt = read_checkpoint(ckpt_path, map_location="cpu")
+        changed = [d for d in config_differences(ckpt["config"], cfg.to_dict()) if d not in RESUMABLE_CHANGES | {"description"}]
+        if changed:
+            raise SlotMIMError(f"--resume: the run in {out_dir} used other settings ({', '.join(changed)}); pass the same preset and --set values")
+    elif ckpt_path.is_file():
+        raise SlotMIMError(f"{out_dir} already holds a run ({ckpt_path}); pass --resume to continue it or choose another --out")
+
+    spe = steps_per_epoch(catalog, cfg.train.batch_size)
+    total_steps = cfg.train.max_steps or max(1, round(cfg.train.epochs * spe))
+    schedules = Schedules.from_config(cfg, spe, total_steps)
+
+    torch.manual_seed(cfg.train.seed)  # identical init on every rank
+    model = SlotMIM(cfg).to(device)
+    student: nn.Module = model.student
+    if world > 1:
+        student = DistributedDataParallel(model.student, device_ids=[device.index] if device.type == "cuda" else None)
+    groups = param_groups(model.student)
+    optimizer = torch.optim.AdamW(groups, lr=0.0, betas=cfg.optim.betas)
+    scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda" and cfg.train.precision == "fp16")
+    trainable = [p for p in model.student.parameters() if p.requires_grad]
+    prototype_params = list(model.student.prototype_layer.parameters())
+
+    state = TrainState(num_workers=cfg.train.num_workers, world_size=world)
+    # per-rank randomness (drop-path); restored exactly on resume
+    torch.manual_seed(cfg.train.seed + 1000 * (rank + 1))
+    random.seed(cfg.train.seed + rank)
+    np.random.seed(cfg.train.seed + rank)
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scaler.load_state_dict(ckpt["scaler"])
+        saved = ckpt["ranks"][rank] if rank < len(ckpt["ranks"]) else ckpt["ranks"][0]
+        set_rng_state(saved["rng"])
+        state = TrainState(step=ckpt["step"], skipped_steps=ckpt["skipped_steps"], corrupt_total=ckpt["corrupt_total"],
+                           kbar=RunningMean(**ckpt["kbar"]), num_workers=cfg.train.num_workers, world_size=world)
+        if ckpt["world_size"] == world and ckpt["num_workers"] == cfg.train.num_workers:
+            state.cursors, state.corrupt = dict(saved["cursors"]), dict(saved["corrupt"])
+        elif rank == 0:
+            print(f"warning: resuming with {world} ranks x {cfg.train.num_workers} workers instead of "
+                  f"{ckpt['world_size']} x {ckpt['num_workers']}: the data order of this epoch restarts", flush=True)
+
+    if rank == 0:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    log = MetricsLog(out_dir, rank == 0, total_steps, state.step, cfg.train.log_every)
+    log.message(f"{cfg.preset or 'config'}: {catalog.num_rows} images in {len(catalog.shards)} shards, "
+                f"{spe} steps/epoch, {total_steps} steps, batch {cfg.train.batch_size} on {world} x {device.type}")
+    end = min(total_steps, stop_at) if stop_at is not None else total_steps
+    record: dict[str, Any] = {}
+    model.train()
+    try:
+        while state.step < end:
+            epoch, start = divmod(state.step, spe)
+            if start == 0:  # a new epoch: fresh stream positions and K-bar
+                state.corrupt_total += sum(state.corrupt.values())
+                state.cursors, state.corrupt = {}, {}
+                state.kbar = RunningMean()
+            plan = StreamPlan(epoch=epoch, start_step=start, cursors=state.cursors, corrupt=state.corrupt)
+            timer = StepTimer()
+            for batch in make_loader(catalog, cfg, rank, world, plan):
+                data_s = timer.lap()
+                record = _step(model, student, optimizer, scaler, schedules, state, batch, device, cfg,
+                               trainable, prototype_params)
+                step_s = data_s + timer.lap()
+                record.update(epoch=state.step / spe, images_per_s=cfg.train.batch_size / max(step_s, 1e-9),
+                              data_s=data_s, memory_gb=memory_gb(device),
+                              corrupt_samples=state.corrupt_total + sum(state.corrupt.values()))
+                log.step(record)
+                if state.step % cfg.train.checkpoint_every == 0 and state.step < end:
+                    _save(out_dir, model, optimizer, scaler, state, cfg)
+                if state.step >= end:
+                    break
+        _save(out_dir, model, optimizer, scaler, state, cfg)  # the end of this invocation
+    finally:
+        log.close()
+    return record
+
+
+def _step(model: SlotMIM, student: nn.Module, optimizer, scaler, schedules: Schedules, state: TrainState,
+          batch: dict[str, torch.Tensor], device: torch.device, cfg: Config, trainable, prototype_params) -> dict[str, Any]:
+    step = state.step
+    lr, wd = schedules.lr(step), schedules.weight_decay_at(step)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+        if group["apply_wd"]:
+            group["weight_decay"] = wd
+    teacher_temp = schedules.teacher_temp_at(step)
+    momentum = schedules.momentum(step)
+    role = int(batch["role"])
+    state.cursors[role] = int(batch["cursor"])
+    state.corrupt[role] = int(batch["corrupt"])
+
+    views = to_views(batch, device)
+    with autocast_for(cfg, device):
+        out = model.losses(views, teacher_temp, student=student)
+    loss = out["loss"]
+    finite = distributed.all_reduce_min(torch.isfinite(loss.detach()).float()).item() > 0
+    optimizer.zero_grad(set_to_none=True)
+    grad_norm = math.nan
+    if finite:  # every rank agrees, so a skipped step skips on all of them
+        scaler.scale(loss).backward()
+        scaler.unscale_(optimizer)
+        grad_norm = clip_gradients(trainable, cfg.optim.clip_grad, cfg.optim.clip_per_param)
+        if schedules.prototypes_frozen(step):
+            for p in prototype_params:
+                p.grad = None
+        scaler.step(optimizer)
+        scaler.update()
+        ema_update(model.teacher, model.student, momentum)
+        if cfg.loss.teacher_assign == "center":
+            model.update_center(out["batch_center"])
+    else:
+        state.skipped_steps += 1
+    stats = torch.stack([loss.detach().float(), out["loss_within"], out["loss_cross"], out["loss_slot"],
+                         out["slots_per_image"].float()])
+    stats = distributed.all_reduce_mean(stats).tolist()
+    if finite:
+        state.kbar.add(stats[4])
+    state.step += 1
+    return {
+        "step": state.step, "loss": stats[0], "loss_within": stats[1], "loss_cross": stats[2], "loss_slot": stats[3],
+        "slots_per_image": stats[4], "kbar": state.kbar.value, "lr": lr, "weight_decay": wd, "momentum": momentum,
+        "teacher_temp": teacher_temp, "grad_norm": grad_norm, "skipped_steps": state.skipped_steps,
+        "prototypes_frozen": schedules.prototypes_frozen(step),
+    }
+
+
+def _save(out_dir: Path, model: SlotMIM, optimizer, scaler, state: TrainState, cfg: Config) -> None:
+    """Every rank contributes its RNG and stream position; rank 0 writes the file."""
+    mine = {"rng": rng_state(), "cursors": dict(state.cursors), "corrupt": dict(state.corrupt)}
+    if distributed.world_size() > 1:
+        ranks: list[Any] = [None] * distributed.world_size()
+        torch.distributed.all_gather_object(ranks, mine)
+    else:
+        ranks = [mine]
+    if distributed.rank() == 0:
+        save_atomic({
+            "format": CHECKPOINT_FORMAT,
+            "version": 1,
+            "config": cfg.to_dict(),
+            "step": state.step,
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "scaler": scaler.state_dict(),
+            "skipped_steps": state.skipped_steps,
+            "corrupt_total": state.corrupt_total,
+            "kbar": state.kbar.state(),
+            "world_size": state.world_size,
+            "num_workers": state.num_workers,
+            "ranks": ranks,
+        }, out_dir / "checkpoints" / "last.pt")
+    if distributed.world_size() > 1:
+        torch.distributed.barrier()
