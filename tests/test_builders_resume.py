@@ -87,3 +87,20 @@ def test_smaller_size_nests_inside_larger(sample_root, tmp_path):
             "--seed", "1", "--workers", "1", "--max-side", "64")
     ids_seed1 = {r["id"] for r in pq.read_table(other_seed / "demo/catalog.parquet", columns=["id"]).to_pylist()}
     assert ids_seed1 != ids[50]
+
+
+def test_ctrl_c_then_rerun_completes(sample_root, tmp_path):
+    cmd = [str(BIN / "builders"), "build", "demo", "--data-root", str(sample_root), "--out", str(tmp_path),
+           "--shard-size-mb", "0.4", "--workers", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    parts = tmp_path / "demo/.build/parts"
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(parts.glob("*[0-9].parquet")) if parts.exists() else []) < 2:
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal sends to the whole group
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "rerun the same command to resume" in err and "Traceback" not in err
+    assert not (tmp_path / "demo/build.json").exists()
+    run_cli(*cmd[1:])
+    run_cli("verify", "demo", "--out", str(tmp_path))
