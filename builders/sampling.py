@@ -9,7 +9,9 @@ INet-1.28M, `--size 50` inside `--size 100`)."""
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Iterable, Sequence
+import heapq
+from collections.abc import Callable, Iterable, Sequence
+from operator import itemgetter
 
 from .sources.base import Record
 
@@ -33,3 +35,41 @@ def ranked(records: Iterable[Record], seed: int) -> list[tuple[int, str, Record]
 def lowest(ranked_records: Sequence[tuple[int, str, Record]], count: int | None) -> list[tuple[int, str, Record]]:
     """The `count` lowest-ranked records (all of them when count is None)."""
     return list(ranked_records) if count is None else list(ranked_records[:count])
+
+
+def select(records: Iterable[Record], seed: int, count: int | None,
+           on_listed: Callable[[int], None] | None = None) -> tuple[list[tuple[int, str, Record]], int]:
+    """The `count` lowest-ranked records (all when None) sorted by (rank, id), and how many were offered.
+
+    Streams: with a count, only a heap of `count` records is held (CC-241K from 10M+ CC12M samples keeps
+    241,690 records, not 10M); without one, the list is sorted on the integer rank alone and only runs of
+    equal ranks (astronomically rare at 64 bits) are re-sorted by id."""
+    key = str(seed).encode()
+    blake2b = hashlib.blake2b
+    from_bytes = int.from_bytes
+    offered = 0
+
+    def ranked_stream():
+        nonlocal offered
+        batch = 0
+        for rec in records:
+            yield from_bytes(blake2b(rec.id.encode(), digest_size=8, key=key).digest(), "big"), rec.id, rec
+            batch += 1
+            if batch == 4096:
+                offered += batch
+                if on_listed:
+                    on_listed(batch)
+                batch = 0
+        offered += batch
+        if on_listed and batch:
+            on_listed(batch)
+
+    if count is None:
+        out = list(ranked_stream())
+        out.sort(key=itemgetter(0))
+    else:
+        out = heapq.nsmallest(count, ranked_stream(), key=itemgetter(0))
+    ties = any(out[i][0] == out[i + 1][0] for i in range(len(out) - 1)) if len(out) > 1 else False
+    if ties:
+        out.sort(key=itemgetter(0, 1))
+    return out, offered

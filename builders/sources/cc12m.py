@@ -86,6 +86,7 @@ class CC12M(Source):
     default_splits = ("train",)
     layout = "cc12m/NNNNN.tar (<key>.jpg/.txt/.json) + cc12m/NNNNN.parquet per shard (img2dataset webdataset output)"
     kind = "Web"
+    payload_kind = "bytes"  # load() yields the member bytes: dedup and the leakage check hash them
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
         super().check(root, splits)
