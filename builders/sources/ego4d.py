@@ -1,0 +1,188 @@
+"""Ego4D: frames taken at 0.2 fps (one every 5 s) from `ego4d/{v1,v2}/full_scale/<video_uid>.mp4`,
+with durations from the Ego4D metadata file `ego4d/ego4d.json` (as the Ego4D CLI downloads it).
+
+Candidates are planned from metadata alone: (video_uid, t) for t = 0, 5, 10, ... s below the video's
+duration, id `ego4d/<video_uid>/<t in ms>`. Sampling ranks these ids like any other source, so only the
+chosen frames are ever decoded; `builders/video.py` does the decoding (the frame taken for t is the first
+frame whose presentation time is >= t). A video on disk but missing from the metadata (or listed with no
+usable duration) is probed with PyAV, which reads its header only. Ego4D is ~3,670 h of mostly 30 fps
+video, so the full candidate set is ~2.6M frames.
+
+ego4d.json (Ego4D v1/v2 schema, the fields read here):
+    {"videos": [{"video_uid": "...", "duration_sec": 480.03,
+                 "video_metadata": {"fps": 30.0, "num_frames": 14401, "mp4_duration_sec": 480.03, ...}}, ...]}
+The file may also sit in the version folder (`ego4d/v1/ego4d.json`); with both versions present a
+video is read from v2 when it is in both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from collections.abc import Iterable, Iterator
+from fractions import Fraction
+from pathlib import Path
+
+from . import register
+from .base import LayoutError, Payload, Record, Reject, Source
+
+VERSIONS = ("v2", "v1")  # preference order when a video is in both
+METADATA_NAMES = ("ego4d.json", "v2/ego4d.json", "v1/ego4d.json")
+VIDEO_EXTS = (".mp4",)
+DEFAULT_INTERVAL_S = 5  # paper Table 1 caption: "Ego4D frames are extracted at 0.2 fps"
+
+
+def _duration_of(entry: dict) -> float | None:
+    """Seconds of video from one metadata entry, or None when it gives no usable number."""
+    meta = entry.get("video_metadata") or {}
+    for value in (entry.get("duration_sec"), meta.get("mp4_duration_sec"), meta.get("video_duration_sec")):
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0:
+            return float(value)
+    num_frames, fps = meta.get("num_frames"), meta.get("fps")
+    if isinstance(num_frames, (int, float)) and isinstance(fps, (int, float)) and num_frames > 0 and fps > 0:
+        return float(num_frames) / float(fps)
+    return None
+
+
+def candidate_times_ms(duration_s: float | None, interval_ms: int) -> range:
+    """t = 0, interval, 2 interval, ... strictly below the duration; just t = 0 when it is unknown or
+    shorter than one interval (a video shorter than 5 s yields its first frame)."""
+    if duration_s is None or duration_s <= 0:
+        return range(0, 1)
+    # t < duration  <=>  t_ms < duration_s * 1000 (rounded to microseconds first, so that float noise
+    # such as 40.000000000004 s does not add a candidate at t = 40 s).
+    limit = math.ceil(round(duration_s * 1000, 3))
+    return range(0, max(limit, 1), interval_ms)
+
+
+def target_of(record: Record) -> Fraction:
+    """The target time t of a candidate, from its id (exact: the id holds integer milliseconds)."""
+    return Fraction(int(record.id.rsplit("/", 1)[1]), 1000)
+
+
+@register
+class Ego4D(Source):
+    name = "ego4d"
+    dirname = "ego4d"
+    splits = ("full_scale",)
+    default_splits = ("full_scale",)
+    layout = "ego4d/ego4d.json (Ego4D metadata) and ego4d/{v1,v2}/full_scale/<video_uid>.mp4"
+    kind = "Ego"
+    known_options = ("frame_interval_s",)
+
+    # ---------------------------------------------------------------------------------- options
+
+    @property
+    def interval_ms(self) -> int:
+        unknown = sorted(set(self.options) - set(self.known_options))
+        if unknown:
+            raise LayoutError(f"source 'ego4d': unknown option {unknown[0]!r} in the recipe; "
+                              f"known: {', '.join(self.known_options)}")
+        value = self.options.get("frame_interval_s", DEFAULT_INTERVAL_S)
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0
+        ms = round(value * 1000) if ok else 0
+        if not ok or ms <= 0 or abs(ms - value * 1000) > 1e-6:
+            raise LayoutError(f"source 'ego4d': frame_interval_s = {value!r}; expected a positive number of "
+                              "seconds with at most millisecond precision (5 = the paper's 0.2 fps)")
+        return ms
+
+    # ----------------------------------------------------------------------------------- layout
+
+    def video_dirs(self, root: Path) -> list[tuple[str, Path]]:
+        return [(v, root / v / "full_scale") for v in VERSIONS if (root / v / "full_scale").is_dir()]
+
+    def metadata_path(self, root: Path) -> Path | None:
+        return next((root / n for n in METADATA_NAMES if (root / n).is_file()), None)
+
+    def check(self, root: Path, splits: Iterable[str]) -> None:
+        super().check(root, splits)
+        self.interval_ms  # noqa: B018  (validates the options)
+        if not self.video_dirs(root):
+            raise LayoutError(f"source 'ego4d': neither {root / 'v1' / 'full_scale'} nor {root / 'v2' / 'full_scale'} "
+                              f"exists; expected {self.layout} (the Ego4D CLI's `--datasets full_scale` download)")
+        if self.metadata_path(root) is None:
+            raise LayoutError(f"source 'ego4d': {root / 'ego4d.json'} is missing (the Ego4D metadata: video "
+                              f"uids and durations); put the ego4d.json of your Ego4D download there")
+        self.metadata(root)  # parse errors surface here, before the build starts
+
+    def metadata(self, root: Path) -> dict[str, dict]:
+        """video_uid -> metadata entry (read once per reader)."""
+        cached = getattr(self, "_metadata", None)
+        if cached is not None:
+            return cached
+        path = self.metadata_path(root)
+        if path is None:
+            raise LayoutError(f"source 'ego4d': {root / 'ego4d.json'} is missing; expected {self.layout}")
+        try:
+            with open(path, "rb") as f:
+                data = json.load(f)
+        except (OSError, ValueError) as exc:
+            raise LayoutError(f"source 'ego4d': {path} cannot be read as JSON ({str(exc)[:120]}); "
+                              "re-download the Ego4D metadata") from None
+        videos = data.get("videos") if isinstance(data, dict) else None
+        if not isinstance(videos, list):
+            raise LayoutError(f"source 'ego4d': {path} has no \"videos\" list; expected the Ego4D metadata "
+                              "file (ego4d.json, with videos[].video_uid and videos[].duration_sec)")
+        out = {}
+        for entry in videos:
+            if isinstance(entry, dict) and isinstance(entry.get("video_uid"), str):
+                out.setdefault(entry["video_uid"], entry)
+        self._metadata = out
+        return out
+
+    def video_files(self, root: Path) -> dict[str, tuple[str, str]]:
+        """video_uid -> (version, file name), v2 winning over v1."""
+        found: dict[str, tuple[str, str]] = {}
+        for version, folder in self.video_dirs(root):
+            for entry in os.scandir(folder):
+                stem, ext = os.path.splitext(entry.name)
+                if ext.lower() in VIDEO_EXTS and entry.is_file():
+                    found.setdefault(stem, (version, entry.name))
+        return found
+
+    # ---------------------------------------------------------------------------------- records
+
+    def records(self, root: Path, splits: Iterable[str]) -> Iterator[Record]:
+        from ..video import probe
+
+        interval_ms = self.interval_ms
+        meta = self.metadata(root)
+        for uid, (version, fname) in sorted(self.video_files(root).items()):
+            source_path = f"{self.dirname}/{version}/full_scale/{fname}"
+            duration = _duration_of(meta[uid]) if uid in meta else None
+            if duration is None:
+                info = probe(root / version / "full_scale" / fname)
+                # An unreadable file keeps one candidate (t = 0), so a build that samples it records
+                # why it could not be used instead of silently skipping it.
+                duration = None if isinstance(info, Reject) else info.duration_s
+            for t_ms in candidate_times_ms(duration, interval_ms):
+                yield Record(id=f"ego4d/{uid}/{t_ms}", source=self.name, source_split="full_scale",
+                             source_path=source_path, video_uid=uid)
+
+    # ------------------------------------------------------------------------------------- load
+
+    def load(self, root: Path, records: list[Record]) -> Iterator[tuple[Record, Payload]]:
+        """Per video (in order of first appearance), its chosen frames in time order: one open and
+        one pass over the video per shard."""
+        from ..video import extract_frames
+
+        data_root = root.parent
+        by_video: dict[str, list[Record]] = {}
+        for rec in records:
+            by_video.setdefault(rec.source_path, []).append(rec)
+        for source_path, recs in by_video.items():
+            wanted = {target_of(r): r for r in recs}
+            for taken in extract_frames(data_root / source_path, list(wanted)):
+                rec = wanted[taken.target_s]
+                if taken.reject is not None:
+                    yield rec, taken.reject
+                    continue
+                meta = {"target_time_s": float(taken.target_s), "pts": taken.pts,
+                        "time_base": str(taken.time_base)}
+                if taken.rotation:
+                    meta["rotation_applied"] = taken.rotation
+                # Same id (it names the candidate), exact values of the frame actually taken.
+                yield dataclasses.replace(rec, frame_time_s=taken.frame_time_s, frame_index=taken.frame_index,
+                                          meta=meta), taken.image
