@@ -25,7 +25,7 @@ from typing import Any
 import pyarrow.parquet as pq
 from PIL import Image
 
-from . import __version__, catalog, images, sampling
+from . import __version__, catalog, dedup, images, sampling
 from .recipes import Recipe, get_recipe
 from .shards import ShardWriter
 from .sources import LayoutError, Record, Reject, get_source
@@ -51,6 +51,11 @@ class BuildOptions:
     quality: int = 90
     decode_check: bool = False  # fully decode pass-through JPEGs too (slower; see images.py)
     name: str | None = None  # output folder name; default: the recipe's name
+    # Between sampling and planning (dedup.py, leakage.py):
+    check_leakage: bool = True  # hash the plan against the evaluation sets found under the data root
+    decontaminate: bool = False  # drop the images that equal an evaluation image
+    near_duplicates: str | None = None  # None: the recipe's [dedup] table; "off", "report" or "remove"
+    near_max_distance: int | None = None  # None: the recipe's (default 3 bits of 64)
 
 
 @dataclass
@@ -95,8 +100,10 @@ def resolve_data_root(recipe: Recipe, data_root: Path) -> Path:
 
 
 def enumerate_and_sample(recipe: Recipe, root: Path, seed: int, size: int | None,
-                         on_listed: Callable[[int], None] | None = None):
-    """Returns (selected records in rank order, per-source counts dict)."""
+                         on_listed: Callable[[int], None] | None = None, removed: list | None = None):
+    """Returns (selected records in rank order, per-source counts dict, readers by name). Records of
+    different sources reading the same file count once (see dedup.merge_components); those removed are
+    appended to `removed`."""
     sources = []
     for comp in recipe.components:
         try:
@@ -111,42 +118,36 @@ def enumerate_and_sample(recipe: Recipe, root: Path, seed: int, size: int | None
         src.check(root / src.dirname, splits)  # LayoutError propagates: one line, exit 2
         sources.append((comp, src, splits))
 
-    selected: list[tuple[int, str, Record]] = []
-    counts: dict[str, dict[str, int]] = {}
+    chosen_by_component: list[list[tuple[int, str, Record]]] = []
+    counts: dict[str, dict[str, Any]] = {}
     for comp, src, splits in sources:
-        listed = []
-        for rec in src.records(root / src.dirname, splits):
-            listed.append(rec)
-            if on_listed and len(listed) % 4096 == 0:
-                on_listed(4096)
-        if on_listed:
-            on_listed(len(listed) % 4096)
-        ranked = sampling.ranked(listed, seed)
-        del listed
-        if comp.count is not None and len(ranked) < comp.count and size is None:
+        # Streamed: with a count only the `count` lowest ranks are held (see sampling.select).
+        chosen, offered = sampling.select(src.records(root / src.dirname, splits), seed, comp.count, on_listed)
+        if comp.count is not None and offered < comp.count and size is None:
             raise BuildError(
-                f"recipe {recipe.name}: source {src.name} ({', '.join(splits)}) has {len(ranked)} images "
+                f"recipe {recipe.name}: source {src.name} ({', '.join(splits)}) has {offered} images "
                 f"under {root / src.dirname}, the recipe needs {comp.count}; pass --size N for a smaller "
                 "nested subset")
-        chosen = sampling.lowest(ranked, comp.count)
         entry = counts.setdefault(src.name, {"offered": 0, "selected": 0})
-        entry["offered"] += len(ranked)
+        entry["offered"] += offered
         entry["selected"] += len(chosen)
-        selected.extend(chosen)
+        entry.update(getattr(src, "details", None) or {})  # e.g. objects365: which version was read
+        chosen_by_component.append(chosen)
 
-    seen: set[str] = set()
-    unique = []
-    for item in sorted(selected, key=lambda t: (t[0], t[1])):
-        if item[1] not in seen:  # the same id from two components counts once
-            seen.add(item[1])
-            unique.append(item)
+    same_file = bool(recipe.dedup.get("same_file", True))
+    unique, same_file_removed = dedup.merge_components(chosen_by_component, same_file)
+    del chosen_by_component
     if size is not None:
         if size > len(unique):
             raise BuildError(f"recipe {recipe.name}: --size {size} is more than the {len(unique)} images "
                              f"the sources offer under {root}; pass --size {len(unique)} or less")
         unique = unique[:size]
+    if removed is not None:  # only those that would have made the cut
+        last = unique[-1][0] if unique else -1
+        removed.extend(row for rank, row in same_file_removed if rank <= last)
+    planned = Counter(r.source for _, _, r in unique)
     for name in counts:
-        counts[name]["planned"] = sum(1 for _, _, r in unique if r.source == name)
+        counts[name]["planned"] = planned.get(name, 0)
     return [r for _, _, r in unique], counts, {s.name: s for _, s, _ in sources}
 
 
@@ -301,24 +302,40 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
         opts.shard_size_mb = float(recipe.defaults.get("shard_size_mb", 1000.0))
     if opts.shard_size_mb <= 0:
         raise BuildError(f"--shard-size-mb must be positive, got {opts.shard_size_mb}")
+    try:
+        dedup_cfg = dedup.DedupConfig.from_recipe(recipe.dedup, opts.near_duplicates, opts.near_max_distance)
+    except dedup.DedupError as exc:
+        raise BuildError(f"recipe {recipe.name}: {exc}") from None
     root = resolve_data_root(recipe, opts.data_root)
 
     rep.phase("listing records")
+    same_file_removed: list[dict] = []
     try:
-        records, counts, sources = enumerate_and_sample(recipe, root, opts.seed, opts.size, rep.advance)
+        records, counts, sources = enumerate_and_sample(recipe, root, opts.seed, opts.size, rep.advance,
+                                                        removed=same_file_removed)
     except LayoutError as exc:
         raise BuildError(str(exc)) from None
     rep.done()
     timings["plan_s"] = time.perf_counter() - t0
     if not records:
         raise BuildError(f"recipe {recipe.name}: no images found under {root}")
+    t_dedup = time.perf_counter()
+    records, content = dedup.content_stage(
+        records, sources, root, dedup_cfg, same_file_removed=same_file_removed, counts=counts,
+        out_dir=Path(opts.out) / (opts.name or recipe.name), eval_cache=Path(opts.out) / ".eval-hashes.parquet",
+        check_leakage=opts.check_leakage, decontaminate=opts.decontaminate,
+        workers=opts.workers or os.cpu_count() or 1, reporter=rep)
+    timings["dedup_s"] = time.perf_counter() - t_dedup
+    if not records:
+        raise BuildError(f"recipe {recipe.name}: every image was removed as a duplicate or evaluation image")
 
     est = estimate_stored_bytes(records, root, opts.max_side)
     shards = plan_shards(records, est, opts.shard_size_mb)
     params = {"recipe": recipe.name, "recipe_file": Path(recipe.path).name, "seed": opts.seed,
               "size": opts.size, "max_side": opts.max_side, "quality": opts.quality,
               "decode_check": opts.decode_check, "shard_size_mb": opts.shard_size_mb, "data_root": str(root.resolve()),
-              "builders_version": __version__}
+              "builders_version": __version__, "dedup": asdict(dedup_cfg),
+              "check_leakage": opts.check_leakage, "decontaminate": opts.decontaminate}
     digest = plan_digest(params, shards)
 
     out_dir = Path(opts.out) / (opts.name or recipe.name)
@@ -394,7 +411,10 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
         "images": nrows,
         "sources": counts,
         "rejects": dict(sorted(rejects.items())),
-        "duplicates_removed": 0,
+        "duplicates_removed": content["duplicates_removed"],
+        "dedup": content["dedup"],
+        "leakage": content["leakage"],
+        "warnings": content["warnings"],
         "passthrough": sum(r.passthrough for r in results),
         "estimated_bytes_per_image": round(est),
         "workers": workers,

@@ -132,6 +132,13 @@ def build(
     quality: int = typer.Option(90, min=1, max=100, help="JPEG quality of re-encoded images"),
     decode_check: bool = typer.Option(False, help="Fully decode passed-through JPEGs too (default: marker check)"),
     name: Optional[str] = typer.Option(None, help="Output folder name (default: the recipe name)"),
+    check_leakage: bool = typer.Option(True, help="Hash the plan against the evaluation sets under the data root "
+                                                  "(COCO val2017, VOC 2012 val, ImageNet val) and report overlaps"),
+    decontaminate: bool = typer.Option(False, help="Drop images that equal an evaluation image (exact hash)"),
+    near_dups: Optional[str] = typer.Option(None, help="Perceptual-hash near duplicates: off, report or remove "
+                                                       "[default: the recipe's [dedup] table, else off]"),
+    near_dup_distance: Optional[int] = typer.Option(None, min=0, max=16,
+                                                    help="Near-duplicate threshold in bits of the 64-bit pHash [default 3]"),
 ):
     """Build a recipe into OUT/NAME/{catalog.parquet, shards/, build.json, rejects.parquet}."""
     from .build import BuildError, BuildOptions
@@ -139,7 +146,9 @@ def build(
 
     opts = BuildOptions(recipe=recipe, data_root=data_root or default_data_root(), out=out or default_out(),
                         workers=workers, seed=seed, size=size, max_side=max_side, shard_size_mb=shard_size_mb,
-                        quality=quality, decode_check=decode_check, name=name)
+                        quality=quality, decode_check=decode_check, name=name,
+                        check_leakage=check_leakage, decontaminate=decontaminate, near_duplicates=near_dups,
+                        near_max_distance=near_dup_distance)
     try:
         with RichReporter() as rep:
             info = run_build(opts, rep)
@@ -248,6 +257,44 @@ def stats(
     out_console.print(s)
     if st["rejects"]:
         out_console.print("rejects: " + ", ".join(f"{k} {v}" for k, v in st["rejects"].items()))
+    _print_dedup_and_leakage(st)
+
+
+def _print_dedup_and_leakage(st: dict) -> None:
+    """Per-source offered/kept/removed-as-duplicate-of table and the evaluation-overlap table."""
+    sources = st.get("sources") or {}
+    if any("removed_as_duplicate_of" in e for e in sources.values()):
+        d = Table(title=f"sources: offered, kept, removed as duplicates ({st['duplicates_removed']:,} in all)",
+                  title_justify="left")
+        for col in ("source", "offered", "selected", "kept", "rejected", "removed as duplicate of", "decontaminated"):
+            d.add_column(col)
+        for name, e in sources.items():
+            dup = ", ".join(f"{other} {n:,}" for other, n in e.get("removed_as_duplicate_of", {}).items()) or "--"
+            extra = f" ({e['version']})" if e.get("version") else ""
+            d.add_row(name + extra, f"{e.get('offered', 0):,}", f"{e.get('selected', 0):,}", f"{e.get('kept', 0):,}",
+                      f"{e.get('rejected', 0):,}", dup, f"{e.get('decontaminated', 0):,}")
+        out_console.print(d)
+    near = (st.get("dedup") or {}).get("near", {})
+    if near.get("mode", "off") != "off":
+        out_console.print(f"near duplicates ({near.get('hash')}, <= {near.get('max_distance')} bits): "
+                          f"{near.get('pairs', 0):,} pairs, {near.get('cross_source_pairs', 0):,} across sources, "
+                          f"{near.get('removed', 0):,} removed; see near_duplicates.parquet")
+    leak = st.get("leakage") or {}
+    if not leak.get("checked"):
+        out_console.print("evaluation overlap: not checked (built with --no-check-leakage or by an older version)")
+        return
+    t = Table(title=f"overlap with evaluation sets (by {leak.get('hash')})", title_justify="left")
+    for col in ("evaluation set", "images", "overlap", "by source", "removed"):
+        t.add_column(col)
+    for name, e in leak.get("eval_sets", {}).items():
+        if not e.get("present"):
+            t.add_row(name, "[dim]not under the data root[/]", "--", "--", "--")
+            continue
+        by = ", ".join(f"{src} {n:,}" for src, n in e.get("by_source", {}).items()) or "--"
+        style = "[bold red]" if e["overlap"] and not leak.get("decontaminated") else ""
+        t.add_row(name, f"{e['images']:,}", f"{style}{e['overlap']:,}", by,
+                  f"{e['overlap']:,}" if leak.get("decontaminated") else "0")
+    out_console.print(t)
 
 
 @app.command()

@@ -45,5 +45,7 @@ def catalog_stats(build_dir: Path) -> dict:
                        for r in per_source],
         "rejects": info.get("rejects", {}),
         "duplicates_removed": info.get("duplicates_removed", 0),
+        "dedup": info.get("dedup", {}),
+        "leakage": info.get("leakage", {"checked": False}),
         "sources": info.get("sources", {}),
     }
