@@ -93,10 +93,18 @@ def resolve_data_root(recipe: Recipe, data_root: Path) -> Path:
     if recipe.name == "demo" and not root.exists():
         from .sample_data import write_sample_tree
         write_sample_tree(root)
-    if not root.is_dir():
+    if not root.is_dir() and not _simulated_only(recipe):
         raise BuildError(f"data root {root} does not exist; pass --data-root DIR or set SLOTMIM_DATA "
                          "(see datasets/README.md for the layouts)")
     return root
+
+
+def _simulated_only(recipe: Recipe) -> bool:
+    """Recipes whose sources generate their data (e.g. metaworld renders) build without a data root."""
+    try:
+        return all(getattr(get_source(c.source), "needs_raw_data", True) is False for c in recipe.components)
+    except KeyError:
+        return False
 
 
 def enumerate_and_sample(recipe: Recipe, root: Path, seed: int, size: int | None,
@@ -108,6 +116,8 @@ def enumerate_and_sample(recipe: Recipe, root: Path, seed: int, size: int | None
     for comp in recipe.components:
         try:
             src = get_source(comp.source, comp.options)
+            if getattr(src, "seeded_by_build", False):  # simulated sources draw their episodes from --seed
+                src.options["seed"] = seed
         except KeyError as exc:
             raise BuildError(f"recipe {recipe.name}: {exc.args[0]}") from None
         splits = comp.splits or src.default_splits
@@ -167,6 +177,10 @@ def estimate_stored_bytes(records: list[Record], root: Path, max_side: int, prob
         sizes.append(nbytes * scale)
     if sizes:
         return sum(sizes) / len(sizes)
+    meta = (records[0].meta or {}) if records else {}
+    if meta.get("width") and meta.get("height"):  # renders whose source states their size
+        width, height = images.target_size(int(meta["width"]), int(meta["height"]), max_side)
+        return 0.3 * width * height
     side = max_side or 512  # frames/renders: ~0.3 byte per pixel at quality 90
     return 0.3 * side * side * 4 / 3
 

@@ -370,3 +370,4 @@ def report_command(
 
 
 # Commands registered by other modules of the package (one line each) go below.
+import evals.manipulation.cli  # noqa: E402,F401  (manipulation, robot-objectness)

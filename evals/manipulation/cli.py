@@ -1,0 +1,150 @@
+"""``slotmim-eval manipulation`` and ``slotmim-eval robot-objectness``, registered on the ``evals.cli`` app.
+
+``evals/cli.py`` imports this module on its last line; nothing heavy is imported before a command runs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from evals.cli import ENCODER_HELP, Progress, _labels, _load, app, default_results_dir, friendly, slug
+from evals.errors import EvalInputError
+
+
+def _split(text: Optional[str], cast=str) -> Optional[list]:
+    if text is None:
+        return None
+    try:
+        return [cast(part.strip()) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise EvalInputError(f"expected a comma-separated list, got {text!r}") from None
+
+
+@app.command("manipulation")
+@friendly
+def manipulation_command(
+    encoder: Optional[str] = typer.Option(None, "--encoder", "-e", help=ENCODER_HELP + " [default: the preset's]"),
+    preset: str = typer.Option("paper", help="paper | cpu-smoke | a preset .toml (evals/presets/manipulation-*.toml)"),
+    catalog: Optional[Path] = typer.Option(None, help="demo catalog folder [default: the preset's demos_catalog under $SLOTMIM_CATALOGS or ./catalogs, built on first use]"),
+    tasks: Optional[str] = typer.Option(None, help="comma-separated task subset, e.g. hammer-v3,door-open-v3"),
+    demos_per_task: Optional[int] = typer.Option(None, min=1),
+    steps: Optional[int] = typer.Option(None, min=1, help="behaviour-cloning steps per run"),
+    batch_size: Optional[int] = typer.Option(None, min=1),
+    lr: Optional[float] = typer.Option(None),
+    eval_every: Optional[int] = typer.Option(None, min=1),
+    eval_episodes: Optional[int] = typer.Option(None, min=1, help="rollouts per evaluation"),
+    seeds: Optional[str] = typer.Option(None, help="comma-separated policy seeds, e.g. 0,1,2"),
+    success_rule: Optional[str] = typer.Option(None, help="any | final | more_than_N (headline number; all are stored)"),
+    img_size: Optional[int] = typer.Option(None, min=16, help="encoder input size (frames are resized to it)"),
+    workers: int = typer.Option(0, min=0, help="rollout worker processes [0: one per core]"),
+    envs_per_worker: int = typer.Option(0, min=0, help="environments per worker [0: enough for one wave]"),
+    demo_seed: int = typer.Option(0, help="seed of the demo catalog when it has to be built"),
+    build_demos: bool = typer.Option(True, help="build the preset's demo catalog when it is missing"),
+    cache_dir: Optional[Path] = typer.Option(None, help="demo-token cache [default: $SLOTMIM_CACHE/manipulation or ~/.cache/slotmim-eval/manipulation]"),
+    method: Optional[str] = typer.Option(None, help="method label for reports"),
+    pretrain_dataset: Optional[str] = typer.Option(None, help="pre-training dataset label for reports"),
+    out: Optional[Path] = typer.Option(None, help="results folder [default: runs/evals/manipulation]; one JSON per (encoder, task, seed)"),
+    device: str = typer.Option("cpu"),
+    threads: Optional[int] = typer.Option(None, help="torch intra-op threads of the main process"),
+) -> None:
+    """Meta-World behaviour cloning with attentive probing: success rate per task, mean over tasks."""
+    import json
+
+    from evals.manipulation.demos import default_catalogs_root, ensure_demo_catalog, read_demos
+    from evals.manipulation.presets import load_preset
+    from evals.manipulation.train import evaluate_manipulation
+
+    config = load_preset(preset)
+    overrides = dict(tasks=_split(tasks), demos_per_task=demos_per_task, steps=steps, batch_size=batch_size, lr=lr,
+                     eval_every=eval_every, eval_episodes=eval_episodes, seeds=_split(seeds, int),
+                     success_rule=success_rule, img_size=img_size)
+    for key, value in overrides.items():
+        if value is not None:
+            setattr(config, key, value)
+    try:
+        config.validate()
+    except ValueError as exc:
+        raise EvalInputError(str(exc)) from None
+    encoder = encoder or config.encoder
+    if not encoder:
+        raise EvalInputError(f"preset {config.preset!r} names no encoder; pass --encoder SPEC")
+    log = lambda message: typer.echo(message, err=True)  # noqa: E731
+    if catalog is None:
+        catalog = default_catalogs_root() / config.demos_catalog
+        if build_demos:
+            ensure_demo_catalog(catalog, config.demos_recipe, config.tasks, config.demos_per_task, seed=demo_seed,
+                                workers=workers, log=log)
+    demo_sets = read_demos(catalog, config.tasks or None, config.demos_per_task)
+    enc = _load(encoder, config.img_size, device, threads)
+    method, pretrain_dataset = _labels(enc, method, pretrain_dataset)
+    out = out or default_results_dir() / "manipulation"
+    encoder_slug = slug(encoder)
+    with Progress() as progress:
+        summary = evaluate_manipulation(enc, demo_sets, config, out, encoder_slug, method=method,
+                                        pretrain_dataset=pretrain_dataset, cache_dir=cache_dir, workers=workers,
+                                        envs_per_worker=envs_per_worker, log=log, progress=progress.callback)
+    summary_path = out / encoder_slug / "summary.json"
+    summary_path.parent.mkdir(parents=True, exist_ok=True)
+    # Not a result file (its own schema): `slotmim-eval report` recomputes the mean from the per-seed files.
+    summary_path.write_text(json.dumps({"schema": "slotmim-eval/manipulation-summary/v1", "encoder": encoder,
+                                        "preset": config.preset, **summary}, indent=1) + "\n")
+    for task, values in summary["per_task"].items():
+        expert = summary["expert_success"][task][summary["success_rule"]]
+        typer.echo(f"{task:26s} " + " ".join(f"{v:5.1f}" for v in values)
+                   + f"   (expert {expert:.0f}%)")
+    std = f" ± {summary['std_over_seeds']:.1f} over {len(config.seeds)} seeds" if len(config.seeds) > 1 else ""
+    typer.echo(f"{encoder}: mean success over {len(summary['tasks'])} task(s) {summary['mean']:.1f}%{std} "
+               f"[success rule: {summary['success_rule']} = {summary['success_rule_text']}; best of each run] "
+               f"({summary['total_s']:.0f} s) -> {out / encoder_slug}")
+
+
+@app.command("robot-objectness")
+@friendly
+def robot_objectness_command(
+    encoder: str = typer.Option(..., "--encoder", "-e", help=ENCODER_HELP),
+    catalog: Path = typer.Option(..., help="demo catalog folder (builders build metaworld-demos)"),
+    tasks: Optional[str] = typer.Option(None, help="comma-separated task subset"),
+    every: int = typer.Option(5, min=1, help="score every N-th step of each demo"),
+    demos_per_task: Optional[int] = typer.Option(None, min=1, help="only the first N demos of each task"),
+    img_size: int = typer.Option(224, help="encoder input size; frames and masks are resized to it"),
+    maps: str = typer.Option("auto", help="auto (prototypes for SlotMIM, else attention), attention or prototypes"),
+    fraction: Optional[float] = typer.Option(None, help="mass kept per map [default: 0.9 heads, 0.99 prototypes]"),
+    batch_size: int = typer.Option(32),
+    method: Optional[str] = typer.Option(None),
+    pretrain_dataset: Optional[str] = typer.Option(None),
+    seed: Optional[int] = typer.Option(None, help="pre-training seed label for reports"),
+    out: Optional[Path] = typer.Option(None, help="result JSON [default: runs/evals/robot-objectness-<encoder>.json]"),
+    device: str = typer.Option("cpu"),
+    threads: Optional[int] = typer.Option(None),
+) -> None:
+    """Jaccard of attention / prototype maps vs MuJoCo masks of the manipulated object and target, on demo frames."""
+    from evals.results import make_record, write_result
+    from evals.robot_objectness import KIND, evaluate_robot_objectness
+
+    enc = _load(encoder, img_size, device, threads)
+    method, pretrain_dataset = _labels(enc, method, pretrain_dataset)
+    with Progress() as progress:
+        result = evaluate_robot_objectness(enc, catalog, tasks=_split(tasks), every=every, maps=maps,
+                                           fraction=fraction, demos_per_task=demos_per_task, batch_size=batch_size,
+                                           progress=progress.callback)
+    common = dict(method=method, pretrain_dataset=pretrain_dataset, seed=seed, map_kind=result["map_kind"],
+                  fraction=result["fraction"])
+    records = [make_record(KIND, encoder, "jaccard", result["jaccard"], task="metaworld-demos",
+                           num_items=result["num_images_scored"], **common)]
+    for role in ("object", "target"):
+        if result["roles"].get(role, {}).get("count"):
+            records.append(make_record(KIND, encoder, f"jaccard_{role}", result["roles"][role]["jaccard"],
+                                       task="metaworld-demos", num_items=result["roles"][role]["count"], **common))
+    for task, entry in result["per_task"].items():
+        records.append(make_record(KIND, encoder, "jaccard", entry["jaccard"], task=task,
+                                   num_items=entry["num_images_scored"], **common))
+    out = out or default_results_dir() / f"robot-objectness-{slug(encoder)}.json"
+    write_result(out, KIND, records, encoder_info=enc.describe(), details=result,
+                 config={"catalog": str(catalog), "tasks": tasks, "every": every, "img_size": img_size, "maps": maps,
+                         "fraction": result["fraction"], "demos_per_task": demos_per_task})
+    typer.echo(f"{encoder}: robot-camera Jaccard {result['jaccard']:.2f} over {result['num_images_scored']} frames "
+               + ", ".join(f"{role} {v['jaccard']:.2f}" for role, v in result["roles"].items() if v["count"])
+               + f"; {result['map_kind']} maps, mass {result['fraction']} -> {out}")

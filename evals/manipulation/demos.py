@@ -1,0 +1,206 @@
+"""Demonstrations of a ``metaworld-demos`` catalog, grouped by task, and the frame codec shared with rollouts.
+
+A demo frame is a JPEG inside a shard: rendered by ``builders.sources.metaworld.MetaWorldEnv`` and encoded by
+the builder's image stage with the build's ``max_side`` and ``quality`` (``build.json``). A rollout frame must
+look the same to the encoder, so :class:`FrameCodec` sends it through that very image stage
+(``builders.images.process``) and both then share :meth:`FrameCodec.decode` (decode, resize to the encoder's
+input size; :mod:`evals.manipulation.frames`). Camera, horizon and render settings come from the catalog rows,
+never from defaults.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from builders.sources.metaworld import RenderSettings
+from evals.catalogs import CatalogImages, CatalogRows, resolve_catalog
+from evals.errors import EvalInputError
+from evals.manipulation.frames import FrameCodec
+
+SOURCE = "metaworld"
+
+
+@dataclass
+class DemoSet:
+    """The demonstrations of one task, in (episode, step) order."""
+
+    task: str
+    camera: str
+    horizon: int
+    render: RenderSettings
+    codec: FrameCodec
+    catalog: Path
+    build_digest: str
+    ids: list[str]
+    episodes: np.ndarray  # N episode indices
+    steps: np.ndarray  # N step indices
+    actions: np.ndarray  # N x 4 float32, the expert's (clipped) actions
+    success: np.ndarray  # N bool, success flag after each action
+    episode_seeds: dict[int, int] = field(default_factory=dict)  # episode -> environment seed
+    images: Optional[CatalogImages] = None
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @property
+    def num_episodes(self) -> int:
+        return len(np.unique(self.episodes))
+
+    def frame_bytes(self, index: int) -> bytes:
+        return self.images.read_bytes(int(index))
+
+    def frames(self, indices, img_size: int) -> np.ndarray:
+        """B x S x S x 3 uint8 frames of the given row indices."""
+        return np.stack([self.codec.decode(self.frame_bytes(i), img_size) for i in indices])
+
+
+def read_build_info(catalog_parquet: Path) -> dict:
+    build_json = catalog_parquet.parent / "build.json"
+    if not build_json.is_file():
+        raise EvalInputError(f"catalog {catalog_parquet.parent} has no build.json (incomplete build?); rebuild it "
+                             "with `builders build metaworld-demos`")
+    return json.loads(build_json.read_text())
+
+
+def read_demos(catalog: Path | str, tasks: Optional[list[str]] = None,
+               demos_per_task: Optional[int] = None) -> dict[str, DemoSet]:
+    """Demo sets of a catalog, one per task (the catalog's task order); ``demos_per_task`` keeps the first N
+    episodes of each task (episodes are numbered in the order the expert produced them)."""
+    parquet = resolve_catalog(catalog)
+    info = read_build_info(parquet)
+    params = info.get("params", {})
+    codec = FrameCodec(int(params.get("max_side", 512)), int(params.get("quality", 90)))
+    columns = ["id", "source", "shard", "offset", "size", "label", "meta"]
+    schema = pq.read_schema(parquet)
+    missing = [c for c in columns if c not in schema.names]
+    if missing:
+        raise EvalInputError(f"catalog {parquet} lacks columns {', '.join(missing)}; rebuild it with `builders build`")
+    table = pq.read_table(parquet, columns=columns).to_pydict()
+    rows_by_task: dict[str, list[tuple]] = defaultdict(list)
+    task_order: list[str] = []
+    for i, source in enumerate(table["source"]):
+        if source != SOURCE or table["meta"][i] is None:
+            continue
+        meta = json.loads(table["meta"][i])
+        task = meta["task"]
+        if task not in rows_by_task:
+            task_order.append(task)
+        rows_by_task[task].append((meta["episode"], meta["step"], i, meta))
+    if not rows_by_task:
+        raise EvalInputError(f"catalog {parquet} holds no Meta-World frames; build one with "
+                             "`builders build metaworld-demos` and pass its folder")
+    wanted = list(tasks) if tasks else task_order
+    unknown = [t for t in wanted if t not in rows_by_task]
+    if unknown:
+        raise EvalInputError(f"catalog {parquet} has no demos of {', '.join(unknown)}; it holds "
+                             f"{', '.join(task_order)}")
+    out = {}
+    for task in wanted:
+        rows = sorted(rows_by_task[task], key=lambda r: (r[0], r[1]))
+        episodes_present = sorted({r[0] for r in rows})
+        if demos_per_task is not None:
+            if len(episodes_present) < demos_per_task:
+                raise EvalInputError(f"catalog {parquet} has {len(episodes_present)} demos of {task}, "
+                                     f"{demos_per_task} were asked for; pass --demos-per-task "
+                                     f"{len(episodes_present)} or rebuild with more")
+            keep = set(episodes_present[:demos_per_task])
+            rows = [r for r in rows if r[0] in keep]
+        first = rows[0][3]
+        render = RenderSettings.from_dict(first["render"])
+        for r in rows:
+            if r[3]["camera"] != first["camera"] or RenderSettings.from_dict(r[3]["render"]) != render:
+                raise EvalInputError(f"catalog {parquet}: {task} frames were rendered with different cameras or "
+                                     "render settings; rebuild the catalog")
+        index = [r[2] for r in rows]
+        catalog_rows = CatalogRows(
+            path=parquet, ids=[table["id"][i] for i in index], shards=[table["shard"][i] for i in index],
+            offsets=np.asarray([table["offset"][i] for i in index], dtype=np.int64),
+            sizes=np.asarray([table["size"][i] for i in index], dtype=np.int64), labels=None)
+        out[task] = DemoSet(
+            task=task, camera=first["camera"], horizon=int(first["horizon"]), render=render, codec=codec,
+            catalog=parquet, build_digest=str(info.get("plan_digest", "")), ids=catalog_rows.ids,
+            episodes=np.asarray([r[0] for r in rows], dtype=np.int64),
+            steps=np.asarray([r[1] for r in rows], dtype=np.int64),
+            actions=np.asarray([r[3]["action"] for r in rows], dtype=np.float32),
+            success=np.asarray([bool(r[3]["success"]) for r in rows]),
+            episode_seeds={int(r[0]): int(r[3]["episode_seed"]) for r in rows},
+            images=CatalogImages(catalog_rows, img_size=render.width))
+    return out
+
+
+# ------------------------------------------------------------------------------------------ building
+
+def default_catalogs_root() -> Path:
+    import os
+    return Path(os.environ.get("SLOTMIM_CATALOGS", "catalogs"))
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def restricted_recipe(recipe: str, name: str, tasks: list[str], demos_per_task: int) -> str:
+    """TOML text of ``recipe`` restricted to ``tasks`` (all when empty) and at most ``demos_per_task`` demos."""
+    from builders.recipes import get_recipe
+
+    base = get_recipe(recipe)
+    comps = [c for c in base.components if c.source == SOURCE]
+    if len(comps) != 1:
+        raise EvalInputError(f"recipe {recipe} has no single metaworld component; pass --catalog of a built one")
+    options = dict(comps[0].options)
+    known = [t["name"] for t in options.get("tasks", [])]
+    unknown = [t for t in tasks if t not in known]
+    if unknown:
+        raise EvalInputError(f"recipe {recipe} has no task {unknown[0]!r}; its tasks: {', '.join(known)}")
+    if tasks:
+        options["tasks"] = [t for t in options["tasks"] if t["name"] in tasks]
+    options["demos_per_task"] = min(int(options.get("demos_per_task", 25)), int(demos_per_task))
+    description = f"{base.name} restricted to {len(options['tasks'])} task(s) x {options['demos_per_task']} demos"
+    lines = [f"name = {_toml_value(name)}", f"description = {_toml_value(description)}",
+             f"type = {_toml_value(base.type)}", f"provenance = {_toml_value(base.provenance)}", "",
+             "[[components]]", f"source = {_toml_value(SOURCE)}", 'count = "all"', "", "[components.options]"]
+    lines += [f"{key} = {_toml_value(value)}" for key, value in options.items()]
+    if base.defaults:
+        lines += ["", "[defaults]"] + [f"{key} = {_toml_value(value)}" for key, value in base.defaults.items()]
+    return "\n".join(lines) + "\n"
+
+
+def ensure_demo_catalog(catalog_dir: Path, recipe: str, tasks: list[str], demos_per_task: int, *,
+                        seed: int = 0, workers: int = 0, log=lambda _m: None) -> Path:
+    """Build the demo catalog ``catalog_dir`` if it is not there: ``recipe`` itself when the folder is named
+    after it, else the recipe restricted to ``tasks`` x ``demos_per_task`` (the cpu-smoke catalog)."""
+    catalog_dir = Path(catalog_dir)
+    if (catalog_dir / "catalog.parquet").is_file() and (catalog_dir / "build.json").is_file():
+        return catalog_dir
+    from builders.build import BuildError, BuildOptions, build
+
+    source = recipe
+    if catalog_dir.name != recipe:
+        catalog_dir.parent.mkdir(parents=True, exist_ok=True)
+        path = catalog_dir.parent / f".{catalog_dir.name}.recipe.toml"
+        path.write_text(restricted_recipe(recipe, catalog_dir.name, tasks, demos_per_task))
+        source = str(path)
+    log(f"building the demo catalog {catalog_dir} from {source} (seed {seed}); later runs reuse it")
+    try:
+        build(BuildOptions(recipe=source, data_root=Path("datasets"), out=catalog_dir.parent, workers=workers,
+                           seed=seed, name=catalog_dir.name))
+    except BuildError as exc:
+        raise EvalInputError(str(exc)) from None
+    return catalog_dir

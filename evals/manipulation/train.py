@@ -1,0 +1,245 @@
+"""The behaviour-cloning loop: train on cached tokens, evaluate every ``eval_every`` steps, keep the best.
+
+Per (encoder, task, seed): the policy (:mod:`.policy`) is trained by mean-squared error between its actions and
+the expert's on random batches of demo frames (the encoder is frozen, so its tokens come from the cache of
+:mod:`.features`); every ``eval_every`` steps it is evaluated on ``eval_episodes`` rollouts (:mod:`.rollout`,
+the same episodes every time), and the run's score is its best evaluation (the paper, after VC-1). Success
+rates are computed under every rule of ``rollout.REPORTED_RULES``; the configured rule gives the headline
+number and the best evaluation step, and each result names the rule it used.
+
+One result JSON per (encoder, task, seed), schema ``slotmim-eval/result/v1`` (docs/evals.md): kind
+``manipulation``, metrics ``success_rate`` (best evaluation) and ``success_rate_last`` (last evaluation),
+percent, with ``success_rule`` beside the value; the learning curve, the expert's success on the same
+episodes and the timings go under ``details``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from evals.encoders import Encoder
+from evals.manipulation.demos import DemoSet
+from evals.manipulation.features import demo_tokens, encode_frames
+from evals.manipulation.policy import AttentivePolicy, default_num_heads
+from evals.manipulation.rollout import (RolloutPool, SuccessRule, default_workers, evaluation_seeds, expert_act,
+                                        success_rates)
+
+KIND = "manipulation"
+
+
+@dataclass
+class ManipulationConfig:
+    """Every knob of the protocol; presets (evals/presets/manipulation-*.toml) fill it, CLI flags override."""
+
+    preset: str = ""
+    description: str = ""
+    tasks: list[str] = field(default_factory=list)  # empty: every task of the demo catalog
+    demos_per_task: int = 25
+    steps: int = 20_000
+    batch_size: int = 128
+    lr: float = 1e-3
+    eval_every: int = 1_000
+    eval_episodes: int = 50
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    success_rule: str = "any"
+    num_heads: int = 0  # 0: the encoder's head count (see policy.default_num_heads)
+    hidden: list[int] = field(default_factory=lambda: [512, 256, 128])
+    img_size: int = 224
+    eval_seed: int = 0  # seed of the evaluation-episode stream
+    encoder: str = ""  # default encoder of the preset (cpu-smoke: ViT-Tiny)
+    demos_catalog: str = "metaworld-demos"  # catalog folder name under the catalogs root
+    demos_recipe: str = "metaworld-demos"  # recipe the catalog is built from when missing
+    amp: bool = True  # bfloat16 autocast of the encoder on CUDA (demo tokens and rollouts alike)
+
+    def validate(self) -> None:
+        SuccessRule.parse(self.success_rule)
+        for name in ("demos_per_task", "steps", "batch_size", "eval_every", "eval_episodes", "img_size"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not self.seeds:
+            raise ValueError("seeds: at least one seed is needed")
+
+
+@dataclass
+class RunResult:
+    task: str
+    seed: int
+    success_rule: str
+    best_success_rate: float
+    best_step: int
+    last_success_rate: float
+    curve: list[dict]
+    seconds: dict
+    num_frames: int
+    num_episodes: int
+
+
+def evaluation_points(steps: int, eval_every: int) -> list[int]:
+    """Steps after which the policy is evaluated: every eval_every steps, and the last step."""
+    points = list(range(eval_every, steps + 1, eval_every))
+    if not points or points[-1] != steps:
+        points.append(steps)
+    return points
+
+
+def make_policy_act(encoder: Encoder, policy: AttentivePolicy, amp: bool):
+    def act(frames: np.ndarray, _states: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            # Rounded to float16 like the cached demo tokens the policy was trained on.
+            tokens = encode_frames(encoder, frames, amp).half()
+            return policy.act(tokens).float().cpu().numpy()
+
+    return act
+
+
+def train_policy(tokens: torch.Tensor, actions: torch.Tensor, config: ManipulationConfig, seed: int,
+                 embed_dim: int, num_heads: int, device: torch.device,
+                 on_eval: Optional[Callable[[int, AttentivePolicy, float], None]] = None) -> AttentivePolicy:
+    """Behaviour cloning on (tokens, actions); calls ``on_eval(step, policy, mean_loss)`` at the eval points."""
+    torch.manual_seed(seed)
+    policy = AttentivePolicy(embed_dim, actions.shape[1], num_heads, config.hidden).to(device)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
+    generator = torch.Generator(device=tokens.device).manual_seed(seed)
+    points = set(evaluation_points(config.steps, config.eval_every))
+    running, count = 0.0, 0
+    policy.train()
+    for step in range(1, config.steps + 1):
+        index = torch.randint(len(tokens), (config.batch_size,), generator=generator, device=tokens.device)
+        loss = F.mse_loss(policy(tokens[index]), actions[index])
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        running += float(loss.detach())
+        count += 1
+        if step in points and on_eval is not None:
+            policy.eval()
+            on_eval(step, policy, running / count)
+            policy.train()
+            running, count = 0.0, 0
+    policy.eval()
+    return policy
+
+
+def run_task(encoder: Encoder, demos: DemoSet, config: ManipulationConfig, pool: RolloutPool, seed: int,
+             tokens: torch.Tensor, log: Callable[[str], None] = lambda _m: None) -> RunResult:
+    """Train and evaluate one (task, seed) on tokens already on the training device."""
+    device = tokens.device
+    rule = SuccessRule.parse(config.success_rule)
+    actions = torch.from_numpy(demos.actions).to(device)
+    eval_seeds = evaluation_seeds(demos.task, config.eval_episodes, config.eval_seed)
+    heads = config.num_heads or default_num_heads(encoder.embed_dim, encoder.num_heads)
+    curve: list[dict] = []
+    timer = {"train_s": 0.0, "eval_s": 0.0}
+    start = time.perf_counter()
+
+    def on_eval(step: int, policy: AttentivePolicy, loss: float) -> None:
+        t0 = time.perf_counter()
+        flags = pool.run(make_policy_act(encoder, policy, config.amp), eval_seeds, demos.horizon)
+        rates = success_rates(flags)
+        entry = {"step": step, "train_loss": loss, "success_rate": rates[rule.name], "by_rule": rates}
+        curve.append(entry)
+        timer["eval_s"] += time.perf_counter() - t0
+        log(f"{demos.task} seed {seed} step {step}: loss {loss:.4f}, success {rates[rule.name]:.1f}% ({rule.name})")
+
+    train_policy(tokens, actions, config, seed, encoder.embed_dim, heads, device, on_eval)
+    timer["train_s"] = time.perf_counter() - start - timer["eval_s"]
+    best = max(curve, key=lambda e: (e["success_rate"], -e["step"]))  # earliest of equal bests
+    return RunResult(demos.task, seed, rule.name, best["success_rate"], best["step"], curve[-1]["success_rate"],
+                     curve, {k: round(v, 2) for k, v in timer.items()}, len(demos), demos.num_episodes)
+
+
+def expert_baseline(pool: RolloutPool, demos: DemoSet, config: ManipulationConfig) -> dict[str, float]:
+    """The scripted expert's success on the evaluation episodes (physics only, same loop and seeds)."""
+    seeds = evaluation_seeds(demos.task, config.eval_episodes, config.eval_seed)
+    return success_rates(pool.run(expert_act(demos.task), seeds, demos.horizon, frames=False))
+
+
+def result_records(run: RunResult, encoder_spec: str, method: str, pretrain_dataset: str,
+                   config: ManipulationConfig) -> list[dict]:
+    from evals.results import make_record
+
+    rule = SuccessRule.parse(run.success_rule)
+    common = dict(method=method, pretrain_dataset=pretrain_dataset, task=run.task, seed=run.seed,
+                  success_rule=rule.name, success_rule_text=rule.describe(), num_episodes=config.eval_episodes,
+                  num_demos=run.num_episodes)
+    return [
+        make_record(KIND, encoder_spec, "success_rate", run.best_success_rate, best_step=run.best_step,
+                    selection=f"best of {len(run.curve)} evaluations (every {config.eval_every} steps)", **common),
+        make_record(KIND, encoder_spec, "success_rate_last", run.last_success_rate, step=run.curve[-1]["step"],
+                    **common),
+    ]
+
+
+def result_path(out_dir: Path, encoder_slug: str, task: str, seed: int) -> Path:
+    return Path(out_dir) / encoder_slug / task / f"seed{seed}.json"
+
+
+def evaluate_manipulation(encoder: Encoder, demo_sets: dict[str, DemoSet], config: ManipulationConfig,
+                          out_dir: Path, encoder_slug: str, *, method: str, pretrain_dataset: str,
+                          cache_dir: Optional[Path] = None, workers: int = 0, envs_per_worker: int = 0,
+                          log: Callable[[str], None] = lambda _m: None,
+                          progress: Optional[Callable[[str], Callable[[int, int], None]]] = None) -> dict:
+    """Every (task, seed) of ``config``; writes one result JSON each. Returns the summary (mean over tasks)."""
+    from evals.results import write_result
+
+    config.validate()
+    device = encoder.device
+    rule = SuccessRule.parse(config.success_rule)
+    per_seed: dict[int, dict[str, float]] = {s: {} for s in config.seeds}
+    files, experts, timings = [], {}, {}
+    total_start = time.perf_counter()
+    for task, demos in demo_sets.items():
+        t0 = time.perf_counter()
+        tokens, cache_info = demo_tokens(encoder, demos, cache_dir, amp=config.amp,
+                                         progress=progress(f"tokens {task}") if progress else None)
+        tokens = tokens.to(device)
+        features_s = time.perf_counter() - t0
+        slots_wanted = envs_per_worker or math.ceil(config.eval_episodes / (workers or default_workers()))
+        t0 = time.perf_counter()
+        with RolloutPool(task, demos.camera, demos.render, demos.codec, encoder.img_size, workers=workers,
+                         envs_per_worker=max(1, slots_wanted)) as pool:
+            pool_start_s = time.perf_counter() - t0
+            experts[task] = expert_baseline(pool, demos, config)
+            log(f"{task}: expert success on the {config.eval_episodes} evaluation episodes: "
+                + ", ".join(f"{k} {v:.0f}%" for k, v in experts[task].items()))
+            for seed in config.seeds:
+                run = run_task(encoder, demos, config, pool, seed, tokens, log)
+                per_seed[seed][task] = run.best_success_rate
+                path = result_path(out_dir, encoder_slug, task, seed)
+                write_result(
+                    path, KIND, result_records(run, encoder.spec, method, pretrain_dataset, config),
+                    encoder_info=encoder.describe(),
+                    config={**asdict(config), "catalog": str(demos.catalog), "build_digest": demos.build_digest,
+                            "camera": demos.camera, "horizon": demos.horizon, "render": demos.render.to_dict(),
+                            "codec": asdict(demos.codec), "device": str(device)},
+                    details={"curve": run.curve, "expert_success": experts[task], "seconds": run.seconds,
+                             "features": {**cache_info, "seconds": round(features_s, 2),
+                                          "shape": list(tokens.shape)},
+                             "rollout_workers": pool.num_workers, "envs_per_worker": pool.envs_per_worker,
+                             "pool_start_s": round(pool_start_s, 2), "num_frames": run.num_frames})
+                files.append(str(path))
+                log(f"{task} seed {seed}: best {run.best_success_rate:.1f}% at step {run.best_step} "
+                    f"({rule.name}), last {run.last_success_rate:.1f}% -> {path}")
+            timings[task] = {"features_s": round(features_s, 2), **{k: round(v, 2) for k, v in pool.stats.items()}}
+        del tokens
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+    means = {seed: float(np.mean(list(v.values()))) for seed, v in per_seed.items() if v}
+    values = list(means.values())
+    return {
+        "success_rule": rule.name, "success_rule_text": rule.describe(), "tasks": list(demo_sets),
+        "per_seed_mean_over_tasks": means,
+        "mean": float(np.mean(values)) if values else float("nan"),
+        "std_over_seeds": float(np.std(values, ddof=1)) if len(values) > 1 else 0.0,
+        "per_task": {task: [per_seed[s][task] for s in config.seeds] for task in demo_sets},
+        "expert_success": experts, "files": files, "timings": timings,
+        "total_s": round(time.perf_counter() - total_start, 1),
+    }
