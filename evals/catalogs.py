@@ -68,7 +68,8 @@ def read_catalog(
         quoted = ", ".join(f'"{c}"' for c in columns)
         query = f"SELECT {quoted} FROM read_parquet(?) WHERE {where}"
         try:
-            table = duckdb.execute(query, [str(parquet)]).fetch_arrow_table()
+            relation = duckdb.connect().sql(query, params=[str(parquet)])
+            table = relation.to_arrow_table() if hasattr(relation, "to_arrow_table") else relation.arrow()
         except duckdb.Error as exc:
             raise EvalInputError(f"bad --where clause {where!r} for {parquet}: {str(exc).splitlines()[0]}") from None
     else:

@@ -174,7 +174,7 @@ def objectness_command(
     typer.echo(
         f"{encoder}: Jaccard {result.jaccard:.2f} (void-buggy {result.jaccard_void_bug:.2f}), per-instance "
         f"{result.instance_jaccard:.2f} ({result.instance_jaccard_void_bug:.2f}) over {result.num_images} images, "
-        f"{result.map_kind} maps, mass {result.fraction}"
+        f"{'prototype' if result.map_kind == 'prototypes' else 'attention'} maps, mass {result.fraction}"
         + (f", K̄ {result.kbar:.2f}" if result.kbar is not None else "")
         + f"; {result.seconds:.1f} s, {result.images_per_s:.1f} img/s -> {out}"
     )

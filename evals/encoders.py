@@ -434,6 +434,8 @@ def _load_timm(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
     arch, sep, weights = rest.partition("@")
     if sep and not weights:
         raise EvalInputError(f"bad encoder spec {spec!r}: nothing after '@' (expected a local weights file)")
+    if weights and not Path(weights).is_file():
+        raise EvalInputError(f"weights file {weights} does not exist; pass an existing local file (nothing is downloaded)")
     model = _create_timm(arch, img_size, seed, spec)
     info: dict = {"init": "random", "seed": seed}
     if weights:

@@ -1,0 +1,103 @@
+"""Weighted k-NN over catalogs (webdataset shards + Parquet rows), DINO voting."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from typer.testing import CliRunner
+
+from evals.catalogs import CatalogImages, read_catalog
+from evals.cli import app
+from evals.encoders import load_encoder
+from evals.errors import EvalInputError
+from evals.knn import evaluate_knn, weighted_knn
+from test_evals_fixtures import separable_images, write_toy_catalog
+
+torch.set_num_threads(2)
+COLORS = [(200, 30, 30), (30, 200, 30), (30, 30, 200), (200, 200, 30), (30, 200, 200), (120, 120, 120)]
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    root = tmp_path_factory.mktemp("knn")
+    train = write_toy_catalog(root, *separable_images(4, COLORS, seed=0), name="toy-train")
+    test = write_toy_catalog(root, *separable_images(2, COLORS, seed=1), name="toy-test")
+    images, labels = separable_images(2, COLORS[:2], seed=2)
+    unlabelled = write_toy_catalog(root, images, [None] * len(images), name="toy-unlabelled")
+    return train, test, unlabelled
+
+
+def test_weights_follow_dino_voting():
+    # two neighbours of class 0 at similarity 0.5 lose to one of class 1 at 0.9: exp(0.9/T) > 2 exp(0.5/T)
+    train = F.normalize(torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), dim=1)
+    labels = torch.tensor([0, 0, 1])
+    test = F.normalize(torch.tensor([[0.5, 0.9]]), dim=1)  # closer to the class-1 direction
+    out = weighted_knn(train, labels, test, torch.tensor([1]), num_classes=2, k=3, temperature=0.07)
+    sims = (test @ train.t())[0]
+    assert 2 * math.exp(sims[0] / 0.07) < math.exp(sims[2] / 0.07)
+    assert out["predictions"].tolist() == [1] and out["top1"] == 100.0
+    # with a high temperature the vote is nearly a plain majority: class 0 wins
+    assert weighted_knn(train, labels, test, torch.tensor([1]), 2, k=3, temperature=100.0)["predictions"].tolist() == [0]
+
+
+def test_small_sets_and_k_clipping():
+    generator = torch.Generator().manual_seed(0)
+    train = F.normalize(torch.randn(7, 16, generator=generator), dim=1)
+    labels = torch.arange(7) % 3
+    test = train[:3] + 0.01  # 3 test images (< 100: DINO's chunking would divide by zero-size chunks)
+    out = weighted_knn(train, labels, F.normalize(test, dim=1), labels[:3], num_classes=3, k=20)
+    assert out["k"] == 7 and out["top5"] == 100.0  # top-5 over 3 classes is top-3
+    assert 0 <= out["top1"] <= 100
+    big = weighted_knn(train, labels, F.normalize(test, dim=1), labels[:3], num_classes=3, k=1)
+    assert big["top1"] == 100.0  # the nearest neighbour of a near-copy is itself
+
+
+def test_catalog_reader_reads_tar_members(toy):
+    train, _, _ = toy
+    rows = read_catalog(train, require_labels=True)
+    dataset = CatalogImages(rows, img_size=64)
+    index, image, label = dataset[7]
+    assert image.shape == (3, 64, 64) and image.dtype == torch.uint8 and label == -1  # no class map given
+    assert abs(image.float().mean(dim=(1, 2)) - torch.tensor(COLORS[1], dtype=torch.float)).max() < 10
+    subset = read_catalog(train, require_labels=True, where="label = 'n00000002'")
+    assert len(subset.ids) == 4 and set(subset.labels) == {"n00000002"}
+
+
+def test_separable_toy_catalog_reaches_100(toy):
+    train, test, _ = toy
+    encoder = load_encoder("timm:vit_tiny_patch16_224", img_size=64)
+    result = evaluate_knn(encoder, read_catalog(train, require_labels=True), read_catalog(test, require_labels=True),
+                          pool="mean", batch_size=16)  # the CLI test below covers pool="cls"
+    assert result.top1 == 100.0 and result.top5 == 100.0
+    assert (result.num_train, result.num_test, result.num_classes, result.k) == (24, 12, 6, 20)
+
+
+def test_catalog_errors(toy, tmp_path):
+    _, _, unlabelled = toy
+    with pytest.raises(EvalInputError, match="has no labels"):
+        read_catalog(unlabelled, require_labels=True)
+    with pytest.raises(EvalInputError, match="no catalog at"):
+        read_catalog(tmp_path)
+    with pytest.raises(EvalInputError, match="bad --where clause"):
+        read_catalog(unlabelled, where="no_such_column = 1")
+    with pytest.raises(EvalInputError, match="selects no images"):
+        read_catalog(unlabelled, where="label = 'zzz'")
+
+
+def test_knn_cli(toy, tmp_path):
+    train, test, unlabelled = toy
+    out = tmp_path / "knn.json"
+    args = ["knn", "-e", "timm:vit_tiny_patch16_224", "--train", str(train), "--test", str(test), "--img-size", "64",
+            "--method", "random-init", "--pretrain-dataset", "none", "--out", str(out)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    payload = json.loads(out.read_text())
+    records = {r["metric"]: r for r in payload["records"]}
+    assert records["top1"]["value"] == 100.0 and records["top1"]["task"] == "toy-test" and records["top1"]["k"] == 20
+    assert payload["details"]["num_classes"] == 6
+    bad = CliRunner().invoke(app, ["knn", "-e", "timm:vit_tiny_patch16_224", "--train", str(unlabelled), "--test", str(test)])
+    assert bad.exit_code == 2 and "has no labels" in bad.output and "Traceback" not in bad.output
