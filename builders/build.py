@@ -145,7 +145,7 @@ def enumerate_and_sample(recipe: Recipe, root: Path, seed: int, size: int | None
         chosen_by_component.append(chosen)
 
     same_file = bool(recipe.dedup.get("same_file", True))
-    unique, same_file_removed = dedup.merge_components(chosen_by_component, same_file)
+    unique, same_file_removed = dedup.merge_components(chosen_by_component, same_file, [s for _, s, _ in sources])
     del chosen_by_component
     if size is not None:
         if size > len(unique):

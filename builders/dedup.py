@@ -93,33 +93,48 @@ def removal(rec: Record, kept: Record, kind: str, distance: int | None = None) -
 
 # ------------------------------------------------------------------------------------ same file (planning)
 
-def merge_components(chosen: list[list[tuple[int, str, Record]]], same_file: bool = True):
+def merge_components(chosen: list[list[tuple[int, str, Record]]], same_file: bool = True,
+                     readers: list[Source] | None = None):
     """Union of the per-component samples, sorted by (rank, id), and the same-file removals as
     (rank, removal row).
 
     The same id from two components is one record (nothing to report). With `same_file`, a record
     reading a file that a record of another source from an earlier component already reads is removed
-    as its duplicate."""
+    as its duplicate. `readers` (the source of each component) limits the bookkeeping to what can
+    collide: ids only for a source named by two components, paths only for components whose sources
+    read the same top folder (`Source.reads_dirs`, default its own dirname; LVIS reads coco/)."""
     removed: list[tuple[int, dict]] = []
     if len(chosen) == 1:
         return list(chosen[0]), removed
-    by_id: dict[str, tuple[int, str, Record]] = {}
+    n = len(chosen)
+    if readers is None:
+        check_id = check_path = [True] * n
+    else:
+        names = [r.name for r in readers]
+        dirs = [set(getattr(r, "reads_dirs", None) or (r.dirname,)) for r in readers]
+        check_id = [names.count(names[i]) > 1 for i in range(n)]
+        check_path = [any(names[j] != names[i] and dirs[i] & dirs[j] for j in range(n)) for i in range(n)]
+    seen_ids: set[str] = set()
     by_path: dict[str, Record] = {}
-    for comp in chosen:
+    unique: list[tuple[int, str, Record]] = []
+    for comp, cid, cpath in zip(chosen, check_id, check_path):
+        if not cid and not (cpath and same_file):
+            unique += comp
+            continue
         for item in comp:
             rid, rec = item[1], item[2]
-            if rid in by_id:
-                continue
-            if same_file:
+            if cid:
+                if rid in seen_ids:
+                    continue
+                seen_ids.add(rid)
+            if cpath and same_file:
                 first = by_path.setdefault(rec.source_path, rec)
                 if first is not rec and first.source != rec.source:
                     removed.append((item[0], removal(rec, first, "same file")))
                     continue
-            by_id[rid] = item
-    del by_path
-    unique = list(by_id.values())
-    del by_id
-    unique.sort(key=itemgetter(0))
+            unique.append(item)
+    del by_path, seen_ids
+    unique.sort(key=itemgetter(0))  # Timsort merges the already sorted runs
     if any(unique[i][0] == unique[i + 1][0] for i in range(len(unique) - 1)):
         unique.sort(key=itemgetter(0, 1))
     return unique, removed

@@ -49,26 +49,23 @@ def select(records: Iterable[Record], seed: int, count: int | None,
     from_bytes = int.from_bytes
     offered = 0
 
-    def ranked_stream():
+    def counted():
         nonlocal offered
-        batch = 0
         for rec in records:
-            yield from_bytes(blake2b(rec.id.encode(), digest_size=8, key=key).digest(), "big"), rec.id, rec
-            batch += 1
-            if batch == 4096:
-                offered += batch
-                if on_listed:
-                    on_listed(batch)
-                batch = 0
-        offered += batch
-        if on_listed and batch:
-            on_listed(batch)
+            offered += 1
+            if on_listed and not offered & 4095:
+                on_listed(4096)
+            yield rec
 
+    stream = ((from_bytes(blake2b(rec.id.encode(), digest_size=8, key=key).digest(), "big"), rec.id, rec)
+              for rec in counted())
     if count is None:
-        out = list(ranked_stream())
+        out = list(stream)
         out.sort(key=itemgetter(0))
     else:
-        out = heapq.nsmallest(count, ranked_stream(), key=itemgetter(0))
+        out = heapq.nsmallest(count, stream, key=itemgetter(0))
+    if on_listed and offered & 4095:
+        on_listed(offered & 4095)
     ties = any(out[i][0] == out[i + 1][0] for i in range(len(out) - 1)) if len(out) > 1 else False
     if ties:
         out.sort(key=itemgetter(0, 1))

@@ -15,6 +15,7 @@ from pathlib import Path
 from .base import LayoutError
 
 IMAGE_EXTS = (".jpeg", ".jpg", ".png")
+_EXT_VARIANTS = tuple({v for e in IMAGE_EXTS for v in (e, e.upper(), e.capitalize(), e[:2].upper() + e[2:])})
 
 
 def listing_path(root: Path, options: dict, source: str) -> Path | None:
@@ -29,16 +30,16 @@ def listing_path(root: Path, options: dict, source: str) -> Path | None:
 
 
 def read_listing(path: Path, prefix: str) -> list[str]:
-    """Lines of the listing under `prefix/` (the split folder), with the prefix removed, sorted."""
+    """Lines of the listing under `prefix/` (the split folder), with the prefix removed, sorted.
+    (One read and list comprehensions: this is on the 4M-record planning path.)"""
     want = prefix.rstrip("/") + "/"
-    out = []
+    n = len(want)
     with open(path, encoding="utf-8") as f:
-        for line in f:
-            line = line.strip()
-            if line.startswith("./"):
-                line = line[2:]
-            if line.startswith(want) and line.lower().endswith(IMAGE_EXTS):
-                out.append(line[len(want):])
+        lines = f.read().splitlines()
+    if any(line.startswith("./") for line in lines[:100]):
+        lines = [line[2:] if line.startswith("./") else line for line in lines]
+    out = [line[n:].rstrip() for line in lines if line.startswith(want) and line.rstrip().endswith(_EXT_VARIANTS)]
+    del lines
     out.sort()
     return out
 

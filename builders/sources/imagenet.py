@@ -8,7 +8,6 @@ Options: `listing = "FILE"` reads the file names from a listing (paths relative 
 from __future__ import annotations
 
 import os
-import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -53,20 +52,21 @@ class ImageNet(Source):
         base = root / "train" if (root / "train").is_dir() else root / "val"
         return sorted(e.name for e in os.scandir(base) if e.is_dir())
 
-    def _files(self, root: Path, split: str, listed: list[str] | None) -> Iterator[tuple[str, str]]:
-        """(wnid, file name) of a split, sorted."""
+    def _files(self, root: Path, split: str, listed: list[str] | None) -> Iterator[tuple[str, str, str]]:
+        """(wnid, file stem, "<wnid>/<file name>") of a split, sorted."""
         if listed is not None:
+            wnids: dict[str, str] = {}
             for rel in listed:
                 wnid, _, fname = rel.partition("/")
                 if fname and "/" not in fname:
-                    yield sys.intern(wnid), fname
+                    yield wnids.setdefault(wnid, wnid), fname[:fname.rfind(".")], rel  # one str per class
             return
         split_dir = root / split
         for wnid in sorted(e.name for e in os.scandir(split_dir) if e.is_dir()):
             names = sorted(e.name for e in os.scandir(split_dir / wnid)
                            if e.name.lower().endswith(IMAGE_EXTS) and not _is_dir(e))
             for fname in names:
-                yield wnid, fname
+                yield wnid, fname.rsplit(".", 1)[0], f"{wnid}/{fname}"
 
     def records(self, root: Path, splits: Iterable[str]) -> Iterator[Record]:
         splits = list(splits)
@@ -83,12 +83,5 @@ class ImageNet(Source):
         for split in splits:
             prefix = f"{self.dirname}/{split}/"
             id_prefix = f"imagenet/{split}/"
-            for wnid, fname in self._files(root, split, listed.get(split) if listing else None):
-                yield Record(
-                    id=id_prefix + fname.rsplit(".", 1)[0],
-                    source="imagenet",
-                    source_split=split,
-                    source_path=f"{prefix}{wnid}/{fname}",
-                    label=wnid,
-                    label_index=index.get(wnid),
-                )
+            for wnid, stem, rel in self._files(root, split, listed.pop(split, None) if listing else None):
+                yield Record(id_prefix + stem, "imagenet", split, prefix + rel, wnid, index.get(wnid))

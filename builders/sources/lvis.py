@@ -47,6 +47,7 @@ class Lvis(Source):
     layout = ("lvis/lvis_v1_{train,val}.json (COCO-format), images read from coco/train2017 and "
               "coco/val2017 (by coco_url)")
     kind = "Scene"
+    reads_dirs = ("coco",)  # its records are COCO files: the merge checks them against coco's by path
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
         super().check(root, splits)

@@ -75,6 +75,7 @@ class OpenImages(Source):
             counts = count_boxes(files[0]) if files else None
             names = read_listing(listing, split) if listing else image_names(root / split)
             prefix = f"{self.dirname}/{split}/"
+            id_prefix = f"openimages/{split}/"
             for fname in names:
                 if "/" in fname:
                     continue
@@ -82,10 +83,4 @@ class OpenImages(Source):
                 n = counts.get(image_id) if counts is not None else None
                 if require and not n:
                     continue
-                yield Record(
-                    id=f"openimages/{split}/{image_id}",
-                    source="openimages",
-                    source_split=split,
-                    source_path=prefix + fname,
-                    num_objects=n,
-                )
+                yield Record(id_prefix + image_id, "openimages", split, prefix + fname, num_objects=n)
