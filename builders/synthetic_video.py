@@ -112,6 +112,7 @@ class VideoSpec:
     textured: bool = False
     crf: int = 18
     preset: str = "ultrafast"
+    encoder_threads: int = 1
     in_metadata: bool = True  # listed in ego4d.json (else the reader must probe it)
     meta_duration_s: float | None = None  # duration_sec written to ego4d.json (default: the true one)
     extra: dict = field(default_factory=dict)
@@ -142,7 +143,7 @@ def write_video(path: Path, spec: VideoSpec) -> None:
     stream.codec_context.gop_size = spec.gop
     stream.codec_context.options = {
         "bf": str(spec.bframes), "keyint_min": str(spec.gop), "sc_threshold": "0", "crf": str(spec.crf),
-        "preset": spec.preset, "threads": "1",
+        "preset": spec.preset, "threads": str(spec.encoder_threads),
     }
     if spec.rotation:
         stream.set_display_rotation(spec.rotation)

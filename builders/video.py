@@ -44,6 +44,10 @@ from .sources.base import Reject
 
 # How many packets the frame table is checked against when it comes from the container index.
 VERIFY_PACKETS = 64
+# Packets more than this many decode positions before the target's may have their non-reference frames
+# skipped: nothing references them, and a frame decoded that early is shown before the target (H.264
+# reorders at most 16 frames), so it can be neither the target nor a later one.
+REORDER_GUARD = 16
 
 
 # ------------------------------------------------------------------------------------------ table
@@ -351,7 +355,8 @@ class ExtractStats:
     videos: int = 0
     targets: int = 0
     frames_kept: int = 0
-    packets_decoded: int = 0  # packets sent to the decoder = frames decoded
+    packets_sent: int = 0  # packets sent to the decoder
+    frames_decoded: int = 0  # of those, decoded (the rest: non-reference frames the decoder skipped)
     seeks: int = 0
     seeks_landed_early: int = 0  # the demuxer put us on an earlier keyframe than asked (costs frames)
     decode_errors: int = 0
@@ -362,7 +367,7 @@ class ExtractStats:
 
     @property
     def decoded_per_kept(self) -> float:
-        return self.packets_decoded / self.frames_kept if self.frames_kept else float("nan")
+        return self.frames_decoded / self.frames_kept if self.frames_kept else float("nan")
 
 
 @dataclass(frozen=True)
@@ -423,6 +428,9 @@ class _Decoder:
         # it outputs the rest of the GOP built on garbage, unflagged.
         self.damaged: list[tuple[float, float]] = []
         self.start_key_pts: float = -math.inf  # pts of the keyframe decoding started from
+        self.skip_before = -1  # decode position below which non-reference frames are skipped
+        self.skipping = False
+        self.sent_skippable: set[int] = set()
 
     def pos_of_dts(self, dts: int | None) -> int | None:
         """Decode position of the packet with this dts."""
@@ -458,6 +466,7 @@ class _Decoder:
             if landed is not None and landed <= want:
                 break
         self.buffer.clear()
+        self.sent_skippable.clear()
         self.last_out_pts = None
         self.start_key_pts = int(t.key_pts[key])
         self.eof = first is None or not first.size
@@ -480,9 +489,18 @@ class _Decoder:
             self.eof = True
             return False
         if packet.size:
-            self.stats.packets_decoded += 1
+            self.stats.packets_sent += 1
             pos = self.pos_of_dts(packet.dts)
-            self.next_pos = (pos if pos is not None else self.next_pos) + 1
+            pos = pos if pos is not None else self.next_pos
+            self.next_pos = pos + 1
+            skip = pos < self.skip_before
+            if skip != self.skipping:
+                self.stream.codec_context.skip_frame = "NONREF" if skip else "DEFAULT"
+                self.skipping = skip
+            if skip:
+                self.sent_skippable.add(pos)  # counted as decoded only if a frame comes out of it
+            else:
+                self.stats.frames_decoded += 1
         try:
             frames = self.stream.decode(packet)
         except Exception as exc:  # av.FFmpegError subclasses: keep going, the frame is lost
@@ -490,9 +508,18 @@ class _Decoder:
             self.last_error = str(exc)[:200]
             self._damage_gop(self.next_pos - 1)
             frames = []
+        self._take(frames)
+        return True
+
+    def _take(self, frames) -> None:
         for frame in frames:
             if frame.pts is None:
                 continue
+            if self.sent_skippable:
+                i = int(np.searchsorted(self.table.pts, frame.pts))
+                if i < len(self.table.pts) and int(self.table.decode_pos[i]) in self.sent_skippable:
+                    self.sent_skippable.discard(int(self.table.decode_pos[i]))
+                    self.stats.frames_decoded += 1  # a reference frame: decoded despite skip_frame
             if frame.is_corrupt and frame.pts >= self.start_key_pts:
                 # (leading frames of an open GOP, before the keyframe we started at, are expected to be
                 # broken after a seek and say nothing about the file)
@@ -503,7 +530,6 @@ class _Decoder:
                 raise TableMismatch(f"decoded a frame with pts {frame.pts} that the table does not list")
             self.last_out_pts = frame.pts
             self.buffer.append(frame)
-        return True
 
     def _damage_gop(self, decode_pos: int) -> None:
         keys = self.table.key_decode_pos
@@ -517,18 +543,35 @@ class _Decoder:
             return Reject("undecodable frame", f"frame {j} is in a GOP that did not decode cleanly: {self.last_error}")
         return None
 
-    def frame(self, j: int):
-        """The decoded frame with index j, or a Reject."""
+    def _drain(self) -> None:
+        """Make the decoder output every frame it holds (no more packets until the next seek). Saves
+        the reorder delay (the B-frame packets a decoder needs before it outputs a frame) when the
+        next target is reached by seeking anyway."""
+        try:
+            frames = self.stream.decode(None)
+        except Exception as exc:
+            self.stats.decode_errors += 1
+            self.last_error = str(exc)[:200]
+            frames = []
+        self.eof = True
+        self._take(frames)
+
+    def frame(self, j: int, drain: bool = False):
+        """The decoded frame with index j, or a Reject. drain: the caller will seek after this frame
+        (or needs no more from this video), so the decoder may be drained as soon as j's packet is in."""
         t = self.table
         want = int(t.pts[j])
         known_bad = self._damaged(j, want)
         if known_bad:
             return known_bad
-        key = t.keyframe_for(j)
-        behind = self.last_out_pts is not None and self.last_out_pts >= want and \
-            not any(f.pts == want for f in self.buffer)
-        if self.packets is None or behind or self.eof or int(t.key_decode_pos[key]) > self.next_pos:
-            self._seek_to(key)
+        while self.buffer and self.buffer[0].pts < want:
+            self.buffer.popleft()
+        self.skip_before = int(t.decode_pos[j]) - REORDER_GUARD
+        if not (self.buffer and self.buffer[0].pts == want):
+            key = t.keyframe_for(j)
+            behind = self.last_out_pts is not None and self.last_out_pts >= want
+            if self.packets is None or behind or self.eof or int(t.key_decode_pos[key]) > self.next_pos:
+                self._seek_to(key)
         while True:
             while self.buffer and self.buffer[0].pts < want:
                 self.buffer.popleft()
@@ -540,9 +583,24 @@ class _Decoder:
                     return self._damaged(j, want) or frame
                 return Reject("undecodable frame", f"frame {j} (pts {want}) was not produced by the decoder"
                               + (f": {self.last_error}" if self.last_error else ""))
+            if drain and not self.eof and self.next_pos > int(t.decode_pos[j]):
+                self._drain()
+                continue
             if not self._decode_next():
                 return Reject("undecodable frame", f"decoding ended before frame {j} (pts {want})"
                               + (f": {self.last_error}" if self.last_error else ""))
+
+
+def _seeks_after(table: FrameTable, j: int, later: Sequence[Fraction], file_size: int) -> bool:
+    """True when no later target is reached by decoding forward from frame j's packet: the next
+    distinct target frame's keyframe comes after it (or there is none)."""
+    for t in later:
+        j2 = table.frame_at(t)
+        if j2 is None or table.truncated(j2, file_size):
+            continue  # these are rejected without decoding
+        if j2 != j:
+            return int(table.key_decode_pos[table.keyframe_for(j2)]) > int(table.decode_pos[j]) + 1
+    return True
 
 
 def extract_frames(path: Path, targets_s: Sequence[Fraction], *, stats: ExtractStats | None = None,
@@ -594,6 +652,8 @@ def extract_frames(path: Path, targets_s: Sequence[Fraction], *, stats: ExtractS
         while i < len(targets):
             t = targets[i]
             j = table.frame_at(t)
+            if j is not None and not table.truncated(j, file_size):
+                drain = _seeks_after(table, j, targets[i + 1:], file_size)
             if j is None:
                 last = table.time_s(len(table) - 1)
                 yield TakenFrame(t, reject=Reject("past the last frame",
@@ -603,7 +663,7 @@ def extract_frames(path: Path, targets_s: Sequence[Fraction], *, stats: ExtractS
                                                   f"frame {j} lies past the end of {path.name} ({file_size} bytes)"))
             else:
                 try:
-                    got = decoder.frame(j)
+                    got = decoder.frame(j, drain)
                 except TableMismatch:
                     # Never seen on real files; if it happens, the demuxer's own view wins.
                     stats.table_mismatches += 1

@@ -129,7 +129,9 @@ def test_every_extracted_frame_is_the_one_the_rule_asks_for(ego_root, uid, table
     every_5s = [Fraction(ms, 1000) for ms in candidate_times_ms(spec.duration_s, 5000)]
     sparse = sorted({Fraction(rng.randrange(0, duration_ms + 2000), 1000) for _ in range(25)})
     exact_frames = [Fraction(round(t * TICKS), TICKS) for t in spec.times[::37]]  # t == a frame's time
-    for targets in (every_5s, sparse, exact_frames):
+    # neighbours: consecutive frames and small gaps, inside the reorder window of B-frames
+    dense = [Fraction(round(spec.times[i] * TICKS), TICKS) for i in (100, 101, 102, 103, 105, 108, 124, 141, 142)]
+    for targets in (every_5s, sparse, exact_frames, dense):
         stats = ExtractStats()
         results = list(extract_frames(video_path(ego_root, uid), targets, stats=stats, table_source=table_source))
         assert [r.target_s for r in results] == sorted(set(targets))
@@ -176,17 +178,17 @@ def test_decodes_only_what_the_targets_need(ego_root, uid, gop):
     for r in extract_frames(path, targets, stats=stats):
         j = r.frame_index
         key_frame_index = int(np.searchsorted(table.pts, table.key_pts[table.keyframe_for(j)]))
-        spent = stats.packets_decoded - before
+        spent = stats.frames_decoded - before
         assert spent <= (j - key_frame_index + 1) + spec.bframes + 1, (float(r.target_s), spent)
-        before = stats.packets_decoded
+        before = stats.frames_decoded
     every_5s = [Fraction(ms, 1000) for ms in candidate_times_ms(spec.duration_s, 5000)]
     stats = ExtractStats()
     assert all(r.reject is None for r in extract_frames(path, every_5s, stats=stats))
     total = len(spec.times)
     if gop == 30:  # every target is a keyframe: one frame decoded per frame kept
-        assert stats.packets_decoded <= stats.frames_kept * (1 + spec.bframes)
+        assert stats.frames_decoded <= stats.frames_kept * (1 + spec.bframes)
     else:  # 250-frame GOPs: at most one GOP's worth per target, far below decoding everything
-        assert stats.packets_decoded < total * 0.8
+        assert stats.frames_decoded < total * 0.8
 
 
 def test_truncated_video_keeps_the_frames_that_decode(ego_root):

@@ -71,6 +71,7 @@ class Ego4D(Source):
     layout = "ego4d/ego4d.json (Ego4D metadata) and ego4d/{v1,v2}/full_scale/<video_uid>.mp4"
     kind = "Ego"
     known_options = ("frame_interval_s",)
+    extract_stats = None  # builders.video.ExtractStats of this reader's load() calls, summed (benchmarks read it)
 
     # ---------------------------------------------------------------------------------- options
 
@@ -166,15 +167,17 @@ class Ego4D(Source):
     def load(self, root: Path, records: list[Record]) -> Iterator[tuple[Record, Payload]]:
         """Per video (in order of first appearance), its chosen frames in time order: one open and
         one pass over the video per shard."""
-        from ..video import extract_frames
+        from ..video import ExtractStats, extract_frames
 
+        if self.extract_stats is None:
+            self.extract_stats = ExtractStats()
         data_root = root.parent
         by_video: dict[str, list[Record]] = {}
         for rec in records:
             by_video.setdefault(rec.source_path, []).append(rec)
         for source_path, recs in by_video.items():
             wanted = {target_of(r): r for r in recs}
-            for taken in extract_frames(data_root / source_path, list(wanted)):
+            for taken in extract_frames(data_root / source_path, list(wanted), stats=self.extract_stats):
                 rec = wanted[taken.target_s]
                 if taken.reject is not None:
                     yield rec, taken.reject
