@@ -11,6 +11,7 @@ Runs the same under `torchrun --nproc_per_node N [--nnodes ...] -m slotmim ...`.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -85,7 +86,7 @@ def run_train(argv: list[str]) -> int:
         print(f"{PROG}: no --preset given; using {cfg.preset} for {catalog.num_rows:,} images in {catalog.name}", file=sys.stderr)
     out = args.out or Path("runs") / f"{cfg.preset}-{catalog.name}"
     summary = train(cfg, str(catalog.path), out, resume=args.resume, stop_at=args.stop_at)
-    if summary:
+    if summary and os.environ.get("RANK", "0") == "0":
         print(f"{PROG}: step {summary['step']} loss {summary['loss']:.4f} -> {out / 'checkpoints' / 'last.pt'}")
     return 0
 

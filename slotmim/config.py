@@ -176,7 +176,7 @@ def _set_field(section: Any, name: str, value: Any, where: str) -> None:
     elif isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
     elif current is not None and value is not None and not isinstance(value, type(current)):
-        raise SlotMIMError(f"{where}: {name} must be a {type(current).__name__}, got {value!r}")
+        raise SlotMIMError(f"{where}: {name} must be {type(current).__name__}, got {value!r}")
     setattr(section, name, value)
 
 

@@ -284,6 +284,11 @@ class SlotMIM(nn.Module):
                 queries[: len(query_1)], keys_2, positive_12, cfg.slot_temp, cfg.slot_scale_2tau
             ) + slot_contrastive_loss(queries[len(query_1):], keys_1, positive_21, cfg.slot_temp, cfg.slot_scale_2tau)
 
+        if cfg.use_slot:  # how many teacher slots served as keys, here and over all ranks
+            stats = {"slot_keys_local": torch.tensor(float(present.sum()), device=s_scores.device),
+                     "slot_keys_global": torch.tensor(float(len(keys_1) + len(keys_2)), device=s_scores.device)}
+        else:
+            stats = {}
         total = cfg.within_weight * parts["within"] + cfg.cross_weight * parts["cross"] + cfg.slot_weight * parts["slot"]
         with torch.no_grad():
             batch_center = distributed.all_reduce_mean(t_scores.mean(dim=(0, 1)))
@@ -294,6 +299,7 @@ class SlotMIM(nn.Module):
             "loss_slot": parts["slot"].detach(),
             "slots_per_image": present.sum(dim=1).float().mean(),
             "batch_center": batch_center,
+            **stats,
         }
 
     def _assign(self, scores: torch.Tensor, teacher_temp: float) -> torch.Tensor:

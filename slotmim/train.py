@@ -238,7 +238,8 @@ def _step(model: SlotMIM, student: nn.Module, optimizer, scaler, schedules: Sche
     if finite:
         state.kbar.add(stats[4])
     state.step += 1
-    return {
+    keys = {k: float(out[k]) for k in ("slot_keys_local", "slot_keys_global") if k in out}
+    return {**keys,
         "step": state.step, "loss": stats[0], "loss_within": stats[1], "loss_cross": stats[2], "loss_slot": stats[3],
         "slots_per_image": stats[4], "kbar": state.kbar.value, "lr": lr, "weight_decay": wd, "momentum": momentum,
         "teacher_temp": teacher_temp, "grad_norm": grad_norm, "skipped_steps": state.skipped_steps,

@@ -1,0 +1,107 @@
+"""The catalog-driven loader: resolution and errors, equal steps per rank, corrupt samples, exact resume."""
+
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from slotmim.config import load_preset
+from slotmim.data import StreamPlan, make_loader, open_catalog, resolve_catalog, steps_per_epoch
+from slotmim.errors import SlotMIMError
+from test_slotmim_fixtures import demo_catalog, tiny_catalog, write_catalog  # noqa: F401
+
+torch.set_num_threads(1)
+
+
+def _cfg(batch_size=8):
+    cfg = load_preset("cpu-smoke")
+    cfg.train.batch_size = batch_size
+    cfg.train.shuffle_buffer = 16
+    return cfg
+
+
+def test_resolve_catalog_by_path_folder_and_recipe_name(tiny_catalog, monkeypatch):
+    assert resolve_catalog(tiny_catalog) == tiny_catalog
+    assert resolve_catalog(tiny_catalog.parent) == tiny_catalog
+    monkeypatch.setenv("SLOTMIM_CATALOGS", str(tiny_catalog.parent.parent))
+    assert resolve_catalog("tiny") == tiny_catalog
+
+
+def test_missing_catalog_is_a_one_line_error(tmp_path, monkeypatch):
+    monkeypatch.setenv("SLOTMIM_CATALOGS", str(tmp_path))
+    with pytest.raises(SlotMIMError, match="catalog nope not found.*builders build nope"):
+        resolve_catalog("nope")
+
+
+def test_empty_and_broken_catalogs_are_errors(tmp_path, tiny_catalog):
+    table = pq.read_table(tiny_catalog)
+    (tmp_path / "empty").mkdir()
+    pq.write_table(table.slice(0, 0), tmp_path / "empty" / "catalog.parquet")
+    with pytest.raises(SlotMIMError, match="no rows"):
+        open_catalog(tmp_path / "empty")
+    (tmp_path / "noshards").mkdir()
+    pq.write_table(table, tmp_path / "noshards" / "catalog.parquet")
+    with pytest.raises(SlotMIMError, match="4 of 4 shards missing"):
+        open_catalog(tmp_path / "noshards")
+    (tmp_path / "junk.parquet").write_text("not parquet")
+    with pytest.raises(SlotMIMError, match="could not be read"):
+        open_catalog(tmp_path / "junk.parquet")
+    with pytest.raises(SlotMIMError, match="fewer than one global batch"):
+        steps_per_epoch(open_catalog(tiny_catalog), 64)
+
+
+def test_catalog_shards_come_from_the_catalog(demo_catalog):
+    catalog = open_catalog(demo_catalog)
+    assert catalog.num_rows == sum(n for _, n in catalog.shards) == pq.read_metadata(demo_catalog).num_rows
+    assert len(catalog.shards) > 1
+
+
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_every_rank_gets_the_same_number_of_full_batches(tiny_catalog, num_workers):
+    cfg = _cfg(batch_size=6)
+    catalog = open_catalog(tiny_catalog)
+    world = 3  # 4 shards over 3 ranks (x workers): some streams must resample
+    per_rank = []
+    for rank in range(world):
+        batches = list(make_loader(catalog, cfg, rank, world, StreamPlan(epoch=0), num_workers=num_workers))
+        per_rank.append(len(batches))
+        steps = [int(b["step"]) for b in batches]
+        assert steps == list(range(len(batches)))  # DataLoader order is step order
+        for b in batches:
+            assert b["view1"].shape == (2, 3, 64, 64)
+            assert b["view1"].dtype == torch.uint8 and b["mask1"].shape[1:] == (8, 8)
+    assert per_rank == [steps_per_epoch(catalog, 6)] * world == [6] * world
+
+
+def test_corrupt_samples_are_skipped_and_counted(tiny_catalog):
+    cfg = _cfg(batch_size=8)
+    catalog = open_catalog(tiny_catalog)
+    batches = list(make_loader(catalog, cfg, 0, 1, StreamPlan(epoch=0), num_workers=0))
+    # 40 rows = 5 full batches; the two truncated JPEGs were read, skipped and counted
+    assert len(batches) == 5 and all(b["view1"].shape[0] == 8 for b in batches)
+    assert int(batches[-1]["corrupt"]) >= 2
+    assert int(batches[-1]["cursor"]) == 40 + int(batches[-1]["corrupt"])
+
+
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_stream_resumes_exactly(tiny_catalog, num_workers):
+    cfg = _cfg(batch_size=4)
+    catalog = open_catalog(tiny_catalog)
+    full = list(make_loader(catalog, cfg, 0, 1, StreamPlan(epoch=1), num_workers=num_workers))
+    resume_at = 5
+    cursors, corrupt = {}, {}
+    for b in full[:resume_at]:
+        cursors[int(b["role"])] = int(b["cursor"])
+        corrupt[int(b["role"])] = int(b["corrupt"])
+    rest = list(make_loader(catalog, cfg, 0, 1, StreamPlan(1, resume_at, cursors, corrupt), num_workers=num_workers))
+    assert [int(b["step"]) for b in rest] == list(range(resume_at, len(full)))
+    for a, b in zip(full[resume_at:], rest):
+        for key in ("view1", "view2", "mask1", "mask2", "crop1", "crop2", "flip1", "flip2", "cursor", "corrupt"):
+            assert torch.equal(a[key], b[key]), key
+
+
+def test_epochs_differ(tiny_catalog):
+    cfg = _cfg(batch_size=8)
+    catalog = open_catalog(tiny_catalog)
+    e0 = next(iter(make_loader(catalog, cfg, 0, 1, StreamPlan(epoch=0), num_workers=0)))
+    e1 = next(iter(make_loader(catalog, cfg, 0, 1, StreamPlan(epoch=1), num_workers=0)))
+    assert not torch.equal(e0["view1"], e1["view1"])

@@ -1,0 +1,141 @@
+"""End to end: the loss falls on the demo catalog, resume is exact, torchrun with 2 gloo processes
+gathers slot negatives, the export loads in plain timm, and bad input gives one-line errors."""
+
+import json
+import subprocess
+
+import pytest
+import timm
+import torch
+
+from slotmim.checkpoint import create_timm_backbone, export_teacher, load_teacher
+from slotmim.cli import main
+from test_slotmim_fixtures import BIN, SUBPROCESS_ENV, TINY, demo_catalog, tiny_catalog  # noqa: F401
+
+torch.set_num_threads(1)
+
+
+def _metrics(run):
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny_catalog, tmp_path_factory):
+    """8 steps of the tiny model over the tiny catalog (crosses an epoch boundary at step 5)."""
+    out = tmp_path_factory.mktemp("runs") / "full"
+    assert main(["--catalog", str(tiny_catalog), *TINY, "--batch-size", "8", "--max-steps", "8", "--out", str(out)]) == 0
+    return out
+
+
+def test_loss_falls_on_the_demo_catalog(demo_catalog, tmp_path):
+    out = tmp_path / "smoke"
+    # cpu-smoke with 2 blocks instead of 12 to fit the test budget; 3 epochs of 11 steps
+    args = ["--catalog", str(demo_catalog), "--preset", "cpu-smoke", "--set", "model.depth=2", "--max-steps", "33",
+            "--out", str(out)]
+    assert main(args) == 0
+    losses = [r["loss"] for r in _metrics(out)]
+    assert len(losses) == 33
+    first, last = sum(losses[:4]) / 4, sum(losses[-8:]) / 8
+    assert last < first - 1.0, (first, last)
+    record = _metrics(out)[-1]
+    for key in ("loss_within", "loss_cross", "loss_slot", "lr", "weight_decay", "momentum", "teacher_temp", "kbar",
+                "grad_norm", "images_per_s", "memory_gb", "skipped_steps", "corrupt_samples"):
+        assert key in record
+    assert 1 <= record["kbar"] <= 64
+    assert list((out / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_two_n_steps_equal_n_plus_resume_plus_n(tiny_catalog, tiny_run, tmp_path):
+    out = tmp_path / "split"
+    common = ["--catalog", str(tiny_catalog), *TINY, "--batch-size", "8", "--max-steps", "8", "--out", str(out)]
+    assert main(common + ["--stop-at", "4"]) == 0
+    assert torch.load(out / "checkpoints" / "last.pt", weights_only=False)["step"] == 4
+    assert main(common + ["--resume"]) == 0
+    full = torch.load(tiny_run / "checkpoints" / "last.pt", weights_only=False)
+    split = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert full["step"] == split["step"] == 8
+    for key, value in full["model"].items():
+        assert torch.equal(value, split["model"][key]), key
+    for a, b in zip(_metrics(tiny_run), _metrics(out)):
+        assert a["step"] == b["step"] and a["loss"] == b["loss"] and a["corrupt_samples"] == b["corrupt_samples"]
+
+
+def test_export_loads_in_timm_with_identical_features(tiny_run, tmp_path):
+    ckpt = tiny_run / "checkpoints" / "last.pt"
+    target = tmp_path / "teacher.safetensors"
+    assert main(["export", str(ckpt), str(target)]) == 0
+    from safetensors import safe_open
+
+    with safe_open(str(target), framework="pt") as f:
+        meta = f.metadata()
+    model = timm.create_model(meta["timm_model"], pretrained=False, num_classes=0, **json.loads(meta["timm_kwargs"]))
+    from safetensors.torch import load_file
+
+    model.load_state_dict(load_file(str(target)))
+    model.eval()
+    teacher = load_teacher(ckpt)
+    images = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        assert torch.equal(model.forward_features(images), teacher.backbone.forward_features(images))
+        assert torch.equal(create_timm_backbone(target).forward_features(images), teacher.backbone.forward_features(images))
+        exported = load_teacher(target)
+        assert torch.equal(exported.prototype_scores(images), teacher.prototype_scores(images))
+    scores = teacher.prototype_scores(images)
+    assert scores.shape == (2, teacher.num_prototypes, 8, 8)
+    assert teacher.patch_size == 8 and teacher.embed_dim == 192 and not teacher.training
+    assert torch.allclose(teacher.prototypes.norm(dim=1), torch.ones(teacher.num_prototypes))
+    assert float(scores.abs().max()) <= 1.0 + 1e-5
+
+
+def test_export_of_a_bad_file_is_an_error(tmp_path):
+    export_target = tmp_path / "x.safetensors"
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(Exception, match="could not be read"):
+        export_teacher(tmp_path / "bad.pt", export_target)
+
+
+def test_torchrun_two_gloo_processes_gather_slot_negatives(tiny_catalog, tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [str(BIN / "torchrun"), "--standalone", "--nproc_per_node", "2", "-m", "slotmim",
+           "--catalog", str(tiny_catalog), *TINY, "--batch-size", "8", "--max-steps", "3", "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=SUBPROCESS_ENV, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    records = _metrics(out)
+    assert [r["step"] for r in records] == [1, 2, 3]
+    for r in records:
+        # each rank holds 4 images; its keys are ~half of the gathered ones
+        assert r["slot_keys_global"] > r["slot_keys_local"] > 0
+    assert "batch 8 on 2 x cpu" in proc.stdout
+    ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert ckpt["world_size"] == 2 and len(ckpt["ranks"]) == 2
+
+
+def _cli(*args, env=None):
+    return subprocess.run([str(BIN / "slotmim-train"), *args], capture_output=True, text=True,
+                          env=env or SUBPROCESS_ENV, timeout=120)
+
+
+def test_bad_input_gives_one_line_errors(tiny_catalog, tiny_run, tmp_path, capsys):
+    cases = [
+        (["--catalog", str(tmp_path / "missing")], "not found"),
+        (["--catalog", str(tiny_catalog), "--preset", "nope"], "unknown preset 'nope'"),
+        (["--catalog", str(tiny_catalog), *TINY, "--set", "model.nope=1"], "unknown key 'nope'"),
+        (["--catalog", str(tiny_catalog), *TINY, "--out", str(tmp_path / "fresh"), "--resume"], "no checkpoint"),
+        (["--catalog", str(tiny_catalog), *TINY, "--out", str(tiny_run)], "already holds a run"),
+        (["--catalog", str(tiny_catalog), *TINY, "--batch-size", "8", "--out", str(tiny_run), "--resume", "--set", "loss.slot_temp=0.3"],
+         "used other settings (loss.slot_temp)"),
+        (["--catalog", str(tiny_catalog), *TINY, "--batch-size", "64"], "fewer than one global batch"),
+        (["export", str(tmp_path / "none.pt"), str(tmp_path / "o.safetensors")], "does not exist"),
+    ]
+    for args, message in cases:
+        assert main(args) == 2, args
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0], (args, lines)
+    # and through the installed console script: exit status 2, one line, no traceback
+    proc = _cli("--catalog", str(tmp_path / "missing"))
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+
+
+def test_help_lists_presets():
+    proc = _cli("--help")
+    assert proc.returncode == 0 and "cpu-smoke" in proc.stdout and "export" in proc.stdout
