@@ -175,12 +175,18 @@ class Encoder(nn.Module):
 
     @torch.inference_mode()
     def last_attention(self, images: torch.Tensor) -> torch.Tensor:
-        """CLS -> patch attention of the last block, B×heads×N (rows sum to <= 1: prefix columns dropped)."""
-        return self.tokens_and_attention(images)[1]
+        """CLS -> patch attention of the last block, B×heads×N (rows sum to <= 1: prefix columns dropped).
+
+        The forward stops at the last block's attention input, so its MLP and the final norm are not computed.
+        """
+        return self._attention_pass(images, want_tokens=False)[1]
 
     @torch.inference_mode()
     def tokens_and_attention(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(tokens, attention) from a single forward pass."""
+        return self._attention_pass(images, want_tokens=True)
+
+    def _attention_pass(self, images: torch.Tensor, want_tokens: bool):
         self.require_attention()
         x = self.normalize(images)
         last_attn_module = self.backbone.blocks[-1].attn
@@ -188,10 +194,15 @@ class Encoder(nn.Module):
 
         def grab_input(_module, args):
             captured["x"] = args[0]
+            if not want_tokens:
+                raise _StopForward
 
         handle = last_attn_module.register_forward_pre_hook(grab_input)
+        tokens = None
         try:
             tokens = self._tokens(x)
+        except _StopForward:
+            pass
         finally:
             handle.remove()
         attention = _cls_attention(last_attn_module, captured["x"], self.num_prefix_tokens)
@@ -260,6 +271,10 @@ class Encoder(nn.Module):
                 f"encoder {self.spec} ({self.arch}) has no CLS self-attention in its last block; attention maps "
                 "need a timm VisionTransformer with a CLS token"
             )
+
+
+class _StopForward(Exception):
+    """Raised by a hook to end a forward pass early (the rest of the network is not needed)."""
 
 
 def _cls_attention(attn: nn.Module, x: torch.Tensor, num_prefix_tokens: int) -> torch.Tensor:
