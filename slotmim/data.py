@@ -214,6 +214,8 @@ class TwoViewStream(IterableDataset):
             "crop2": torch.tensor([it.crops[1] for it in items], dtype=torch.float32),
             "flip1": torch.tensor([it.flips[0] for it in items]),
             "flip2": torch.tensor([it.flips[1] for it in items]),
+            "photometric1": torch.tensor([it.photometric[0] for it in items], dtype=torch.float32),
+            "photometric2": torch.tensor([it.photometric[1] for it in items], dtype=torch.float32),
             "step": torch.tensor(step),
             "role": torch.tensor(role),
             "cursor": torch.tensor(cursor),

@@ -16,7 +16,7 @@ import torch
 import torch.nn as nn
 from torch.nn.parallel import DistributedDataParallel
 
-from slotmim import distributed
+from slotmim import distributed, photometric
 from slotmim.checkpoint import CHECKPOINT_FORMAT, read_checkpoint, rng_state, save_atomic, set_rng_state
 from slotmim.config import Config
 from slotmim.data import StreamPlan, make_loader, open_catalog, steps_per_epoch
@@ -70,10 +70,13 @@ def clip_gradients(params: list[torch.Tensor], max_norm: float, per_param: bool)
 
 
 def to_views(batch: dict[str, torch.Tensor], device: torch.device) -> Views:
-    images = torch.cat([batch["view1"], batch["view2"]]).to(device, non_blocking=True)
-    mean = torch.tensor(IMAGENET_MEAN, device=device).view(1, 3, 1, 1) * 255
-    std = torch.tensor(IMAGENET_STD, device=device).view(1, 3, 1, 1) * 255
-    images = (images.float() - mean) / std
+    """Loader batch -> device tensors: photometric augmentation, then ImageNet normalisation."""
+    images = torch.cat([batch["view1"], batch["view2"]]).to(device, non_blocking=True).float() / 255
+    params = torch.cat([batch["photometric1"], batch["photometric2"]]).to(device)
+    images = photometric.apply(images, params)
+    mean = torch.tensor(IMAGENET_MEAN, device=device).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=device).view(1, 3, 1, 1)
+    images = (images - mean) / std
     masks = torch.cat([batch["mask1"], batch["mask2"]]).to(device) if "mask1" in batch else None
     crops = torch.cat([batch["crop1"], batch["crop2"]]).to(device)
     flips = torch.cat([batch["flip1"], batch["flip2"]]).to(device)
@@ -135,11 +138,7 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
     student: nn.Module = model.student
     if world > 1:
         student = DistributedDataParallel(model.student, device_ids=[device.index] if device.type == "cuda" else None)
-    groups = param_groups(model.student)
-    optimizer = torch.optim.AdamW(groups, lr=0.0, betas=cfg.optim.betas)
-    scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda" and cfg.train.precision == "fp16")
-    trainable = [p for p in model.student.parameters() if p.requires_grad]
-    prototype_params = list(model.student.prototype_layer.parameters())
+    optimizer, scaler = build_optimizer(model, cfg, device)
 
     state = TrainState(num_workers=cfg.train.num_workers, world_size=world)
     # per-rank randomness (drop-path); restored exactly on resume
@@ -180,8 +179,7 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
             timer = StepTimer()
             for batch in make_loader(catalog, cfg, rank, world, plan):
                 data_s = timer.lap()
-                record = _step(model, student, optimizer, scaler, schedules, state, batch, device, cfg,
-                               trainable, prototype_params)
+                record = train_step(model, student, optimizer, scaler, schedules, state, batch, device, cfg)
                 step_s = data_s + timer.lap()
                 record.update(epoch=state.step / spe, images_per_s=cfg.train.batch_size / max(step_s, 1e-9),
                               data_s=data_s, memory_gb=memory_gb(device),
@@ -197,9 +195,18 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
     return record
 
 
-def _step(model: SlotMIM, student: nn.Module, optimizer, scaler, schedules: Schedules, state: TrainState,
-          batch: dict[str, torch.Tensor], device: torch.device, cfg: Config, trainable, prototype_params) -> dict[str, Any]:
+def build_optimizer(model: SlotMIM, cfg: Config, device: torch.device):
+    """AdamW over the student (lr and wd are set every step) and the fp16 grad scaler (off otherwise)."""
+    optimizer = torch.optim.AdamW(param_groups(model.student), lr=0.0, betas=cfg.optim.betas)
+    scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda" and cfg.train.precision == "fp16")
+    return optimizer, scaler
+
+
+def train_step(model: SlotMIM, student: nn.Module, optimizer, scaler, schedules: Schedules, state: TrainState,
+               batch: dict[str, torch.Tensor], device: torch.device, cfg: Config) -> dict[str, Any]:
+    """One optimisation step on one batch from the loader; updates `state` and returns the step's metrics."""
     step = state.step
+    trainable = [p for p in model.student.parameters() if p.requires_grad]
     lr, wd = schedules.lr(step), schedules.weight_decay_at(step)
     for group in optimizer.param_groups:
         group["lr"] = lr
@@ -223,7 +230,7 @@ def _step(model: SlotMIM, student: nn.Module, optimizer, scaler, schedules: Sche
         scaler.unscale_(optimizer)
         grad_norm = clip_gradients(trainable, cfg.optim.clip_grad, cfg.optim.clip_per_param)
         if schedules.prototypes_frozen(step):
-            for p in prototype_params:
+            for p in model.student.prototype_layer.parameters():
                 p.grad = None
         scaler.step(optimizer)
         scaler.update()

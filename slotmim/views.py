@@ -1,10 +1,11 @@
-"""Two overlapping augmented views per image, with their crop boxes and flips tracked.
+"""Two overlapping views per image, with their crop boxes and flips tracked.
 
 iBOT's global-crop pipeline without multi-crop (appendix A.1): RandomResizedCrop(scale 0.08-1,
-ratio 3/4-4/3, bicubic), horizontal flip, colour jitter (0.4, 0.4, 0.2, 0.1) with p=0.8, grayscale
-p=0.2, Gaussian blur p=1.0 / 0.1, solarisation p=0 / 0.2. The second crop is resampled until it
-overlaps the first (the cross-view loss needs a common region). Every random choice comes from the
-`random.Random` passed in, so a sample's views are a function of its seed.
+ratio 3/4-4/3, bicubic) and horizontal flip happen here; the photometric part (colour jitter,
+grayscale, blur, solarisation) is drawn here too but applied batched on the device
+(`slotmim.photometric`). The second crop is resampled until it overlaps the first (the cross-view
+loss needs a common region). Every random choice comes from the `random.Random` passed in, so a
+sample's views are a function of its seed.
 
 The JPEG is decoded at the smallest DCT scale that still gives both crops at least the output
 resolution (PIL `draft`), which is most of the loader's speed on large images.
@@ -19,11 +20,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torchvision.transforms.functional as TF
-from PIL import Image, ImageFilter, ImageOps
+from PIL import Image
 
 from slotmim.config import ViewConfig
 from slotmim.masking import BlockMasking
+from slotmim.photometric import sample_params
 
 Box = tuple[float, float, float, float]  # x0, y0, x1, y1 in pixels
 
@@ -70,34 +71,6 @@ def overlapping_crops(width: int, height: int, cfg: ViewConfig, rng: random.Rand
     return first, first
 
 
-def color_jitter(img: Image.Image, strength: tuple[float, float, float, float], rng: random.Random) -> Image.Image:
-    """torchvision ColorJitter: brightness/contrast/saturation/hue in a random order."""
-    brightness, contrast, saturation, hue = strength
-    ops = [
-        lambda im: TF.adjust_brightness(im, rng.uniform(1 - brightness, 1 + brightness)),
-        lambda im: TF.adjust_contrast(im, rng.uniform(1 - contrast, 1 + contrast)),
-        lambda im: TF.adjust_saturation(im, rng.uniform(1 - saturation, 1 + saturation)),
-        lambda im: TF.adjust_hue(im, rng.uniform(-hue, hue)),
-    ]
-    order = list(range(4))
-    rng.shuffle(order)
-    for i in order:
-        img = ops[i](img)
-    return img
-
-
-def photometric(img: Image.Image, cfg: ViewConfig, view: int, rng: random.Random) -> Image.Image:
-    if rng.random() < cfg.jitter_p:
-        img = color_jitter(img, cfg.jitter, rng)
-    if rng.random() < cfg.grayscale_p:
-        img = img.convert("L").convert("RGB")
-    if rng.random() < cfg.blur_p[view]:
-        img = img.filter(ImageFilter.GaussianBlur(radius=rng.uniform(0.1, 2.0)))
-    if rng.random() < cfg.solarize_p[view]:
-        img = ImageOps.solarize(img, threshold=128)
-    return img
-
-
 def to_uint8_tensor(img: Image.Image) -> torch.Tensor:
     return torch.from_numpy(np.asarray(img, dtype=np.uint8).copy()).permute(2, 0, 1)
 
@@ -107,6 +80,7 @@ class TwoViews:
     views: tuple[torch.Tensor, torch.Tensor]  # 3 x S x S uint8 each
     crops: tuple[Box, Box]  # normalised to [0, 1] by the image size
     flips: tuple[bool, bool]
+    photometric: tuple[list[float], list[float]]  # `slotmim.photometric` params of each view
     masks: tuple[np.ndarray, np.ndarray] | None  # grid bool masks
 
 
@@ -128,14 +102,18 @@ class TwoViewTransform:
                 img.draft("RGB", (math.ceil(width / reduce), math.ceil(height / reduce)))
         img = img.convert("RGB")
         sx, sy = img.size[0] / width, img.size[1] / height
-        views, flips = [], []
+        views, flips, params = [], [], []
         for v, (x0, y0, x1, y1) in enumerate(crops):
-            view = img.resize((self.size, self.size), Image.BICUBIC, box=(x0 * sx, y0 * sy, x1 * sx, y1 * sy))
+            # reducing_gap=3: integer pre-reduction that PIL documents as indistinguishable from a fair resize
+            view = img.resize((self.size, self.size), Image.BICUBIC, box=(x0 * sx, y0 * sy, x1 * sx, y1 * sy),
+                              reducing_gap=3.0)
             flip = rng.random() < self.cfg.flip_p
             if flip:
                 view = view.transpose(Image.FLIP_LEFT_RIGHT)
-            views.append(to_uint8_tensor(photometric(view, self.cfg, v, rng)))
+            views.append(to_uint8_tensor(view))
             flips.append(flip)
+            params.append(sample_params(self.cfg, v, rng))
         masks = (self.masking(rng), self.masking(rng)) if self.masking is not None else None
         norm = tuple((c[0] / width, c[1] / height, c[2] / width, c[3] / height) for c in crops)
-        return TwoViews(views=(views[0], views[1]), crops=norm, flips=(flips[0], flips[1]), masks=masks)
+        return TwoViews(views=(views[0], views[1]), crops=norm, flips=(flips[0], flips[1]),
+                        photometric=(params[0], params[1]), masks=masks)

@@ -139,3 +139,30 @@ def test_bad_input_gives_one_line_errors(tiny_catalog, tiny_run, tmp_path, capsy
 def test_help_lists_presets():
     proc = _cli("--help")
     assert proc.returncode == 0 and "cpu-smoke" in proc.stdout and "export" in proc.stdout
+
+
+def test_a_non_finite_step_is_skipped_and_counted(tiny_catalog):
+    from slotmim.config import load_preset
+    from slotmim.data import StreamPlan, make_loader, open_catalog
+    from slotmim.model import SlotMIM
+    from slotmim.schedules import Schedules
+    from slotmim.train import TrainState, build_optimizer, train_step
+
+    cfg = load_preset("cpu-smoke")
+    cfg.model.depth, cfg.train.batch_size, cfg.train.shuffle_buffer = 1, 4, 8
+    catalog = open_catalog(tiny_catalog)
+    batch = next(iter(make_loader(catalog, cfg, 0, 1, StreamPlan(), num_workers=0)))
+    model = SlotMIM(cfg)
+    optimizer, scaler = build_optimizer(model, cfg, torch.device("cpu"))
+    schedules = Schedules.from_config(cfg, 10, 100)
+    state = TrainState()
+    losses = model.losses
+    model.losses = lambda *a, **k: {**losses(*a, **k), "loss": torch.tensor(float("nan"))}
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    record = train_step(model, model.student, optimizer, scaler, schedules, state, batch, torch.device("cpu"), cfg)
+    assert state.skipped_steps == record["skipped_steps"] == 1 and state.step == 1
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in before.items())  # nothing moved
+    model.losses = losses
+    train_step(model, model.student, optimizer, scaler, schedules, state, batch, torch.device("cpu"), cfg)
+    assert state.skipped_steps == 1 and not torch.equal(before["teacher.projector.0.weight"],
+                                                        model.state_dict()["teacher.projector.0.weight"])
