@@ -150,6 +150,22 @@ def ensure_offscreen_gl() -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+def _import_triton_first() -> None:
+    """Mesa's llvmpipe and Triton each bring their own LLVM: once a software GL context has loaded Mesa's,
+    importing Triton (which torch does lazily, e.g. when torchvision or timm is imported) segfaults. Imported
+    first, both coexist, so a process that renders and later runs an encoder (a one-worker build, the
+    robot-objectness masks, the tests) stays alive. Costs ~0.3 s once per rendering process."""
+    if "triton" in sys.modules:
+        return
+    import importlib.util
+
+    try:
+        if importlib.util.find_spec("triton") is not None:
+            import triton  # noqa: F401
+    except Exception:  # a broken triton install is torch's problem, not the renderer's
+        pass
+
+
 def known_tasks() -> list[str]:
     ensure_offscreen_gl()
     from metaworld.policies import ENV_POLICY_MAP
@@ -235,6 +251,7 @@ class MetaWorldEnv:
             import mujoco
             if self.camera is None:
                 raise MetaWorldError(f"MetaWorldEnv({self.task}) was made without a camera; pass camera= to render")
+            _import_triton_first()
             s = self.render_settings
             self.model.vis.quality.offsamples = int(s.multisamples)
             self.model.vis.global_.offwidth = max(int(self.model.vis.global_.offwidth), s.width)

@@ -78,7 +78,7 @@ def demo_tokens(encoder: Encoder, demos: DemoSet, cache_dir: Optional[Path] = No
         if tokens.shape[0] == len(demos):
             if progress:
                 progress(len(demos), len(demos))
-            return torch.from_numpy(np.ascontiguousarray(tokens)), info
+            return torch.from_numpy(np.array(tokens)), info
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     out = None

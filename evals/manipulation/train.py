@@ -16,6 +16,7 @@ episodes and the timings go under ``details``.
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -25,7 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from evals.encoders import Encoder
+from evals.encoders import Encoder, torch_threads
 from evals.manipulation.demos import DemoSet
 from evals.manipulation.features import demo_tokens, encode_frames
 from evals.manipulation.policy import AttentivePolicy, default_num_heads
@@ -80,6 +81,14 @@ class RunResult:
     seconds: dict
     num_frames: int
     num_episodes: int
+
+
+def rollout_threads(device: torch.device, workers: int) -> Optional[int]:
+    """Torch threads of the main process while rollout workers render: on CPU, the cores they leave free
+    (at least one). Oversubscribed OpenMP threads spin against the workers and slow both down many times."""
+    if device.type != "cpu":
+        return None
+    return max(1, (os.cpu_count() or 1) - workers)
 
 
 def evaluation_points(steps: int, eval_every: int) -> list[int]:
@@ -142,7 +151,8 @@ def run_task(encoder: Encoder, demos: DemoSet, config: ManipulationConfig, pool:
 
     def on_eval(step: int, policy: AttentivePolicy, loss: float) -> None:
         t0 = time.perf_counter()
-        flags = pool.run(make_policy_act(encoder, policy, config.amp), eval_seeds, demos.horizon)
+        with torch_threads(rollout_threads(device, pool.num_workers)):
+            flags = pool.run(make_policy_act(encoder, policy, config.amp), eval_seeds, demos.horizon)
         rates = success_rates(flags)
         entry = {"step": step, "train_loss": loss, "success_rate": rates[rule.name], "by_rule": rates}
         curve.append(entry)

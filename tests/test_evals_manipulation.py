@@ -1,0 +1,202 @@
+"""slotmim-eval manipulation: policy, token cache, parallel rollouts, the cpu-smoke run end to end, and
+robot-camera objectness. Uses the tiny demo catalog of tests/test_metaworld.py (64 px, 2 demos)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from test_metaworld import HORIZON, SIZE, TASK, tiny_demo_catalog
+
+ENCODER = "timm:vit_tiny_patch16_224"
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Tiny models on a shared 2-core box: one thread is many times faster than two spinning ones."""
+    from evals.encoders import torch_threads
+
+    with torch_threads(1):
+        yield
+
+
+@pytest.fixture(scope="module")
+def catalog_dir(tmp_path_factory) -> Path:
+    return tiny_demo_catalog(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    from evals.encoders import load_encoder
+
+    return load_encoder(ENCODER, img_size=SIZE)
+
+
+# ------------------------------------------------------------------------------------------ units
+
+def test_attentive_pooling_equals_multihead_attention():
+    from evals.manipulation.policy import AttentivePooling
+
+    torch.manual_seed(0)
+    pool = AttentivePooling(48, 4)
+    reference = torch.nn.MultiheadAttention(48, 4, batch_first=True)
+    with torch.no_grad():
+        pool.in_proj_bias.normal_()
+        pool.out_proj.bias.normal_()
+        reference.in_proj_weight.copy_(pool.in_proj_weight)
+        reference.in_proj_bias.copy_(pool.in_proj_bias)
+        reference.out_proj.weight.copy_(pool.out_proj.weight)
+        reference.out_proj.bias.copy_(pool.out_proj.bias)
+    tokens = torch.randn(3, 11, 48)
+    expected, weights = reference(pool.query.expand(3, -1, -1), tokens, tokens, average_attn_weights=False)
+    got, got_weights = pool(tokens, need_weights=True)
+    torch.testing.assert_close(got, expected[:, 0], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(got_weights, weights[:, :, 0], atol=1e-6, rtol=1e-5)
+
+
+def test_success_rules():
+    from evals.manipulation.rollout import SuccessRule, success_rates
+
+    flags = np.zeros((4, 20), dtype=bool)
+    flags[0, 5:] = True  # holds success to the end: 15 steps
+    flags[1, 3:6] = True  # transient success
+    flags[2, 19] = True  # only at the last step
+    assert success_rates(flags) == {"any": 75.0, "final": 50.0, "more_than_10": 25.0}
+    assert SuccessRule.parse("more-than-2")(flags[1])
+    with pytest.raises(ValueError, match="unknown success rule"):
+        SuccessRule.parse("sometimes")
+
+
+def test_presets_load_and_reject_unknown_keys(tmp_path):
+    from evals.errors import EvalInputError
+    from evals.manipulation.presets import list_presets, load_preset
+
+    assert {"paper", "cpu-smoke"} <= set(list_presets())
+    paper = load_preset("paper")
+    assert (paper.steps, paper.batch_size, paper.lr, paper.eval_every, paper.seeds, paper.demos_per_task) == \
+        (20000, 128, 1e-3, 1000, [0, 1, 2], 25)
+    assert paper.hidden == [512, 256, 128]
+    smoke = load_preset("cpu-smoke")
+    assert len(smoke.tasks) == 1 and smoke.encoder == ENCODER and smoke.lr == paper.lr
+    bad = tmp_path / "bad.toml"
+    bad.write_text('stepz = 3\n')
+    with pytest.raises(EvalInputError, match="unknown key 'stepz'"):
+        load_preset(str(bad))
+
+
+# ------------------------------------------------------------------------------------------ training
+
+def test_policy_overfits_one_demo(catalog_dir, encoder, tmp_path):
+    from evals.manipulation.demos import read_demos
+    from evals.manipulation.features import demo_tokens
+    from evals.manipulation.train import ManipulationConfig, train_policy
+
+    demos = read_demos(catalog_dir, demos_per_task=1)[TASK]
+    assert len(demos) == HORIZON and demos.num_episodes == 1
+    tokens, info = demo_tokens(encoder, demos, tmp_path / "cache")
+    assert not info["cached"] and tokens.dtype == torch.float16 and tokens.shape[0] == HORIZON
+    again, info = demo_tokens(encoder, demos, tmp_path / "cache")  # computed once, then read back
+    assert info["cached"] and torch.equal(again, tokens)
+    actions = torch.from_numpy(demos.actions)
+    config = ManipulationConfig(steps=600, batch_size=64, eval_every=600)
+    losses = []
+    policy = train_policy(tokens, actions, config, seed=0, embed_dim=encoder.embed_dim, num_heads=3,
+                          device=torch.device("cpu"), on_eval=lambda step, _p, loss: losses.append(loss))
+    with torch.no_grad():
+        error = torch.nn.functional.mse_loss(policy(tokens), actions).item()
+    variance = actions.var(dim=0).mean().item()
+    assert error < 0.02 * variance, (error, variance)
+
+
+def test_expert_in_evaluation_loop_reaches_expert_success():
+    """The evaluation loop (2 worker processes, rendering on) reproduces the expert exactly."""
+    from builders.sources.metaworld import MetaWorldEnv, RenderSettings, run_expert
+    from evals.manipulation.frames import FrameCodec
+    from evals.manipulation.rollout import RolloutPool, evaluation_seeds, expert_act, success_rates
+
+    seeds = evaluation_seeds(TASK, 3)
+    with MetaWorldEnv(TASK) as env:
+        expected = np.stack([run_expert(env, s, HORIZON).success for s in seeds])
+    seen = []
+
+    def act(frames, states):
+        seen.append(frames.shape)
+        return expert_act(TASK)(frames, states)
+
+    with RolloutPool(TASK, "corner", RenderSettings(SIZE, SIZE), FrameCodec(), SIZE, workers=2,
+                     envs_per_worker=2) as pool:
+        flags = pool.run(act, seeds, HORIZON)
+    assert seen[0] == (3, SIZE, SIZE, 3) and len(seen) == HORIZON
+    assert np.array_equal(flags, expected)
+    assert success_rates(flags) == success_rates(expected)
+    assert success_rates(flags)["any"] == 100.0
+
+
+def test_cpu_smoke_end_to_end(catalog_dir, tmp_path):
+    """`slotmim-eval manipulation --preset cpu-smoke`, shrunk to CI size, then `slotmim-eval report`."""
+    from typer.testing import CliRunner
+
+    from evals.cli import app
+    from evals.results import read_records
+
+    out = tmp_path / "runs"
+    result = CliRunner().invoke(app, [
+        "manipulation", "--preset", "cpu-smoke", "--catalog", str(catalog_dir), "--demos-per-task", "2",
+        "--steps", "40", "--eval-every", "20", "--eval-episodes", "2", "--img-size", str(SIZE), "--workers", "2",
+        "--cache-dir", str(tmp_path / "cache"), "--out", str(out), "--pretrain-dataset", "none",
+        "--threads", "1"])
+    assert result.exit_code == 0, result.output
+    assert "success rule: any" in result.output
+    files = sorted(out.rglob("seed*.json"))
+    assert [f.parent.name for f in files] == [TASK]
+    records = read_records(files[0])
+    best = next(r for r in records if r["metric"] == "success_rate")
+    assert best["kind"] == "manipulation" and best["task"] == TASK and best["seed"] == 0
+    assert best["success_rule"] == "any" and 0.0 <= best["value"] <= 100.0
+    payload = json.loads(files[0].read_text())
+    assert [e["step"] for e in payload["details"]["curve"]] == [20, 40]
+    assert payload["details"]["expert_success"]["any"] == 100.0
+    assert payload["config"]["render"]["width"] == SIZE
+    report = CliRunner().invoke(app, ["report", str(out), "--out", str(tmp_path / "report")])
+    assert report.exit_code == 0, report.output
+    assert "manipulation" in (tmp_path / "report" / "report.md").read_text()
+
+
+def test_missing_tasks_are_one_line_errors(catalog_dir, tmp_path):
+    from typer.testing import CliRunner
+
+    from evals.cli import app
+
+    result = CliRunner().invoke(app, ["manipulation", "--preset", "cpu-smoke", "--catalog", str(catalog_dir),
+                                      "--tasks", "hammer-v3", "--out", str(tmp_path)])
+    assert result.exit_code == 2
+    assert "has no demos of hammer-v3" in result.output
+
+
+def test_demo_catalog_is_built_on_first_use(tmp_path):
+    """The preset's catalog is built from its recipe restricted to the preset's tasks x demos."""
+    from test_metaworld import TINY_RECIPE
+
+    from evals.manipulation.demos import ensure_demo_catalog, read_demos
+
+    recipe = tmp_path / "mw-tiny.toml"
+    recipe.write_text(TINY_RECIPE.replace(f"horizon = {HORIZON}", "horizon = 70"))
+    built = ensure_demo_catalog(tmp_path / "catalogs" / "smoke", str(recipe), [TASK], 1)
+    demos = read_demos(built)[TASK]
+    assert demos.num_episodes == 1 and demos.horizon == 70 and len(demos) == 70
+
+
+# ------------------------------------------------------------------------------------------ objectness
+
+def test_robot_objectness(catalog_dir, encoder):
+    from evals.robot_objectness import evaluate_robot_objectness
+
+    result = evaluate_robot_objectness(encoder, catalog_dir, every=30, demos_per_task=1)
+    assert result["num_images"] == 3
+    assert result["roles"]["object"]["count"] >= 1  # the button is visible in every frame
+    assert 0.0 <= result["jaccard"] <= 100.0
+    assert result["per_task"][TASK]["camera"] == "corner"
