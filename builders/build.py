@@ -209,6 +209,14 @@ def _init_worker(counter) -> None:
     _progress_counter = counter
 
 
+def _init_pool_worker(counter) -> None:
+    # Ctrl-C signals the whole process group; only the main process should handle it (it terminates
+    # the pool). A worker dying of KeyboardInterrupt prints a traceback and can leave the pool hung.
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init_worker(counter)
+
+
 def shard_name(index: int) -> str:
     return f"{index:06d}.tar"
 
@@ -464,7 +472,7 @@ def _execute(tasks: list[ShardTask], workers: int, rep: Reporter) -> list[ShardR
     ctx = mp.get_context("spawn")
     counter = ctx.Value("q", 0)
     out = []
-    with ctx.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(counter,)) as pool:
+    with ctx.Pool(min(workers, len(tasks)), initializer=_init_pool_worker, initargs=(counter,)) as pool:
         pending = pool.imap_unordered(run_shard, tasks)
         seen = 0
         while True:

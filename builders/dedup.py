@@ -53,6 +53,7 @@ CONFIG_KEYS = ("same_file", "exact", "near_duplicates", "near_max_distance")
 HASH_NAMES = {"bytes": "sha256 of the original file bytes", "pixels": "sha256 of the decoded upright RGB pixels"}
 PHASH_NAME = "pHash: 64-bit DCT hash of the 32x32 grey image"
 CHUNK = 512
+MIN_POOL = 20_000  # fewer records are hashed in the main process
 
 
 class DedupError(ValueError):
@@ -247,6 +248,13 @@ def run_hash_job(job: HashJob) -> list[tuple]:
     return out
 
 
+def _ignore_sigint() -> None:
+    # Ctrl-C reaches the whole process group: only the main process handles it (and terminates the
+    # pool); a worker dying of KeyboardInterrupt would print a traceback and can hang the pool.
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def hashable(src: Source) -> bool:
     """Sources whose payloads are file bytes (not decoded frames or renders)."""
     return type(src).load is Source.load or getattr(src, "payload_kind", None) == "bytes"
@@ -286,7 +294,8 @@ def write_cache(path: Path, rows: dict[str, tuple]) -> None:
 
 def compute_hashes(records: list[Record], sources: dict[str, Source | None], data_root: Path,
                    want: tuple[bool, bool, bool], workers: int, cache_path: Path | None,
-                   advance: Callable[[int], None] | None = None, chunk: int = CHUNK) -> dict[str, tuple]:
+                   advance: Callable[[int], None] | None = None, chunk: int = CHUNK,
+                   min_pool: int = MIN_POOL) -> dict[str, tuple]:
     """id -> (sha256 of bytes, sha256 of pixels, phash), each None when not asked for or unreadable.
     `sources[name]` is the reader of the records of that source; None reads plain files."""
     cache = read_cache(cache_path) if cache_path else {}
@@ -301,14 +310,14 @@ def compute_hashes(records: list[Record], sources: dict[str, Source | None], dat
             jobs.append(HashJob(src.name if src is not None else None, dict(src.options) if src else {},
                                 str(data_root), part, {r.id: cache[r.id] for r in part if r.id in cache}, want))
     results: list[tuple] = []
-    if workers <= 1 or len(jobs) <= 2:
+    if workers <= 1 or len(jobs) <= 2 or len(records) < min_pool:  # a pool costs ~1 s per worker to start
         for job in jobs:
             results += run_hash_job(job)
             if advance:
                 advance(len(job.records))
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, len(jobs))) as pool:
+        with ctx.Pool(min(workers, len(jobs)), initializer=_ignore_sigint) as pool:
             for job, rows in zip(jobs, pool.imap(run_hash_job, jobs)):
                 results += rows
                 if advance:

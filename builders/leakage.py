@@ -115,7 +115,8 @@ def warning_text(report: dict) -> str:
     for name, s in report["eval_sets"].items():
         if s.get("overlap"):
             by = ", ".join(f"{src} {n:,}" for src, n in s["by_source"].items())
-            parts.append(f"{s['overlap']:,} images are in {name} ({by})")
+            n = s["overlap"]
+            parts.append(f"{n:,} image{' is' if n == 1 else 's are'} in {name} ({by})")
     return ("evaluation leakage: " + "; ".join(parts) + ". Kept (the paper's definition); see leakage.parquet, "
             "`builders stats`, or rebuild with --decontaminate to drop them")
 

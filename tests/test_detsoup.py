@@ -208,7 +208,8 @@ def test_hash_pool_matches_inline_and_uses_cache(world, tmp_path):
     src = get_source("imagenet")
     recs = list(src.records(world.root / "imagenet", ["train"]))
     cache = tmp_path / "cache.parquet"
-    pooled = dedup.compute_hashes(recs, {"imagenet": src}, world.root, (True, False, True), 2, cache, chunk=5)
+    pooled = dedup.compute_hashes(recs, {"imagenet": src}, world.root, (True, False, True), 2, cache, chunk=5,
+                                  min_pool=0)
     inline = dedup.compute_hashes(recs, {"imagenet": src}, world.root, (True, False, True), 1, None)
     assert pooled == inline and all(v[0] is not None and v[2] is not None for v in pooled.values())
     cached = dedup.read_cache(cache)
