@@ -296,8 +296,10 @@ def compute_hashes(records: list[Record], sources: dict[str, Source | None], dat
                    want: tuple[bool, bool, bool], workers: int, cache_path: Path | None,
                    advance: Callable[[int], None] | None = None, chunk: int = CHUNK,
                    min_pool: int = MIN_POOL) -> dict[str, tuple]:
-    """id -> (sha256 of bytes, sha256 of pixels, phash), each None when not asked for or unreadable.
-    `sources[name]` is the reader of the records of that source; None reads plain files."""
+    """id -> row (path, size, mtime_ns, tar offset, sha256 of bytes, sha256 of pixels, phash); the
+    hashes are None when not asked for or unreadable (see `column`). `sources[name]` is the reader of
+    the records of that source; None reads plain files. One dict serves as result and cache, so a 4M
+    plan holds one row per image."""
     cache = read_cache(cache_path) if cache_path else {}
     jobs = []
     by_source: dict[str, list[Record]] = {}
@@ -309,28 +311,42 @@ def compute_hashes(records: list[Record], sources: dict[str, Source | None], dat
             part = recs[i:i + chunk]
             jobs.append(HashJob(src.name if src is not None else None, dict(src.options) if src else {},
                                 str(data_root), part, {r.id: cache[r.id] for r in part if r.id in cache}, want))
-    results: list[tuple] = []
+    def take(job: HashJob, rows: list[tuple]) -> None:
+        job.records = job.cached = None  # free as we go
+        for r in rows:
+            cache[r[0]] = r[1:]
+        if advance:
+            advance(len(rows))
+
     if workers <= 1 or len(jobs) <= 2 or len(records) < min_pool:  # a pool costs ~1 s per worker to start
         for job in jobs:
-            results += run_hash_job(job)
-            if advance:
-                advance(len(job.records))
+            take(job, run_hash_job(job))
     else:
         ctx = mp.get_context("spawn")
         with ctx.Pool(min(workers, len(jobs)), initializer=_ignore_sigint) as pool:
             for job, rows in zip(jobs, pool.imap(run_hash_job, jobs)):
-                results += rows
-                if advance:
-                    advance(len(job.records))
+                take(job, rows)
     if cache_path is not None:
-        cache.update({r[0]: tuple(r[1:]) for r in results})
         write_cache(cache_path, cache)
-    return {r[0]: (r[5], r[6], r[7]) for r in results}
+    return cache
+
+
+class column:
+    """A read-only view of one hash of `compute_hashes` rows: column(rows, "sha256").get(id)."""
+
+    INDEX = {"sha256": 4, "pixels_sha256": 5, "phash": 6}
+
+    def __init__(self, rows: dict[str, tuple], name: str):
+        self.rows, self.i = rows, self.INDEX[name]
+
+    def get(self, key: str, default=None):
+        row = self.rows.get(key)
+        return default if row is None else row[self.i]
 
 
 # ------------------------------------------------------------------------------------ exact and near
 
-def exact_duplicates(records: list[Record], keys: dict[str, bytes | None]) -> tuple[list[dict], int]:
+def exact_duplicates(records: list[Record], keys) -> tuple[list[dict], int]:
     """Cross-source removals (later rank removed) and the number of same-source exact pairs."""
     first: dict[bytes, Record] = {}
     removed, within = [], 0
@@ -380,14 +396,14 @@ def near_pairs(hashes: np.ndarray, max_distance: int, max_group: int = 4096) -> 
     return sorted((i, j, d) for (i, j), d in found.items())
 
 
-def near_duplicates(records: list[Record], phashes: dict[str, int | None], max_distance: int,
+def near_duplicates(records: list[Record], phashes, max_distance: int,
                     remove: bool) -> tuple[list[dict], list[dict]]:
     """Pairs (rows of near_duplicates.parquet) and, with `remove`, the cross-source removals: walking
     in rank order, an image goes when a kept, lower-ranked image of another source is within reach."""
     with_hash = [(i, rec) for i, rec in enumerate(records) if phashes.get(rec.id) is not None]
     if len(with_hash) < 2:
         return [], []
-    arr = np.array([phashes[rec.id] for _, rec in with_hash], dtype=np.uint64)
+    arr = np.array([phashes.get(rec.id) for _, rec in with_hash], dtype=np.uint64)
     pairs = near_pairs(arr, max_distance)
     rows, partners = [], {}
     for a, b, d in pairs:  # a < b in rank order
@@ -461,8 +477,7 @@ def content_stage(records: list[Record], sources: dict[str, Source], data_root: 
             info["dedup"]["not_hashed"] = skipped_sources  # decoded frames/renders: no file bytes
 
     if cfg.exact != "off":
-        column = 0 if cfg.exact == "bytes" else 1
-        exact, within = exact_duplicates(records, {k: v[column] for k, v in hashes.items()})
+        exact, within = exact_duplicates(records, column(hashes, "sha256" if cfg.exact == "bytes" else "pixels_sha256"))
         info["dedup"]["exact"].update(removed=len(exact), same_source_pairs_kept=within)
         removed += exact
         gone = {r["id"] for r in exact}
@@ -471,7 +486,7 @@ def content_stage(records: list[Record], sources: dict[str, Source], data_root: 
     leak_rows: list[dict] = []
     if check_leakage:
         index = leakage.eval_hashes(data_root, eval_sets, workers, eval_cache)
-        leak_rows, report = leakage.overlap(records, {k: v[0] for k, v in hashes.items()}, index, eval_sets)
+        leak_rows, report = leakage.overlap(records, column(hashes, "sha256"), index, eval_sets)
         report["decontaminated"] = decontaminate
         report["not_checked_sources"] = skipped_sources
         if decontaminate and leak_rows:
@@ -488,7 +503,7 @@ def content_stage(records: list[Record], sources: dict[str, Source], data_root: 
 
     near_rows: list[dict] = []
     if cfg.near_duplicates != "off":
-        near_rows, near_removed = near_duplicates(records, {k: v[2] for k, v in hashes.items()},
+        near_rows, near_removed = near_duplicates(records, column(hashes, "phash"),
                                                   cfg.near_max_distance, cfg.near_duplicates == "remove")
         info["dedup"]["near"].update(hash=PHASH_NAME, max_distance=cfg.near_max_distance, pairs=len(near_rows),
                                      cross_source_pairs=sum(r["cross_source"] for r in near_rows),

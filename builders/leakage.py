@@ -78,13 +78,13 @@ def eval_hashes(data_root: Path, eval_sets: dict[str, list[str]], workers: int,
     hashes = compute_hashes(recs, {}, Path(data_root), (True, False, False), workers, cache_path)
     index: dict[bytes, list[tuple[str, str]]] = {}
     for rec in recs:
-        sha = hashes[rec.id][0]
+        sha = hashes[rec.id][4]
         if sha is not None:
             index.setdefault(sha, []).append((rec.source.split(":", 1)[1], rec.source_path))
     return index
 
 
-def overlap(records: list[Record], shas: dict[str, bytes | None], index: dict[bytes, list[tuple[str, str]]],
+def overlap(records: list[Record], shas, index: dict[bytes, list[tuple[str, str]]],
             eval_sets: dict[str, list[str]]) -> tuple[list[dict], dict[str, Any]]:
     """Rows of leakage.parquet (one per pre-training image and evaluation image it equals) and the
     build.json report."""

@@ -211,10 +211,10 @@ def test_hash_pool_matches_inline_and_uses_cache(world, tmp_path):
     pooled = dedup.compute_hashes(recs, {"imagenet": src}, world.root, (True, False, True), 2, cache, chunk=5,
                                   min_pool=0)
     inline = dedup.compute_hashes(recs, {"imagenet": src}, world.root, (True, False, True), 1, None)
-    assert pooled == inline and all(v[0] is not None and v[2] is not None for v in pooled.values())
+    assert pooled == inline and all(v[4] is not None and v[6] is not None for v in pooled.values())
     cached = dedup.read_cache(cache)
     assert set(cached) == {r.id for r in recs}
     # A cached row is used only while the file's size and mtime match.
     victim = world.root / recs[0].source_path
     import hashlib
-    assert pooled[recs[0].id][0] == hashlib.sha256(victim.read_bytes()).digest()
+    assert dedup.column(pooled, "sha256").get(recs[0].id) == hashlib.sha256(victim.read_bytes()).digest()
