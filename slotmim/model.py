@@ -285,8 +285,8 @@ class SlotMIM(nn.Module):
             ) + slot_contrastive_loss(queries[len(query_1):], keys_1, positive_21, cfg.slot_temp, cfg.slot_scale_2tau)
 
         if cfg.use_slot:  # how many teacher slots served as keys, here and over all ranks
-            stats = {"slot_keys_local": torch.tensor(float(present.sum()), device=s_scores.device),
-                     "slot_keys_global": torch.tensor(float(len(keys_1) + len(keys_2)), device=s_scores.device)}
+            stats = {"slot_keys_local": present.sum().float(),  # no host sync here
+                     "slot_keys_global": torch.tensor(float(len(keys_1) + len(keys_2)))}
         else:
             stats = {}
         total = cfg.within_weight * parts["within"] + cfg.cross_weight * parts["cross"] + cfg.slot_weight * parts["slot"]
