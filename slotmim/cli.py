@@ -117,7 +117,10 @@ def main(argv: list[str] | None = None) -> int:
             return commands[argv[0]](argv[1:])
         return run_train(argv)
     except SlotMIMError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        message = str(exc).strip()
+        if "Original Traceback" in message:  # raised in a DataLoader worker: keep the original message
+            message = message.splitlines()[-1].split(": ", 1)[-1]
+        print(f"{PROG}: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)

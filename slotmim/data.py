@@ -151,10 +151,15 @@ class TwoViewStream(IterableDataset):
         streams = self.world_size * num_workers
         own = order[self.rank * num_workers + role:: streams]
         rng = random.Random(_seed(self.seed, "stream", epoch, self.rank, role))
+        empty_in_a_row = 0
         while True:
             shard = own.pop(0) if own else rng.choice(self.shards)  # resample once own shards are spent
+            empty_in_a_row += 1
             for sample in wds.tarfile_to_samples(handler=self._tar_error)(iter([{"url": shard}])):
+                empty_in_a_row = 0
                 yield sample
+            if empty_in_a_row > 2 * len(self.shards) + 10:
+                raise SlotMIMError(f"no samples could be read from the shards under {Path(shard).parent} (last: {shard})")
 
     def _tar_error(self, exc: Exception) -> bool:
         warnings.warn(f"skipping unreadable shard data: {exc}")
@@ -191,19 +196,26 @@ class TwoViewStream(IterableDataset):
         stream = self._shuffled(self._raw_samples(role, num_workers), random.Random(_seed(self.seed, "shuffle", epoch, self.rank, role)))
         for _ in range(cursor):  # exact resume: skip what this role already consumed, without decoding
             next(stream)
+        self._tar_errors = 0  # those were counted before the checkpoint
         first = self.plan.start_step - (self.plan.start_step % num_workers) + role
         if first < self.plan.start_step:
             first += num_workers
         for step in range(first, self.steps_per_epoch, num_workers):
             items = []
+            failed_in_a_row = 0
             while len(items) < self.batch_size:
                 sample = next(stream)
                 cursor += 1
                 rng = random.Random(_seed(self.seed, "aug", epoch, self.rank, step, len(items)))
                 try:
                     items.append(self._decode(sample, rng))
+                    failed_in_a_row = 0
                 except _Skipped:
                     corrupt += 1
+                    failed_in_a_row += 1
+                    if failed_in_a_row > 1000:
+                        raise SlotMIMError(f"1000 samples in a row failed to decode (last: {sample.get('__url__')} "
+                                           f"key {sample.get('__key__')}); are the shards JPEG webdataset tars?")
             yield self._collate(items, step, role, cursor, corrupt + self._tar_errors)
 
     def _collate(self, items, step: int, role: int, cursor: int, corrupt: int) -> dict[str, torch.Tensor]:

@@ -105,3 +105,16 @@ def test_epochs_differ(tiny_catalog):
     e0 = next(iter(make_loader(catalog, cfg, 0, 1, StreamPlan(epoch=0), num_workers=0)))
     e1 = next(iter(make_loader(catalog, cfg, 0, 1, StreamPlan(epoch=1), num_workers=0)))
     assert not torch.equal(e0["view1"], e1["view1"])
+
+
+def test_shards_without_samples_are_an_error_not_a_hang(tmp_path, tiny_catalog):
+    import tarfile
+
+    table = pq.read_table(tiny_catalog)
+    (tmp_path / "shards").mkdir()
+    for name in set(table.column("shard").to_pylist()):
+        tarfile.open(tmp_path / "shards" / name, "w").close()  # valid but empty tars
+    pq.write_table(table, tmp_path / "catalog.parquet")
+    loader = make_loader(open_catalog(tmp_path), _cfg(), 0, 1, StreamPlan(), num_workers=0)
+    with pytest.raises(SlotMIMError, match="no samples could be read"):
+        next(iter(loader))
