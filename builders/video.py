@@ -8,17 +8,22 @@ no special case.
 
 How it stays cheap (a 30 fps video sampled at 0.2 fps keeps 1 frame in 150):
 
-1. A frame table, built without decoding: every frame's pts, its decode position, and which frames are
-   keyframes. For MP4/MOV the demuxer already holds the sample table (FFmpeg's index: dts, keyframe
-   flag, byte range of every sample) after opening the file; the composition offsets (the `ctts` box)
-   that turn dts into pts are read from the file's `moov` box. No media payload is read. The table is
-   checked against the first packets demuxed; if anything disagrees, or the container has no complete
-   index, the table is built by demuxing every packet instead (reads the payload, decodes nothing).
+1. A frame table, built without decoding: every frame's pts, its decode position, which frames are
+   keyframes, and each packet's byte range. For MP4/MOV it is computed from the sample tables of the
+   file's `moov` box (stts, ctts, stss, stsz, stsc, stco) with numpy: no media payload is read, ~30 ms
+   for an hour of 30 fps video. It is checked against FFmpeg's own index (spot checks of dts, keyframe
+   flag and byte range, the edit-list shift) and against the first packets demuxed; if anything
+   disagrees, or the container is not a plain MP4/MOV, the table comes from demuxing every packet
+   instead (reads the payload, still decodes nothing). Every decoded frame is checked against it too.
 2. For each target frame j, the keyframe to start from is the last keyframe (in decode order) whose
    pts is <= pts_j: decoding from it reaches j with every reference present, open GOPs included.
 3. Targets are visited in time order. For each, either decode forward from where the decoder is, or
-   seek to j's keyframe, whichever sends fewer packets to the decoder: seek exactly when that keyframe
-   lies beyond the next packet. A packet sent is a frame decoded; `ExtractStats` counts them.
+   seek to j's keyframe, whichever decodes fewer frames: seek exactly when that keyframe lies beyond
+   the next packet. Two refinements cut the frames decoded further: when the next target will be
+   reached by a seek anyway, the decoder is drained as soon as j's packet is in (no B-frame reorder
+   delay: a target on a keyframe costs one decoded frame), and packets more than REORDER_GUARD
+   positions before j's have their non-reference frames skipped (`skip_frame = NONREF`): nothing
+   needs them. `ExtractStats` counts packets sent and frames actually decoded.
 
 Bad input never raises: a missing or unreadable file, a file without a video stream, a target past the
 last frame, a target whose bytes are cut off (truncated file) and a frame the decoder cannot produce

@@ -106,11 +106,12 @@ class Ego4D(Source):
         if self.metadata_path(root) is None:
             raise LayoutError(f"source 'ego4d': {root / 'ego4d.json'} is missing (the Ego4D metadata: video "
                               f"uids and durations); put the ego4d.json of your Ego4D download there")
-        self.metadata(root)  # parse errors surface here, before the build starts
+        self.durations(root)  # parse errors surface here, before the build starts
 
-    def metadata(self, root: Path) -> dict[str, dict]:
-        """video_uid -> metadata entry (read once per reader)."""
-        cached = getattr(self, "_metadata", None)
+    def durations(self, root: Path) -> dict[str, float | None]:
+        """video_uid -> duration in seconds (None: listed without a usable one), read once per reader;
+        only this is kept of the (large) metadata file."""
+        cached = getattr(self, "_durations", None)
         if cached is not None:
             return cached
         path = self.metadata_path(root)
@@ -126,11 +127,12 @@ class Ego4D(Source):
         if not isinstance(videos, list):
             raise LayoutError(f"source 'ego4d': {path} has no \"videos\" list; expected the Ego4D metadata "
                               "file (ego4d.json, with videos[].video_uid and videos[].duration_sec)")
-        out = {}
+        out: dict[str, float | None] = {}
         for entry in videos:
-            if isinstance(entry, dict) and isinstance(entry.get("video_uid"), str):
-                out.setdefault(entry["video_uid"], entry)
-        self._metadata = out
+            if isinstance(entry, dict) and isinstance(entry.get("video_uid"), str) and entry["video_uid"] not in out:
+                out[entry["video_uid"]] = _duration_of(entry)
+        del data, videos
+        self._durations = out
         return out
 
     def video_files(self, root: Path) -> dict[str, tuple[str, str]]:
@@ -149,10 +151,10 @@ class Ego4D(Source):
         from ..video import probe
 
         interval_ms = self.interval_ms
-        meta = self.metadata(root)
+        durations = self.durations(root)
         for uid, (version, fname) in sorted(self.video_files(root).items()):
             source_path = f"{self.dirname}/{version}/full_scale/{fname}"
-            duration = _duration_of(meta[uid]) if uid in meta else None
+            duration = durations.get(uid)
             if duration is None:
                 info = probe(root / version / "full_scale" / fname)
                 # An unreadable file keeps one candidate (t = 0), so a build that samples it records
