@@ -107,6 +107,7 @@ def _simulated_only(recipe: Recipe) -> bool:
         return False
 
 
+@sampling.gc_paused()
 def enumerate_and_sample(recipe: Recipe, root: Path, seed: int, size: int | None,
                          on_listed: Callable[[int], None] | None = None, removed: list | None = None):
     """Returns (selected records in rank order, per-source counts dict, readers by name). Records of

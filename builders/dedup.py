@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from .sampling import gc_paused
 from .sources import Record, Source, get_source
 
 EXACT_KINDS = ("bytes", "pixels", "off")
@@ -443,6 +444,7 @@ def _removal_columns():
             ("duplicate_of_path", pa.string()), ("distance", pa.int32())]
 
 
+@gc_paused()  # millions of hash rows and no cycles (see sampling.gc_paused)
 def content_stage(records: list[Record], sources: dict[str, Source], data_root: Path, cfg: DedupConfig, *,
                   same_file_removed: list[dict], counts: dict[str, dict], out_dir: Path, eval_cache: Path | None,
                   check_leakage: bool, decontaminate: bool, workers: int, reporter=None) -> tuple[list[Record], dict]:

@@ -8,6 +8,8 @@ INet-1.28M, `--size 50` inside `--size 100`)."""
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import hashlib
 import heapq
 from collections.abc import Callable, Iterable, Sequence
@@ -70,3 +72,20 @@ def select(records: Iterable[Record], seed: int, count: int | None,
     if ties:
         out.sort(key=itemgetter(0, 1))
     return out, offered
+
+
+class gc_paused(contextlib.ContextDecorator):
+    """Pause CPython's cyclic garbage collector (context manager or decorator). Planning allocates
+    millions of small objects (records, ranks) that form no cycles; with the collector on, each growth
+    of the heap by a quarter triggers a full scan of all of them, about doubling the planning time of
+    4M records. Reference counting still frees everything as usual."""
+
+    def __enter__(self):
+        self._was_enabled = gc.isenabled()
+        gc.disable()
+        return self
+
+    def __exit__(self, *exc):
+        if self._was_enabled:
+            gc.enable()
+        return False

@@ -30,8 +30,9 @@ def listing_path(root: Path, options: dict, source: str) -> Path | None:
 
 
 def read_listing(path: Path, prefix: str) -> list[str]:
-    """Lines of the listing under `prefix/` (the split folder), with the prefix removed, sorted.
-    (One read and list comprehensions: this is on the 4M-record planning path.)"""
+    """Lines of the listing under `prefix/` (the split folder), with the prefix removed, in file order
+    (deterministic; sampling ranks by id, so order does not matter). One read and list comprehensions:
+    this is on the 4M-record planning path."""
     want = prefix.rstrip("/") + "/"
     n = len(want)
     with open(path, encoding="utf-8") as f:
@@ -40,7 +41,6 @@ def read_listing(path: Path, prefix: str) -> list[str]:
         lines = [line[2:] if line.startswith("./") else line for line in lines]
     out = [line[n:].rstrip() for line in lines if line.startswith(want) and line.rstrip().endswith(_EXT_VARIANTS)]
     del lines
-    out.sort()
     return out
 
 
