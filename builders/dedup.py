@@ -9,7 +9,7 @@ row by row in `duplicates.parquet` next to the catalog:
   duplicate of `coco`. Runs before `--size`, so the pool a size is cut from does not depend on it.
 * **exact** (recipe `[dedup] exact = "bytes"`): SHA-256 of the original file bytes (for CC12M, the
   member's bytes inside its tar). Bytes, not decoded pixels, by default because (1) it is a read-only
-  pass with no decode, 10-50x cheaper over 4M images, (2) it does not depend on the JPEG decoder's
+  pass with no decode (a 640x480 JPEG: ~8,000/s/core for the bytes, ~120/s for the pixels), (2) it does not depend on the JPEG decoder's
   version or options, so two machines agree, and (3) it is the same key as the catalog's `sha256`
   for images stored byte for byte. Byte-identical files are what a re-hosted copy of a photo usually
   is (Flickr originals in both Open Images and Objects365); copies that were re-encoded differ in bytes
@@ -168,10 +168,12 @@ def phash(img) -> int:
     return int(np.packbits(bits).view(">u8")[0])
 
 
-def _decode(data: bytes):
+def _decode(data: bytes, small: bool = False):
     from PIL import Image, ImageOps
 
     img = Image.open(io.BytesIO(data))
+    if small:  # pHash looks at 32x32: let libjpeg decode at up to 1/8 scale (DCT scaling)
+        img.draft("L", (64, 64))
     img.load()
     return ImageOps.exif_transpose(img)
 
@@ -181,7 +183,7 @@ def hash_payload(data: bytes, want_bytes: bool, want_pixels: bool, want_phash: b
     pix = ph = None
     if want_pixels or want_phash:
         try:
-            img = _decode(data)
+            img = _decode(data, small=not want_pixels)
             if want_pixels:
                 rgb = img.convert("RGB")
                 pix = hashlib.sha256(f"{rgb.size[0]}x{rgb.size[1]}:".encode() + rgb.tobytes()).digest()
