@@ -437,6 +437,15 @@ class _Decoder:
         self.skipping = False
         self.sent_skippable: set[int] = set()
 
+    def pos_of_packet(self, packet) -> int | None:
+        """Decode position of a packet: by its pts (always set, unique per shown frame; Matroska leaves
+        some dts unset), else by its dts (edit-list-discarded packets)."""
+        if packet.pts is not None:
+            i = int(np.searchsorted(self.table.pts, packet.pts))
+            if i < len(self.table.pts) and self.table.pts[i] == packet.pts:
+                return int(self.table.decode_pos[i])
+        return self.pos_of_dts(packet.dts)
+
     def pos_of_dts(self, dts: int | None) -> int | None:
         """Decode position of the packet with this dts."""
         if dts is None:
@@ -467,7 +476,7 @@ class _Decoder:
                 self.packets.close()
             self.packets = self.container.demux(self.stream)
             first = next(self.packets, None)
-            landed = self.pos_of_dts(first.dts) if first is not None and first.size else None
+            landed = self.pos_of_packet(first) if first is not None and first.size else None
             if landed is not None and landed <= want:
                 break
         self.buffer.clear()
@@ -495,7 +504,7 @@ class _Decoder:
             return False
         if packet.size:
             self.stats.packets_sent += 1
-            pos = self.pos_of_dts(packet.dts)
+            pos = self.pos_of_packet(packet)
             pos = pos if pos is not None else self.next_pos
             self.next_pos = pos + 1
             skip = pos < self.skip_before

@@ -379,3 +379,23 @@ def test_layout_errors_are_one_line_exit_2(tmp_path, ego_root):
     assert "frame_interval_s" in _fail(ego_root, str(recipe))
     # too few frames for the full recipe: says how many there are and what to do
     assert "--size" in _fail(ego_root, "ego-241k")
+
+
+def test_other_containers_fall_back_to_a_demuxed_table(ego_root, tmp_path):
+    """Matroska has no MP4 sample tables: the table comes from demuxing, the frames are still exact."""
+    import av
+
+    src_path, mkv = video_path(ego_root, "gop12-25fps"), tmp_path / "gop12-25fps.mkv"
+    with av.open(str(src_path)) as src, av.open(str(mkv), "w") as dst:
+        out = dst.add_stream_from_template(src.streams.video[0])
+        for packet in src.demux(src.streams.video[0]):
+            if packet.dts is not None:
+                packet.stream = out
+                dst.mux(packet)
+    spec = SPEC["gop12-25fps"]
+    targets = [Fraction(ms, 1000) for ms in (0, 1234, 5000, 10000, 17777, 22000)]
+    stats = ExtractStats()
+    for r in extract_frames(mkv, targets, stats=stats):
+        assert r.reject is None and frame_index_of(r.image, 0) == r.frame_index
+        assert r.frame_index == expected_frame(spec, r.target_s)  # 25 fps: whole milliseconds
+    assert dict(stats.table_origin) == {"demux": 1}
