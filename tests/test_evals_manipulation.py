@@ -200,3 +200,19 @@ def test_robot_objectness(catalog_dir, encoder):
     assert result["roles"]["object"]["count"] >= 1  # the button is visible in every frame
     assert 0.0 <= result["jaccard"] <= 100.0
     assert result["per_task"][TASK]["camera"] == "corner"
+
+
+def test_robot_objectness_command(catalog_dir, tmp_path):
+    from typer.testing import CliRunner
+
+    from evals.cli import app
+    from evals.results import read_records
+
+    out = tmp_path / "robot.json"
+    result = CliRunner().invoke(app, ["robot-objectness", "-e", ENCODER, "--catalog", str(catalog_dir),
+                                      "--every", "45", "--demos-per-task", "1", "--img-size", str(SIZE),
+                                      "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    records = read_records(out)
+    assert {(r["kind"], r["metric"], r["task"]) for r in records} >= {
+        ("robot-objectness", "jaccard", "metaworld-demos"), ("robot-objectness", "jaccard", TASK)}

@@ -48,7 +48,7 @@ def manipulation_command(
     pretrain_dataset: Optional[str] = typer.Option(None, help="pre-training dataset label for reports"),
     out: Optional[Path] = typer.Option(None, help="results folder [default: runs/evals/manipulation]; one JSON per (encoder, task, seed)"),
     device: str = typer.Option("cpu"),
-    threads: Optional[int] = typer.Option(None, help="torch intra-op threads of the main process"),
+    threads: Optional[int] = typer.Option(None, help="torch intra-op threads of the main process [default: the preset's]"),
 ) -> None:
     """Meta-World behaviour cloning with attentive probing: success rate per task, mean over tasks."""
     import json
@@ -78,7 +78,7 @@ def manipulation_command(
             ensure_demo_catalog(catalog, config.demos_recipe, config.tasks, config.demos_per_task, seed=demo_seed,
                                 workers=workers, log=log)
     demo_sets = read_demos(catalog, config.tasks or None, config.demos_per_task)
-    enc = _load(encoder, config.img_size, device, threads)
+    enc = _load(encoder, config.img_size, device, threads or config.threads or None)
     method, pretrain_dataset = _labels(enc, method, pretrain_dataset)
     out = out or default_results_dir() / "manipulation"
     encoder_slug = slug(encoder)

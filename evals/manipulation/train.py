@@ -59,9 +59,12 @@ class ManipulationConfig:
     demos_catalog: str = "metaworld-demos"  # catalog folder name under the catalogs root
     demos_recipe: str = "metaworld-demos"  # recipe the catalog is built from when missing
     amp: bool = True  # bfloat16 autocast of the encoder on CUDA (demo tokens and rollouts alike)
+    threads: int = 0  # torch intra-op threads of the main process (0: torch's default; --threads overrides)
 
     def validate(self) -> None:
         SuccessRule.parse(self.success_rule)
+        if self.threads < 0:
+            raise ValueError(f"threads must be 0 (torch's default) or positive, got {self.threads}")
         for name in ("demos_per_task", "steps", "batch_size", "eval_every", "eval_episodes", "img_size"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
