@@ -360,14 +360,19 @@ def _fail(tmp: Path, *args: str) -> str:
     proc = run_cli("build", *args, "--data-root", str(tmp), "--out", str(tmp / "out"), check=False)
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "Traceback" not in proc.stderr
-    return " ".join(proc.stderr.split())
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, proc.stderr  # one line for a person
+    return errors[0]
 
 
 def test_layout_errors_are_one_line_exit_2(tmp_path, ego_root):
-    assert "ego4d" in _fail(tmp_path, "ego-241k") and "does not exist" in _fail(tmp_path, "ego-241k")
+    message = _fail(tmp_path, "ego-241k")
+    assert "ego4d" in message and "does not exist" in message
     (tmp_path / "ego4d").mkdir()
     assert "full_scale" in _fail(tmp_path, "ego-241k")
     (tmp_path / "ego4d" / "v1" / "full_scale").mkdir(parents=True)
+    assert "no <video_uid>.mp4" in _fail(tmp_path, "ego-241k")
+    write_video(tmp_path / "ego4d" / "v1" / "full_scale" / "one.mp4", VideoSpec("one", num_frames=10))
     assert "ego4d.json is missing" in _fail(tmp_path, "ego-241k")
     (tmp_path / "ego4d" / "ego4d.json").write_text("{not json")
     assert "cannot be read as JSON" in _fail(tmp_path, "ego-241k")

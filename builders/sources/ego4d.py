@@ -103,6 +103,10 @@ class Ego4D(Source):
         if not self.video_dirs(root):
             raise LayoutError(f"source 'ego4d': neither {root / 'v1' / 'full_scale'} nor {root / 'v2' / 'full_scale'} "
                               f"exists; expected {self.layout} (the Ego4D CLI's `--datasets full_scale` download)")
+        if not any(os.path.splitext(e.name)[1].lower() in VIDEO_EXTS for _, folder in self.video_dirs(root)
+                   for e in os.scandir(folder)):
+            raise LayoutError(f"source 'ego4d': no <video_uid>.mp4 in "
+                              f"{' or '.join(str(d) for _, d in self.video_dirs(root))}; expected {self.layout}")
         if self.metadata_path(root) is None:
             raise LayoutError(f"source 'ego4d': {root / 'ego4d.json'} is missing (the Ego4D metadata: video "
                               f"uids and durations); put the ego4d.json of your Ego4D download there")
