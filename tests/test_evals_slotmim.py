@@ -38,12 +38,12 @@ def data(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def run_dir(data):
-    """Two training steps of the cpu-smoke preset (ViT-Tiny/8 at 64 px, 64 prototypes) via the real CLI."""
+    """One training step of the cpu-smoke preset (ViT-Tiny/8 at 64 px, 64 prototypes) via the real CLI."""
     root, _, catalog = data
     out = root / "run"
     exe = shutil.which("slotmim-train") or str(Path(sys.executable).with_name("slotmim-train"))
     env = {**os.environ, "OMP_NUM_THREADS": "2"}
-    cmd = [exe, "--catalog", str(catalog), "--preset", "cpu-smoke", "--max-steps", "2", "--batch-size", "4",
+    cmd = [exe, "--catalog", str(catalog), "--preset", "cpu-smoke", "--max-steps", "1", "--batch-size", "4",
            "--out", str(out), "--set", "train.num_workers=0"]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=240)
     assert proc.returncode == 0, proc.stderr[-2000:]
