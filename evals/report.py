@@ -28,6 +28,8 @@ from evals.errors import EvalInputError
 from evals.results import load_all_records
 
 MANIPULATION_KIND = "manipulation"
+METRIC_ORDER = ("jaccard", "jaccard_void_bug", "instance_jaccard", "instance_jaccard_void_bug", "kbar", "top1", "top5",
+                "success_rate", "success_rate_last")
 MEAN_OVER_TASKS = "mean over tasks"
 
 
@@ -94,7 +96,11 @@ def tables(cells: list[dict]) -> list[dict]:
         grouped[(cell["kind"], cell["task"], cell["metric"])].append(cell)
     kind_order = {"objectness": 0, "kbar": 1, "knn": 2, MANIPULATION_KIND: 3}
     out = []
-    for key in sorted(grouped, key=lambda k: (kind_order.get(k[0], 9), k[0], k[1] == MEAN_OVER_TASKS, k[1], k[2])):
+    def metric_rank(metric: str) -> tuple:
+        return (METRIC_ORDER.index(metric) if metric in METRIC_ORDER else len(METRIC_ORDER), metric)
+
+    for key in sorted(grouped, key=lambda k: (kind_order.get(k[0], 9), k[0], k[1] == MEAN_OVER_TASKS, k[1],
+                                              metric_rank(k[2]))):
         members = grouped[key]
         datasets = sorted({c["pretrain_dataset"] for c in members}, key=_sort_key)
         methods = sorted({c["method"] for c in members}, key=_sort_key)
