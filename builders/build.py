@@ -129,7 +129,7 @@ def enumerate_and_sample(recipe: Recipe, root: Path, seed: int, size: int | None
         src.check(root / src.dirname, splits)  # LayoutError propagates: one line, exit 2
         sources.append((comp, src, splits))
 
-    chosen_by_component: list[list[tuple[int, str, Record]]] = []
+    chosen_by_component: list[sampling.Ranked] = []
     counts: dict[str, dict[str, Any]] = {}
     for comp, src, splits in sources:
         # Streamed: with a count only the `count` lowest ranks are held (see sampling.select).
@@ -152,14 +152,14 @@ def enumerate_and_sample(recipe: Recipe, root: Path, seed: int, size: int | None
         if size > len(unique):
             raise BuildError(f"recipe {recipe.name}: --size {size} is more than the {len(unique)} images "
                              f"the sources offer under {root}; pass --size {len(unique)} or less")
-        unique = unique[:size]
+        unique = unique.head(size)
     if removed is not None:  # only those that would have made the cut
-        last = unique[-1][0] if unique else -1
+        last = int(unique.ranks[-1]) if len(unique) else -1
         removed.extend(row for rank, row in same_file_removed if rank <= last)
-    planned = Counter(r.source for _, _, r in unique)
+    planned = Counter(r.source for r in unique.records)
     for name in counts:
         counts[name]["planned"] = planned.get(name, 0)
-    return [r for _, _, r in unique], counts, {s.name: s for _, s, _ in sources}
+    return unique.records, counts, {s.name: s for _, s, _ in sources}
 
 
 def estimate_stored_bytes(records: list[Record], root: Path, max_side: int, probe: int = 256) -> float:

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from .sampling import gc_paused
+from .sampling import Ranked, gc_paused, order_by_rank
 from .sources import Record, Source, get_source
 
 EXACT_KINDS = ("bytes", "pixels", "off")
@@ -95,10 +95,9 @@ def removal(rec: Record, kept: Record, kind: str, distance: int | None = None) -
 
 # ------------------------------------------------------------------------------------ same file (planning)
 
-def merge_components(chosen: list[list[tuple[int, str, Record]]], same_file: bool = True,
-                     readers: list[Source] | None = None):
-    """Union of the per-component samples, sorted by (rank, id), and the same-file removals as
-    (rank, removal row).
+def merge_components(chosen: list[Ranked], same_file: bool = True, readers: list[Source] | None = None):
+    """Union of the per-component samples (each a `sampling.Ranked`), in (rank, id) order, and the
+    same-file removals as (rank, removal row).
 
     The same id from two components is one record (nothing to report). With `same_file`, a record
     reading a file that a record of another source from an earlier component already reads is removed
@@ -107,7 +106,7 @@ def merge_components(chosen: list[list[tuple[int, str, Record]]], same_file: boo
     read the same top folder (`Source.reads_dirs`, default its own dirname; LVIS reads coco/)."""
     removed: list[tuple[int, dict]] = []
     if len(chosen) == 1:
-        return list(chosen[0]), removed
+        return chosen[0], removed
     n = len(chosen)
     if readers is None:
         check_id = check_path = [True] * n
@@ -118,28 +117,30 @@ def merge_components(chosen: list[list[tuple[int, str, Record]]], same_file: boo
         check_path = [any(names[j] != names[i] and dirs[i] & dirs[j] for j in range(n)) for i in range(n)]
     seen_ids: set[str] = set()
     by_path: dict[str, Record] = {}
-    unique: list[tuple[int, str, Record]] = []
+    ranks, records = [], []
     for comp, cid, cpath in zip(chosen, check_id, check_path):
         if not cid and not (cpath and same_file):
-            unique += comp
+            ranks.append(comp.ranks)
+            records += comp.records
             continue
-        for item in comp:
-            rid, rec = item[1], item[2]
+        keep = np.ones(len(comp), dtype=bool)
+        for i, rec in enumerate(comp.records):
             if cid:
-                if rid in seen_ids:
+                if rec.id in seen_ids:
+                    keep[i] = False
                     continue
-                seen_ids.add(rid)
+                seen_ids.add(rec.id)
             if cpath and same_file:
                 first = by_path.setdefault(rec.source_path, rec)
                 if first is not rec and first.source != rec.source:
-                    removed.append((item[0], removal(rec, first, "same file")))
+                    removed.append((int(comp.ranks[i]), removal(rec, first, "same file")))
+                    keep[i] = False
                     continue
-            unique.append(item)
+            records.append(rec)
+        ranks.append(comp.ranks[keep])
     del by_path, seen_ids
-    unique.sort(key=itemgetter(0))  # Timsort merges the already sorted runs
-    if any(unique[i][0] == unique[i + 1][0] for i in range(len(unique) - 1)):
-        unique.sort(key=itemgetter(0, 1))
-    return unique, removed
+    all_ranks = np.concatenate(ranks) if ranks else np.zeros(0, dtype=np.uint64)
+    return order_by_rank(all_ranks, records), removed
 
 
 # ------------------------------------------------------------------------------------------ hashing

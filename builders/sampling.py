@@ -13,7 +13,10 @@ import gc
 import hashlib
 import heapq
 from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 from operator import itemgetter
+
+import numpy as np
 
 from .sources.base import Record
 
@@ -39,16 +42,42 @@ def lowest(ranked_records: Sequence[tuple[int, str, Record]], count: int | None)
     return list(ranked_records) if count is None else list(ranked_records[:count])
 
 
+@dataclass
+class Ranked:
+    """Records in rank order with their ranks as one uint64 array (8 bytes per record instead of a
+    (rank, id, record) tuple and an int object: ~100 bytes less per record at 4M)."""
+
+    ranks: np.ndarray
+    records: list[Record]
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def head(self, n: int) -> "Ranked":
+        return Ranked(self.ranks[:n], self.records[:n])
+
+
+def order_by_rank(ranks: np.ndarray, records: list[Record]) -> Ranked:
+    """Sort by (rank, id): numpy sorts the ranks; only runs of equal ranks (astronomically rare at
+    64 bits, or the same record twice) are ordered by id in Python."""
+    order = np.argsort(ranks, kind="stable")
+    ranks = ranks[order]
+    records = [records[i] for i in order.tolist()]
+    dup = np.flatnonzero(ranks[1:] == ranks[:-1])
+    if len(dup):
+        pairs = sorted(zip(ranks.tolist(), records), key=lambda t: (t[0], t[1].id))
+        records = [r for _, r in pairs]
+    return Ranked(ranks, records)
+
+
 def select(records: Iterable[Record], seed: int, count: int | None,
-           on_listed: Callable[[int], None] | None = None) -> tuple[list[tuple[int, str, Record]], int]:
-    """The `count` lowest-ranked records (all when None) sorted by (rank, id), and how many were offered.
+           on_listed: Callable[[int], None] | None = None) -> tuple[Ranked, int]:
+    """The `count` lowest-ranked records (all when None) in (rank, id) order, and how many were offered.
 
     Streams: with a count, only a heap of `count` records is held (CC-241K from 10M+ CC12M samples keeps
-    241,690 records, not 10M); without one, the list is sorted on the integer rank alone and only runs of
-    equal ranks (astronomically rare at 64 bits) are re-sorted by id."""
+    241,690 records, not 10M); without one, ranks are collected as bytes and sorted by numpy."""
     key = str(seed).encode()
     blake2b = hashlib.blake2b
-    from_bytes = int.from_bytes
     offered = 0
 
     def counted():
@@ -59,19 +88,20 @@ def select(records: Iterable[Record], seed: int, count: int | None,
                 on_listed(4096)
             yield rec
 
-    stream = ((from_bytes(blake2b(rec.id.encode(), digest_size=8, key=key).digest(), "big"), rec.id, rec)
-              for rec in counted())
     if count is None:
-        out = list(stream)
-        out.sort(key=itemgetter(0))
+        recs = list(counted())
+        digests = b"".join([blake2b(rec.id.encode(), digest_size=8, key=key).digest() for rec in recs])
+        ranks = np.frombuffer(digests, dtype=">u8").astype(np.uint64)
     else:
-        out = heapq.nsmallest(count, stream, key=itemgetter(0))
+        from_bytes = int.from_bytes
+        stream = ((from_bytes(blake2b(rec.id.encode(), digest_size=8, key=key).digest(), "big"), rec.id, rec)
+                  for rec in counted())
+        best = heapq.nsmallest(count, stream, key=itemgetter(0))
+        ranks = np.array([t[0] for t in best], dtype=np.uint64)
+        recs = [t[2] for t in best]
     if on_listed and offered & 4095:
         on_listed(offered & 4095)
-    ties = any(out[i][0] == out[i + 1][0] for i in range(len(out) - 1)) if len(out) > 1 else False
-    if ties:
-        out.sort(key=itemgetter(0, 1))
-    return out, offered
+    return order_by_rank(ranks, recs), offered
 
 
 class gc_paused(contextlib.ContextDecorator):

@@ -194,13 +194,32 @@ def test_near_pairs_match_brute_force():
 
 
 def test_merge_components_priority_and_same_id():
+    from builders.sampling import Ranked
+
     def rec(i, source, path):
         return Record(id=f"{source}/{i}", source=source, source_split="s", source_path=path)
-    coco = [(1, "coco/1", rec(1, "coco", "coco/a.jpg")), (5, "coco/2", rec(2, "coco", "coco/b.jpg"))]
-    lvis = [(0, "lvis/1", rec(1, "lvis", "coco/a.jpg")), (3, "lvis/3", rec(3, "lvis", "coco/c.jpg"))]
+
+    def ranked(*items):
+        return Ranked(np.array([r for r, _ in items], dtype=np.uint64), [x for _, x in items])
+    coco = ranked((1, rec(1, "coco", "coco/a.jpg")), (5, rec(2, "coco", "coco/b.jpg")))
+    lvis = ranked((0, rec(1, "lvis", "coco/a.jpg")), (3, rec(3, "lvis", "coco/c.jpg")))
     unique, removed = dedup.merge_components([coco, lvis, coco])
-    assert [u[1] for u in unique] == ["coco/1", "lvis/3", "coco/2"]
+    assert [r.id for r in unique.records] == ["coco/1", "lvis/3", "coco/2"]
+    assert unique.ranks.tolist() == [1, 3, 5]
     assert [(rank, r["id"], r["duplicate_of"]) for rank, r in removed] == [(0, "lvis/1", "coco/1")]
+
+
+def test_select_matches_reference_ranking():
+    from builders import sampling
+    recs = [Record(id=f"x/{i}", source="x", source_split="a", source_path=f"x/{i}") for i in range(3000)]
+    ref = sampling.ranked(recs, 5)
+    for count in (None, 100):
+        got, offered = sampling.select(iter(recs), 5, count)
+        want = ref if count is None else ref[:count]
+        assert offered == 3000 and [r.id for r in got.records] == [t[1] for t in want]
+        assert got.ranks.tolist() == [t[0] for t in want]
+    twice, _ = sampling.select(iter(recs[:10] + recs[:10]), 5, None)  # equal ranks: ordered by id
+    assert [r.id for r in twice.records][::2] == [t[1] for t in sampling.ranked(recs[:10], 5)]
 
 
 def test_hash_pool_matches_inline_and_uses_cache(world, tmp_path):
