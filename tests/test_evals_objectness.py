@@ -206,3 +206,29 @@ def test_bad_voc_layouts_give_one_line_errors(tmp_path, oracle_voc):
     # every accepted entry point resolves to the same tree
     for root in (oracle_voc, oracle_voc / "voc", oracle_voc / "voc/VOCdevkit", oracle_voc / "voc/VOCdevkit/VOC2012"):
         assert len(VOCSegmentation(root)) == 3
+
+
+def test_on_the_projects_sample_voc_tree(tmp_path):
+    """The VOC tree of `builders sample-data` (unaligned multi-object scenes, void bands on outlines)."""
+    sample_data = pytest.importorskip("builders.sample_data")
+    sample_data.write_voc(tmp_path, np.random.default_rng(0), count=8, val_count=6)
+    dataset = VOCSegmentation(tmp_path)
+    assert len(dataset) == 6
+    generator = torch.Generator().manual_seed(1)
+    for i in range(len(dataset)):
+        labels = dataset.sample(i).classes
+        assert (labels == 255).any()  # the sample marks object outlines as void
+        maps = torch.rand(4, 196, generator=generator) ** 3
+        fast = best_object_ious(mass_threshold(maps, 0.9).numpy(), labels.numpy(), GRID, PATCH)
+        slow = pixel_jaccard_reference(maps, labels.long(), GRID, PATCH, 0.9)
+        assert (fast.best.mean(), fast.best_void_bug.mean()) == pytest.approx(slow, abs=1e-12)
+        # a patch-level oracle (patches mostly covered by the object) beats random maps but is not perfect:
+        # the sample's objects are not aligned to the patch grid
+        counts = patch_label_counts(labels.numpy(), GRID, PATCH)
+        objects = [c for c in np.unique(labels.numpy()) if c not in (0, 255)]
+        oracle = best_object_ious(np.stack([counts[:, c] > PATCH * PATCH / 2 for c in objects]), labels.numpy(), GRID, PATCH)
+        assert fast.best.mean() < oracle.best.mean() < 1.0 and np.all(oracle.best >= oracle.best_void_bug)
+    from evals.encoders import load_encoder
+
+    result = evaluate_objectness(load_encoder("timm:vit_tiny_patch16_224"), dataset, batch_size=6)
+    assert 0 < result.jaccard_void_bug < result.jaccard < 100 and result.num_images_scored == 6
