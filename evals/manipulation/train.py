@@ -30,8 +30,8 @@ from evals.encoders import Encoder, torch_threads
 from evals.manipulation.demos import DemoSet
 from evals.manipulation.features import demo_tokens, encode_frames
 from evals.manipulation.policy import AttentivePolicy, default_num_heads
-from evals.manipulation.rollout import (RolloutPool, SuccessRule, default_workers, evaluation_seeds, expert_act,
-                                        success_rates)
+from evals.manipulation.rollout import (REPORTED_RULES, RolloutPool, SuccessRule, default_workers, evaluation_seeds,
+                                        expert_act, success_rates)
 
 KIND = "manipulation"
 
@@ -84,6 +84,11 @@ class RunResult:
     seconds: dict
     num_frames: int
     num_episodes: int
+
+
+def rules_with(rule: SuccessRule) -> tuple[str, ...]:
+    """The rules every result stores, plus the configured one."""
+    return tuple(dict.fromkeys((*REPORTED_RULES, rule.name)))
 
 
 def rollout_threads(device: torch.device, workers: int) -> Optional[int]:
@@ -156,7 +161,7 @@ def run_task(encoder: Encoder, demos: DemoSet, config: ManipulationConfig, pool:
         t0 = time.perf_counter()
         with torch_threads(rollout_threads(device, pool.num_workers)):
             flags = pool.run(make_policy_act(encoder, policy, config.amp), eval_seeds, demos.horizon)
-        rates = success_rates(flags)
+        rates = success_rates(flags, rules_with(rule))
         entry = {"step": step, "train_loss": loss, "success_rate": rates[rule.name], "by_rule": rates}
         curve.append(entry)
         timer["eval_s"] += time.perf_counter() - t0
@@ -172,7 +177,8 @@ def run_task(encoder: Encoder, demos: DemoSet, config: ManipulationConfig, pool:
 def expert_baseline(pool: RolloutPool, demos: DemoSet, config: ManipulationConfig) -> dict[str, float]:
     """The scripted expert's success on the evaluation episodes (physics only, same loop and seeds)."""
     seeds = evaluation_seeds(demos.task, config.eval_episodes, config.eval_seed)
-    return success_rates(pool.run(expert_act(demos.task), seeds, demos.horizon, frames=False))
+    flags = pool.run(expert_act(demos.task), seeds, demos.horizon, frames=False)
+    return success_rates(flags, rules_with(SuccessRule.parse(config.success_rule)))
 
 
 def result_records(run: RunResult, encoder_spec: str, method: str, pretrain_dataset: str,
@@ -215,9 +221,10 @@ def evaluate_manipulation(encoder: Encoder, demo_sets: dict[str, DemoSet], confi
                                          progress=progress(f"tokens {task}") if progress else None)
         tokens = tokens.to(device)
         features_s = time.perf_counter() - t0
-        slots_wanted = envs_per_worker or math.ceil(config.eval_episodes / (workers or default_workers()))
+        num_workers = min(workers or default_workers(), config.eval_episodes)
+        slots_wanted = envs_per_worker or math.ceil(config.eval_episodes / num_workers)
         t0 = time.perf_counter()
-        with RolloutPool(task, demos.camera, demos.render, demos.codec, encoder.img_size, workers=workers,
+        with RolloutPool(task, demos.camera, demos.render, demos.codec, encoder.img_size, workers=num_workers,
                          envs_per_worker=max(1, slots_wanted)) as pool:
             pool_start_s = time.perf_counter() - t0
             experts[task] = expert_baseline(pool, demos, config)
