@@ -109,6 +109,7 @@ def test_policy_overfits_one_demo(catalog_dir, encoder, tmp_path):
     with torch.no_grad():
         error = torch.nn.functional.mse_loss(policy(tokens), actions).item()
     variance = actions.var(dim=0).mean().item()
+    print(f"overfit: action MSE {error:.2e}, action variance {variance:.2e}")
     assert error < 0.02 * variance, (error, variance)
 
 
