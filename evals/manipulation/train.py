@@ -126,7 +126,7 @@ def train_policy(tokens: torch.Tensor, actions: torch.Tensor, config: Manipulati
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
     generator = torch.Generator(device=tokens.device).manual_seed(seed)
     points = set(evaluation_points(config.steps, config.eval_every))
-    running, count = 0.0, 0
+    running, count = torch.zeros((), device=tokens.device), 0  # summed on the device: no sync per step
     policy.train()
     for step in range(1, config.steps + 1):
         index = torch.randint(len(tokens), (config.batch_size,), generator=generator, device=tokens.device)
@@ -134,13 +134,13 @@ def train_policy(tokens: torch.Tensor, actions: torch.Tensor, config: Manipulati
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        running += float(loss.detach())
+        running += loss.detach()
         count += 1
         if step in points and on_eval is not None:
             policy.eval()
-            on_eval(step, policy, running / count)
+            on_eval(step, policy, float(running) / count)
             policy.train()
-            running, count = 0.0, 0
+            running, count = torch.zeros((), device=tokens.device), 0
     policy.eval()
     return policy
 
