@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from builders.sample_data import voc_palette
 from evals.errors import EvalInputError
 
 VOC_CLASSES = (
@@ -33,18 +34,9 @@ BACKGROUND_LABEL = 0
 
 
 def voc_colormap(n: int = 256) -> np.ndarray:
-    """The VOC palette: class index -> RGB (bits of the index interleaved over the channels); 255 is void."""
-    cmap = np.zeros((n, 3), dtype=np.uint8)
-    for i in range(n):
-        r = g = b = 0
-        c = i
-        for j in range(8):
-            r |= ((c >> 0) & 1) << (7 - j)
-            g |= ((c >> 1) & 1) << (7 - j)
-            b |= ((c >> 2) & 1) << (7 - j)
-            c >>= 3
-        cmap[i] = (r, g, b)
-    return cmap
+    """The VOC palette as an (n, 3) array: class index -> RGB; 255 is void (one definition, in
+    builders.sample_data, which also writes the sample's palette PNGs)."""
+    return np.asarray(voc_palette(), dtype=np.uint8).reshape(256, 3)[:n]
 
 
 def find_voc_root(path: Path | str) -> Path:

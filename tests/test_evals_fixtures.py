@@ -16,22 +16,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from evals.voc import voc_colormap
+
 VOID = 255
-
-
-def voc_colormap(n: int = 256) -> np.ndarray:
-    """The standard VOC palette (bit-interleaved class index -> RGB)."""
-    cmap = np.zeros((n, 3), dtype=np.uint8)
-    for i in range(n):
-        r = g = b = 0
-        c = i
-        for j in range(8):
-            r |= ((c >> 0) & 1) << (7 - j)
-            g |= ((c >> 1) & 1) << (7 - j)
-            b |= ((c >> 2) & 1) << (7 - j)
-            c >>= 3
-        cmap[i] = (r, g, b)
-    return cmap
 
 
 @dataclass
