@@ -35,7 +35,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import numpy as np  # noqa: E402
 
 from builders.sources.metaworld import MetaWorldEnv, RenderSettings, episode_seed, expert_policy  # noqa: E402
 from evals.manipulation.frames import FrameCodec  # noqa: E402

@@ -29,7 +29,6 @@ from . import __version__, catalog, dedup, images, sampling
 from .recipes import Recipe, get_recipe
 from .shards import ShardWriter
 from .sources import LayoutError, Record, Reject, get_source
-from .sources.base import RECORD_FIELDS
 
 STATE_DIR = ".build"
 

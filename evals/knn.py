@@ -16,7 +16,6 @@ import time
 from dataclasses import asdict, dataclass
 from typing import Callable, Optional
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 

@@ -343,7 +343,7 @@ def evaluate_objectness(
 
 def kbar_over_catalog(
     encoder: Encoder,
-    rows: "CatalogRows",
+    rows: "evals.catalogs.CatalogRows",
     batch_size: int = 64,
     workers: int = 0,
     progress: Optional[Callable[[int, int], None]] = None,
