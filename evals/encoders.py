@@ -522,6 +522,8 @@ def _load_slotmim(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
         raise EvalInputError(str(exc)) from None
     backbone = teacher.backbone
     info: dict = {"init": "slotmim-checkpoint"}
+    if getattr(teacher, "pretrain_dataset", None):
+        info["pretrain_dataset"] = teacher.pretrain_dataset
     trained_size = int(backbone.patch_embed.img_size[0])
     if trained_size != img_size:
         teacher.backbone = backbone = _rebuild_at_size(backbone, img_size, str(path))
@@ -556,6 +558,8 @@ def _load_slotmim_export(spec: str, path: Path, *, img_size: int) -> Encoder:
     info = {"init": "slotmim-export", **load_timm_weights(model, read_state_dict(path), path)}
     if metadata.get("step"):
         info["step"] = int(metadata["step"])
+    if metadata.get("pretrain_dataset"):
+        info["pretrain_dataset"] = metadata["pretrain_dataset"]
     return Encoder(model, spec=spec, kind="slotmim", arch=arch, weights=str(path), img_size=img_size, info=info)
 
 

@@ -138,13 +138,18 @@ def load_teacher(path: str | Path, map_location: str | torch.device = "cpu") -> 
             raise SlotMIMError(f"{sidecar} is missing: load_teacher needs the heads file written next to {path.name} by `slotmim-train export`")
         with safe_open(str(sidecar), framework="pt") as f:
             cfg = Config.from_dict(json.loads(f.metadata()["config"]), f"{sidecar} config")
+        with safe_open(str(path), framework="pt") as f:
+            pretrain_dataset = (f.metadata() or {}).get("pretrain_dataset") or None
         teacher = build_teacher(cfg)
         teacher.backbone.load_state_dict(load_file(str(path), device=str(map_location)))
         heads = load_file(str(sidecar), device=str(map_location))
         teacher.projector.load_state_dict({k[len("projector."):]: v for k, v in heads.items() if k.startswith("projector.")})
         teacher.prototype_layer.weight.data.copy_(heads["prototype_layer.weight"])
     else:
-        teacher = _teacher_from_checkpoint(read_checkpoint(path, map_location))
+        ckpt = read_checkpoint(path, map_location)
+        pretrain_dataset = ckpt.get("pretrain_dataset")
+        teacher = _teacher_from_checkpoint(ckpt)
+    teacher.pretrain_dataset = pretrain_dataset  # recipe of the training catalog (None for old files)
     teacher.requires_grad_(False)
     return teacher.eval().to(map_location)
 
@@ -168,6 +173,7 @@ def export_teacher(checkpoint: str | Path, out: str | Path) -> tuple[Path, Path]
         "embed_dim": str(teacher.embed_dim),
         "num_prototypes": str(teacher.num_prototypes),
         "step": str(ckpt["step"]),
+        "pretrain_dataset": str(ckpt.get("pretrain_dataset") or ""),
         "preset": cfg.preset,
         "heads_file": sidecar.name,
     }

@@ -15,6 +15,7 @@ resumed run sees bit-identical batches as long as world size and worker count ar
 
 from __future__ import annotations
 
+import json
 import os
 import random
 import warnings
@@ -51,6 +52,15 @@ class Catalog:
     @property
     def name(self) -> str:
         return self.path.parent.name
+
+    @property
+    def recipe(self) -> str:
+        """The recipe the catalog was built from (its build.json), else the folder name: recorded in
+        checkpoints so evaluations can label results by pre-training dataset."""
+        try:
+            return str(json.loads((self.path.parent / "build.json").read_text())["recipe"])
+        except (OSError, ValueError, KeyError):
+            return self.name
 
 
 def resolve_catalog(arg: str | os.PathLike) -> Path:

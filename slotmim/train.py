@@ -186,10 +186,10 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
                               corrupt_samples=state.corrupt_total + sum(state.corrupt.values()))
                 log.step(record)
                 if state.step % cfg.train.checkpoint_every == 0 and state.step < end:
-                    _save(out_dir, model, optimizer, scaler, state, cfg)
+                    _save(out_dir, model, optimizer, scaler, state, cfg, catalog)
                 if state.step >= end:
                     break
-        _save(out_dir, model, optimizer, scaler, state, cfg)  # the end of this invocation
+        _save(out_dir, model, optimizer, scaler, state, cfg, catalog)  # the end of this invocation
     finally:
         log.close()
     return record
@@ -254,7 +254,7 @@ def train_step(model: SlotMIM, student: nn.Module, optimizer, scaler, schedules:
     }
 
 
-def _save(out_dir: Path, model: SlotMIM, optimizer, scaler, state: TrainState, cfg: Config) -> None:
+def _save(out_dir: Path, model: SlotMIM, optimizer, scaler, state: TrainState, cfg: Config, catalog) -> None:
     """Every rank contributes its RNG and stream position; rank 0 writes the file."""
     mine = {"rng": rng_state(), "cursors": dict(state.cursors), "corrupt": dict(state.corrupt)}
     if distributed.world_size() > 1:
@@ -267,6 +267,8 @@ def _save(out_dir: Path, model: SlotMIM, optimizer, scaler, state: TrainState, c
             "format": CHECKPOINT_FORMAT,
             "version": 1,
             "config": cfg.to_dict(),
+            "pretrain_dataset": catalog.recipe,
+            "catalog": str(catalog.path),
             "step": state.step,
             "model": model.state_dict(),
             "optimizer": optimizer.state_dict(),

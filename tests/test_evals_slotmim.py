@@ -57,6 +57,7 @@ def test_checkpoint_export_and_backbone_only(run_dir, tmp_path):
     native = load_encoder(f"slotmim:{run_dir}", img_size=SIZE)
     assert native.has_prototypes and native.num_prototypes == 64 and "trained_img_size" not in native.info
     assert native.patch_size == 8 and native.grid_size == (8, 8)
+    assert native.info["pretrain_dataset"] == "scenes"  # recorded by slotmim-train from its catalog
     images = torch.rand(2, 3, SIZE, SIZE, generator=torch.Generator().manual_seed(0))
     scores = native.prototype_scores(images)
     assert scores.shape == (2, 64, 8, 8) and scores.abs().max() <= 1.0 + 1e-5  # cosines
@@ -70,6 +71,7 @@ def test_checkpoint_export_and_backbone_only(run_dir, tmp_path):
     heads.unlink()
     backbone_only = load_encoder(f"slotmim:{export}", img_size=SIZE)
     assert not backbone_only.has_prototypes and backbone_only.info["init"] == "slotmim-export"
+    assert exported.info["pretrain_dataset"] == backbone_only.info["pretrain_dataset"] == "scenes"
     torch.testing.assert_close(backbone_only.forward_tokens(images), native.forward_tokens(images))
 
 
