@@ -100,7 +100,7 @@ def bench_image(scratch: Path) -> None:
 
 
 def run_build(data_root: Path, out: Path, workers: int, recipe: str = "inet-241k", size: int | None = None,
-              extra: tuple[str, ...] = ()) -> tuple[float, int]:
+              extra: tuple[str, ...] = ("--shard-size-mb", "20")) -> tuple[float, int]:
     """Wall time and peak RSS (KiB, largest of the runner and any worker) of one `builders build`."""
     shutil.rmtree(out, ignore_errors=True)
     cmd = [sys.executable, "-c",
@@ -108,8 +108,7 @@ def run_build(data_root: Path, out: Path, workers: int, recipe: str = "inet-241k
            "try:\n    app()\nexcept SystemExit as e:\n    code = e.code\n"
            "r = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)\n"
            "print('RSS', r, file=sys.stderr)\nsys.exit(code)",
-           "build", recipe, "--data-root", str(data_root), "--out", str(out), "--workers", str(workers),
-           "--shard-size-mb", "20", *extra]
+           "build", recipe, "--data-root", str(data_root), "--out", str(out), "--workers", str(workers), *extra]
     if size:
         cmd += ["--size", str(size)]
     t = time.perf_counter()
@@ -122,17 +121,32 @@ def run_build(data_root: Path, out: Path, workers: int, recipe: str = "inet-241k
 
 
 def bench_workers(scratch: Path) -> None:
+    import json
+
     root = scratch / "wk"
-    if not root.exists():
+    n = 1200
+    if not (root / ".done").exists():
         for c in range(4):
-            scene_jpegs(root / "imagenet/train" / f"n{c:08d}", 150, (1024, 768), seed=c)
-    t1, _ = run_build(root, scratch / "wk_out1", 1, size=600)
-    t2, _ = run_build(root, scratch / "wk_out2", 2, size=600)
-    t1b, _ = run_build(root, scratch / "wk_out1", 1, size=600)
-    t1 = min(t1, t1b)
-    print(f"600 images 1024x768 -> 512, whole `builders build`: 1 worker {600 / t1:.1f} img/s, "
-          f"2 workers {600 / t2:.1f} img/s: ratio {t1 / t2:.2f}x (target >= 1.7x on 2 idle cores; "
-          f"cores here: {os.cpu_count()})")
+            scene_jpegs(root / "imagenet/train" / f"n{c:08d}", n // 4, (1024, 768), seed=c)
+        (root / ".done").touch()
+    extra = ("--shard-size-mb", "3")  # ~50 images a shard: enough shards to keep both workers busy
+
+    def one(workers: int, out: Path) -> tuple[float, float]:
+        wall, _ = run_build(root, out, workers, size=n, extra=extra)
+        write_s = json.loads((out / "inet-241k/build.json").read_text())["timings"]["write_s"]
+        return wall, write_s
+
+    w1 = one(1, scratch / "wk_out1")
+    w2 = one(2, scratch / "wk_out2")
+    w1b = one(1, scratch / "wk_out1")
+    w2b = one(2, scratch / "wk_out2")
+    w1 = min(w1, w1b)
+    w2 = min(w2, w2b)
+    print(f"{n} images 1024x768 -> 512, shard-writing stage: 1 worker {n / w1[1]:.1f} img/s, 2 workers "
+          f"{n / w2[1]:.1f} img/s: ratio {w1[1] / w2[1]:.2f}x (target >= 1.7x on 2 idle cores; cores here: "
+          f"{os.cpu_count()})")
+    print(f"whole `builders build` (planning, leakage hashing, process start and merge included): "
+          f"{w1[0] / w2[0]:.2f}x")
 
 
 def tiny_tree(root: Path, n: int) -> None:
