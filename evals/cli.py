@@ -105,7 +105,9 @@ def _load(encoder: str, img_size: int, device: str, threads: Optional[int]):
 def _labels(enc, method: Optional[str], pretrain_dataset: Optional[str]) -> tuple[str, str]:
     from evals.results import infer_method
 
-    return method or infer_method(enc.describe()), pretrain_dataset or enc.info.get("pretrain_dataset") or "unknown"
+    # A random init was trained on nothing; a checkpoint records its catalog's recipe (slotmim-train).
+    default = "none" if enc.info.get("init") == "random" else "unknown"
+    return method or infer_method(enc.describe()), pretrain_dataset or enc.info.get("pretrain_dataset") or default
 
 
 # ---------------------------------------------------------------------- commands
