@@ -1,6 +1,7 @@
 """SQL over built catalogs with DuckDB: every `<out>/<name>/catalog.parquet` that has a build.json is a
 view named after it (`inet-241k` -> `inet_241k`), and `catalogs` is the union of all of them with a
-`catalog` column.
+`catalog` column. A build's report tables are views too: `<view>__duplicates`, `<view>__near_duplicates`,
+`<view>__leakage` and `<view>__rejects` (where the build wrote that file).
 
 The connection reads the catalogs and nothing else, by two mechanisms together:
 
@@ -29,6 +30,7 @@ from .recipes import view_name
 log = logging.getLogger(__name__)
 
 UNION_VIEW = "catalogs"
+REPORT_TABLES = ("duplicates", "near_duplicates", "leakage", "rejects")  # <build>/<name>.parquet
 
 
 class QueryError(Exception):
@@ -72,6 +74,8 @@ class Catalogs:
     paths: dict[str, Path] = field(default_factory=dict)  # catalog name -> catalog.parquet
     warnings: list[str] = field(default_factory=list)
     on_warning: object = None  # called with each warning instead of logging it
+    reports: dict[str, dict[str, str]] = field(default_factory=dict)  # catalog -> report table -> view
+    report_files: list[Path] = field(default_factory=list)
 
     def cursor(self) -> duckdb.DuckDBPyConnection:
         """A cursor on the same (sandboxed, locked) database, for use from another thread."""
@@ -118,12 +122,37 @@ def open_catalogs(out: Path, extra: dict[str, Path] | None = None, on_warning=No
         taken[view] = f"catalog {where}"
         cats.views[name] = view
         cats.paths[name] = Path(path)
+        _report_views(con, cats, name, view, taken)
     if union_parts:
         con.execute(f"CREATE OR REPLACE VIEW {UNION_VIEW} AS " + " UNION ALL BY NAME ".join(union_parts))
     else:
         _drop(con, UNION_VIEW)
-    _lock_down(con, [str(p) for p in cats.paths.values()])
+    _lock_down(con, [str(p) for p in [*cats.paths.values(), *cats.report_files]])
     return cats
+
+
+def _report_views(con, cats: Catalogs, name: str, view: str, taken: dict[str, str]) -> None:
+    """`<view>__<table>` over each report file the build wrote; one that does not read is skipped with a warning."""
+    build = cats.paths[name].parent
+    for table in REPORT_TABLES:
+        path = build / f"{table}.parquet"
+        rview = f"{view}__{table}"
+        if not path.is_file():
+            continue
+        if rview in taken:
+            _warn(cats, f"skipping report {path}: its view name {rview!r} is already taken by {taken[rview]}")
+            continue
+        try:
+            lit = quote_literal(str(path))
+            con.execute(f"CREATE VIEW {quote_ident(rview)} AS SELECT * FROM read_parquet({lit})")
+            con.execute(f"DESCRIBE {quote_ident(rview)}")
+        except (duckdb.Error, ValueError, UnicodeError) as exc:
+            _warn(cats, f"skipping report {path}: it does not read ({str(exc).splitlines()[0]})")
+            _drop(con, rview)
+            continue
+        taken[rview] = f"report {path}"
+        cats.reports.setdefault(name, {})[table] = rview
+        cats.report_files.append(path)
 
 
 def _drop(con, view: str) -> None:

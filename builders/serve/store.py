@@ -3,7 +3,13 @@
 
 Image bytes are found only through a catalog row: a request names a catalog and an id, never a path. The
 row's shard must be a plain file name under that build's `shards/` (no `..`, no absolute path, no symlink
-out of it), and the byte range must lie inside the file."""
+out of it), and the byte range must lie inside the file.
+
+The builds under --out are looked at again on every request (one directory listing and two `stat`s per
+build): a build that appears, disappears or is swapped for a rebuild gives a new *generation* (a fresh
+sandboxed connection over what is there now), and every cache (row locations, thumbnails, stats) is keyed
+on the build's identity (inode, size and mtime of its build.json and catalog.parquet), so bytes located
+in one build are never served for another."""
 
 from __future__ import annotations
 
@@ -11,6 +17,7 @@ import io
 import json
 import logging
 import os
+import stat
 import threading
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -18,14 +25,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import duckdb
+from PIL import Image
 
-from ..query import Catalogs, QueryError, execute, open_catalogs, quote_ident
+from ..query import UNION_VIEW, Catalogs, QueryError, built_catalogs, check_read_only, open_catalogs, quote_ident
 
 log = logging.getLogger(__name__)
 
 MAX_IMAGE_BYTES = 256 << 20  # no stored image is near this; a larger `size` is a corrupt row
 LOCATION_COLUMNS = ("id", "shard", "offset", "size", "sha256")
 PREFETCH_MAX = 200  # thumbnails started per page
+MAX_OFFSET = 1 << 40  # rows skipped by paging; DuckDB's LIMIT/OFFSET are 64-bit, a larger page is refused
 
 
 class NotFound(Exception):
@@ -36,9 +45,45 @@ class BadRow(Exception):
     """A catalog row whose location cannot be served (shard outside the build, range outside the file)."""
 
 
+class TooLarge(BadRow):
+    """Stored bytes whose decoded image would exceed the pixel budget (a decompression bomb)."""
+
+
+def build_identity(build_dir: Path) -> str | None:
+    """A short string that changes whenever the build is rewritten or swapped: inode, size and mtime of its
+    build.json and catalog.parquet. None if either is missing."""
+    parts = []
+    for name in ("build.json", "catalog.parquet"):
+        try:
+            st = os.stat(build_dir / name)
+        except OSError:
+            return None
+        parts.append(f"{st.st_dev}.{st.st_ino}.{st.st_size}.{st.st_mtime_ns}")
+    return "-".join(parts)
+
+
+class Generation:
+    """One look at --out: the sandboxed connection over the builds found, their identities, and this
+    generation's per-thread cursors."""
+
+    def __init__(self, out: Path, idents: dict[str, str], on_warning=None):
+        self.idents = idents
+        self.cats: Catalogs = open_catalogs(out, on_warning=on_warning)
+        self.local = threading.local()
+        self.lock = threading.Lock()
+
+    def cursor(self) -> duckdb.DuckDBPyConnection:
+        cur = getattr(self.local, "cur", None)
+        if cur is None:
+            with self.lock:  # cursors are made one at a time; each is then used by its own thread only
+                cur = self.local.cur = self.cats.cursor()
+        return cur
+
+
 @dataclass(frozen=True)
 class Location:
     catalog: str
+    ident: str  # the build's identity when the row was read
     id: str
     shard: str
     offset: int
@@ -85,19 +130,47 @@ class LRUBytes:
 
 class Store:
     def __init__(self, out: Path, *, thumb_cache_mb: float = 64, thumb_side: int = 160,
-                 location_cache: int = 100_000, on_warning=None, sql_timeout_s: float = 60):
+                 location_cache: int = 100_000, on_warning=None, sql_timeout_s: float = 60,
+                 decode_slots: int | None = None):
         self.out = Path(out)
         self.sql_timeout_s = sql_timeout_s
         self.thumb_side = thumb_side
         self.thumbs = LRUBytes(int(thumb_cache_mb * (1 << 20)))
+        self.on_warning = on_warning
         self._locations: OrderedDict = OrderedDict()
         self._location_cap = location_cache
         self._lock = threading.Lock()
-        self._local = threading.local()
+        self._reopen = threading.Lock()
         self._inflight: dict = {}
-        self._pool = ThreadPoolExecutor(max(2, os.cpu_count() or 2), thread_name_prefix="thumbs")
-        self.cats: Catalogs = open_catalogs(self.out, on_warning=on_warning)
-        for view in list(self.cats.views.values())[:20]:  # the first page should not pay DuckDB's first scan
+        cores = os.cpu_count() or 2
+        self._pool = ThreadPoolExecutor(max(2, cores), thread_name_prefix="thumbs")
+        # Decodes at once, whatever asks for them (prefetch pool, request threads): each may hold up to the
+        # pixel budget in memory (89.5 Mpx x 3 bytes), so this bounds the server's peak.
+        self._decodes = threading.BoundedSemaphore(decode_slots or min(4, max(2, cores)))
+        self._warned: set[str] = set()
+        self.gen = self._open(self._scan())
+        self._warm()
+
+    def _scan(self) -> dict[str, str]:
+        idents = {}
+        for name, path in built_catalogs(self.out).items():
+            ident = build_identity(path.parent)
+            if ident is not None:
+                idents[name] = ident
+        return idents
+
+    def _open(self, idents: dict[str, str]) -> Generation:
+        def warn(message: str) -> None:  # a warning is said once per server, not on every reopening
+            if message not in self._warned:
+                self._warned.add(message)
+                if self.on_warning is not None:
+                    self.on_warning(message)
+                else:
+                    log.warning("%s", message)
+        return Generation(self.out, idents, on_warning=warn)
+
+    def _warm(self) -> None:
+        for view in list(self.gen.cats.views.values())[:20]:  # the first page should not pay DuckDB's first scan
             try:
                 self.select(f"SELECT id FROM {quote_ident(view)} LIMIT 1")
             except duckdb.Error as exc:  # its pages say so when asked; the server still starts
@@ -106,7 +179,27 @@ class Store:
         if hasattr(res, "read_all"):
             res.read_all()
 
-    # -- catalogs ---------------------------------------------------------------------------------------
+    def refresh(self) -> Generation:
+        """The current generation: the builds under --out looked at again (cheap: a listing and two stats per
+        build); reopened when one appeared, went away or was swapped for another."""
+        idents = self._scan()
+        if idents != self.gen.idents:
+            with self._reopen:
+                if idents != self.gen.idents:
+                    self.gen = self._open(idents)
+                    log.info("builds under %s changed: %d catalogs now", self.out, len(self.gen.cats.views))
+        return self.gen
+
+    @property
+    def cats(self) -> Catalogs:
+        return self.gen.cats
+
+    def ident(self, catalog: str) -> str:
+        ident = self.gen.idents.get(catalog)
+        if ident is None or catalog not in self.gen.cats.views:
+            raise NotFound(f"no catalog named {catalog!r}")
+        return ident
+
     @property
     def names(self) -> list[str]:
         return list(self.cats.views)
@@ -126,12 +219,8 @@ class Store:
         return self.cats.views[catalog]
 
     def cursor(self) -> duckdb.DuckDBPyConnection:
-        """This thread's cursor on the sandboxed connection (a DuckDB connection is not shared by threads)."""
-        cur = getattr(self._local, "cur", None)
-        if cur is None:
-            with self._lock:  # cursors are made one at a time; each is then used by its own thread only
-                cur = self._local.cur = self.cats.cursor()
-        return cur
+        """This thread's cursor on the current generation's sandboxed connection."""
+        return self.gen.cursor()
 
     def build_info(self, catalog: str) -> dict:
         try:
@@ -141,31 +230,83 @@ class Store:
             return {}
 
     def sql(self, sql: str, limit: int | None = None, offset: int = 0):
-        """The user's SQL on the sandboxed connection: (pyarrow Table, has_more). QueryError on refusal."""
-        from ..query import check_read_only
-
+        """The user's SQL on the sandboxed connection: (pyarrow Table, has_more). QueryError on refusal or
+        error. With a limit, the statement only ever runs with LIMIT limit+1 OFFSET offset applied."""
         queries = check_read_only(sql)
         if len(queries) != 1:
             raise QueryError("the SQL box runs one statement at a time")
-        cur = self.cursor()
-        timer = threading.Timer(self.sql_timeout_s, cur.interrupt)  # a runaway query must not hold a thread
-        timer.start()
-        try:
-            rel = cur.sql(queries[0])  # a SELECT or EXPLAIN SELECT (checked above): always a relation
+        if limit is not None and not (0 < limit <= 10_000 and 0 <= offset <= MAX_OFFSET):
+            raise QueryError(f"page out of range: at most {MAX_OFFSET:,} rows can be skipped")
+        with self._timed() as cur:
+            rel = self._relation(cur, queries[0])
             if limit is not None:
                 rel = rel.limit(limit + 1, offset)
-            tbl = rel.arrow()
-            tbl = tbl.read_all() if hasattr(tbl, "read_all") else tbl
-        except duckdb.InterruptException:
-            raise QueryError(f"the query ran longer than {self.sql_timeout_s:g} s and was stopped; "
-                             "narrow it (WHERE, LIMIT) or use builders query") from None
-        except duckdb.Error:
-            return execute(self.cats, sql), False  # the same refusal/error message as `builders query`
-        finally:
-            timer.cancel()
+            tbl = self._arrow(rel)
         if limit is not None and tbl.num_rows > limit:
             return tbl.slice(0, limit), True
         return tbl, False
+
+    def _relation(self, cur, query: str):
+        try:
+            return cur.sql(query)  # a SELECT or EXPLAIN SELECT (checked): always a relation
+        except duckdb.InterruptException:
+            raise
+        except duckdb.Error as exc:
+            raise self.sql_error(exc) from None
+
+    def _arrow(self, rel):
+        try:
+            tbl = rel.arrow()
+            return tbl.read_all() if hasattr(tbl, "read_all") else tbl
+        except duckdb.InterruptException:
+            raise
+        except duckdb.Error as exc:
+            raise self.sql_error(exc) from None
+        except (ArithmeticError, ValueError, TypeError) as exc:  # a value Arrow cannot hold
+            raise QueryError(f"the result holds a value that cannot be shown ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else ''}); cast it to VARCHAR") from None
+
+    def sql_error(self, exc: duckdb.Error) -> QueryError:
+        """The one-line message `builders query` gives for the same error."""
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if "does not exist" in msg:
+            msg += f" (views: {', '.join(self.cats.views.values()) or 'none'}, plus {UNION_VIEW!r})"
+        elif "disabled by configuration" in msg or "Permission Error" in msg:
+            msg += " (queries read the catalogs' views only: no other files, URLs or extensions)"
+        return QueryError(msg)
+
+    def _timed(self):
+        store = self
+
+        class _Timed:
+            def __enter__(self_):
+                self_.cur = store.cursor()
+                self_.timer = threading.Timer(store.sql_timeout_s, self_.cur.interrupt)
+                self_.timer.start()  # a runaway query must not hold a thread
+                return self_.cur
+
+            def __exit__(self_, typ, exc, tb):
+                self_.timer.cancel()
+                if typ is not None and issubclass(typ, duckdb.InterruptException):
+                    raise QueryError(f"the query ran longer than {store.sql_timeout_s:g} s and was stopped; "
+                                     "narrow it (WHERE, LIMIT) or use builders query") from None
+                return False
+        return _Timed()
+
+    def aggregate(self, sql: str, group: str, *, order: str = "n DESC", limit: int = 50) -> list[tuple]:
+        """(key, count) over the full result of the user's statement `sql`, grouped by the SQL expression
+        `group` (ours, over the result's columns), within the same time limit as the page."""
+        queries = check_read_only(sql)
+        if len(queries) != 1:
+            raise QueryError("the SQL box runs one statement at a time")
+        with self._timed() as cur:
+            rel = self._relation(cur, queries[0])
+            try:
+                return rel.aggregate(f"{group} AS k, count(*) AS n", group).order(order).limit(limit).fetchall()
+            except duckdb.InterruptException:
+                raise
+            except duckdb.Error as exc:
+                raise self.sql_error(exc) from None
 
     def select(self, sql: str, params: list | None = None) -> list[dict]:
         """Our own parameterised SQL on the sandboxed connection (views only; values bound, never pasted)."""
@@ -183,8 +324,8 @@ class Store:
     # -- locations --------------------------------------------------------------------------------------
     def _remember(self, loc: Location) -> None:
         with self._lock:
-            self._locations[(loc.catalog, loc.id)] = loc
-            self._locations.move_to_end((loc.catalog, loc.id))
+            self._locations[(loc.catalog, loc.ident, loc.id)] = loc
+            self._locations.move_to_end((loc.catalog, loc.ident, loc.id))
             while len(self._locations) > self._location_cap:
                 self._locations.popitem(last=False)
 
@@ -200,22 +341,23 @@ class Store:
             for name in ([cat] if cat in self.cats.views else self.names):
                 want.setdefault(name, {}).setdefault(id_, []).append(i)
         for name, by_id in want.items():
+            ident = self.ident(name)
             cols = ", ".join(quote_ident(c) for c in LOCATION_COLUMNS)
             rows = self.select(f"SELECT {cols} FROM {quote_ident(self.cats.views[name])} "
                                "WHERE id IN (SELECT unnest(?::VARCHAR[]))", [list(by_id)])
             for r in rows:
-                loc = Location(name, r["id"], r["shard"], r["offset"], r["size"], r["sha256"])
+                loc = Location(name, ident, r["id"], r["shard"], r["offset"], r["size"], r["sha256"])
                 self._remember(loc)
                 for i in by_id.get(r["id"], []):
                     found.setdefault(i, loc)
         return found
 
     def locate(self, catalog: str, id_: str) -> Location:
+        ident = self.ident(catalog)
         with self._lock:
-            loc = self._locations.get((catalog, id_))
+            loc = self._locations.get((catalog, ident, id_))
         if loc is not None:
             return loc
-        self.view(catalog)
         got = self.locate_many([id_], [catalog])
         if 0 not in got:
             raise NotFound(f"{catalog}: no image with id {id_!r}")
@@ -246,7 +388,6 @@ class Store:
             raise BadRow(f"{loc.catalog}: shard {loc.shard} cannot be opened ({exc.strerror})") from None
         try:
             st = os.fstat(fd)
-            import stat
             if not stat.S_ISREG(st.st_mode):
                 raise BadRow(f"{loc.catalog}: shard {loc.shard} is not a regular file")
             if loc.offset + loc.size > st.st_size:
@@ -260,17 +401,18 @@ class Store:
         return data
 
     def cached_thumbnail(self, catalog: str, id_: str) -> tuple[Location, bytes] | None:
-        """A thumbnail already made, without touching DuckDB or the disk (None if there is none)."""
+        """A thumbnail already made for the build as it is now, without touching DuckDB (None if none)."""
+        ident = self.gen.idents.get(catalog)
         with self._lock:
-            loc = self._locations.get((catalog, id_))
+            loc = self._locations.get((catalog, ident, id_))
         if loc is None:
             return None
-        hit = self.thumbs.get((loc.catalog, loc.id, loc.sha256, self.thumb_side))
+        hit = self.thumbs.get(self._thumb_key(loc))
         return None if hit is None else (loc, hit)
 
     def thumbnail(self, loc: Location) -> bytes:
         """The thumbnail of a located image: from the cache, from a prefetch already making it, or made now."""
-        key = (loc.catalog, loc.id, loc.sha256, self.thumb_side)
+        key = self._thumb_key(loc)
         hit = self.thumbs.get(key)
         if hit is not None:
             return hit
@@ -282,7 +424,9 @@ class Store:
         if not owner:
             return fut.result()
         try:
-            data = make_thumbnail(self.image_bytes(loc), self.thumb_side)
+            raw = self.image_bytes(loc)
+            with self._decodes:
+                data = make_thumbnail(raw, self.thumb_side)
             self.thumbs.put(key, data)
             fut.set_result(data)
             return data
@@ -293,11 +437,14 @@ class Store:
             with self._lock:
                 self._inflight.pop(key, None)
 
+    def _thumb_key(self, loc: Location) -> tuple:
+        return (loc.catalog, loc.ident, loc.id, loc.sha256, loc.shard, loc.offset, loc.size, self.thumb_side)
+
     def prefetch(self, locs: list[Location]) -> None:
         """Start making the thumbnails a page is about to ask for (in page order), on all cores, while the
         page itself travels to the browser. Failures are left for the thumbnail request to report."""
         for loc in locs[:PREFETCH_MAX]:
-            key = (loc.catalog, loc.id, loc.sha256, self.thumb_side)
+            key = self._thumb_key(loc)
             if self.thumbs.get(key) is None and key not in self._inflight:
                 self._pool.submit(self._quiet_thumbnail, loc)
 
@@ -329,11 +476,14 @@ REPORT_FILES = ("duplicates", "near_duplicates", "leakage", "rejects")
 
 
 def make_thumbnail(data: bytes, side: int) -> bytes:
-    """A JPEG at most `side` pixels on its longer side, decoded with libjpeg's DCT scaling where it can."""
-    from PIL import Image
-
+    """A JPEG at most `side` pixels on its longer side, decoded with libjpeg's DCT scaling where it can.
+    TooLarge, before any pixel is decoded, for an image over the builder's pixel budget."""
     with Image.open(io.BytesIO(data)) as im:
         w, h = im.size
+        budget = Image.MAX_IMAGE_PIXELS  # the builder's rule: over this, a file is a "decompression bomb"
+        if budget and w * h > budget:
+            raise TooLarge(f"{w}x{h} = {w * h:,} pixels is over the decode budget of {budget:,} "
+                           "(a decompression bomb; the builder rejects such files)")
         scale = min(1.0, side / max(w, h, 1))
         target = (max(1, round(w * scale)), max(1, round(h * scale)))
         im.draft("RGB", target)  # the smallest DCT scale that still covers the thumbnail's own size

@@ -1,0 +1,146 @@
+"""Class names and boxes for the pages, read at serve time from the raw tree the build recorded
+(`build.json` params.data_root); nothing is downloaded and the catalog schema is unchanged.
+
+- ImageNet: the WordNet id -> name mapping file where the raw tree carries one (`LOC_synset_mapping.txt`
+  of the ILSVRC Kaggle release, `synset_words.txt`, or the devkit's `words.txt`, lines `n01440764 tench,
+  Tinca tinca`) in `<data_root>/imagenet/`.
+- COCO-format sources (COCO, LVIS, Objects365): category names and the boxes of each image from the
+  annotation file of the row's split, read once as a stream (`_cocoformat.iter_top_level`) and kept as
+  arrays sorted by image id (about 20 bytes a box: COCO train2017's 860k boxes in ~17 MB).
+
+A raw tree that is gone, moved or unreadable gives no names (the pages show the bare labels); a file that
+does not parse is one warning in the log.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from ..records import LayoutError
+from ..sources._cocoformat import iter_top_level
+from ..sources.coco import ANNOTATION_FILES as COCO_FILES
+from ..sources.lvis import ANNOTATION_FILES as LVIS_FILES
+from ..sources.objects365 import ANNOTATIONS as O365_FILES
+from ..sources.objects365 import find_annotation
+
+log = logging.getLogger(__name__)
+
+SYNSET_FILES = ("LOC_synset_mapping.txt", "synset_words.txt", "words.txt")
+MAX_SYNSET_FILE = 64 << 20
+
+
+def read_synsets(path: Path) -> dict[str, str]:
+    names = {}
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            wnid, _, name = line.strip().partition(" ") if "\t" not in line else line.strip().partition("\t")
+            if len(wnid) == 9 and wnid[0] == "n" and wnid[1:].isdigit() and name.strip():
+                names[wnid] = name.strip()
+    return names
+
+
+def annotation_file(data_root: Path, source: str, split: str | None, meta: dict | None) -> Path | None:
+    """The COCO-format annotation file a row of `source`/`split` was counted from, if the tree has it."""
+    if source == "coco" and split in COCO_FILES:
+        return data_root / "coco" / "annotations" / COCO_FILES[split]
+    if source == "lvis" and split in LVIS_FILES:
+        return data_root / "lvis" / LVIS_FILES[split]
+    if source == "objects365" and split in ("train", "val"):
+        version = (meta or {}).get("objects365_version", "v2")
+        if version in O365_FILES:
+            return find_annotation(data_root / "objects365", O365_FILES[version][split])
+    return None
+
+
+IMAGE_ID_KEYS = {"coco": "coco_image_id", "lvis": "coco_image_id", "objects365": "objects365_image_id"}
+
+
+class Boxes:
+    """The boxes of one annotation file: image id -> [(category name, x, y, w, h)]."""
+
+    def __init__(self, path: Path):
+        cats: dict[int, str] = {}
+        image_ids, cat_ids, xywh = [], [], []
+        for key, value in iter_top_level(path, {"annotations", "categories"}):
+            if key == "categories" and isinstance(value, dict) and "id" in value:
+                cats[int(value["id"])] = str(value.get("name", value["id"]))
+            elif key == "annotations" and isinstance(value, dict):
+                box = value.get("bbox")
+                if isinstance(box, list) and len(box) == 4 and "image_id" in value:
+                    image_ids.append(int(value["image_id"]))
+                    cat_ids.append(int(value.get("category_id", -1)))
+                    xywh.append([float(v) for v in box])
+        order = np.argsort(np.asarray(image_ids, np.int64), kind="stable")
+        self.image_ids = np.asarray(image_ids, np.int64)[order]
+        self.cat_ids = np.asarray(cat_ids, np.int32)[order]
+        self.xywh = np.asarray(xywh, np.float32).reshape(-1, 4)[order]
+        self.categories = cats
+
+    def of(self, image_id: int) -> list[tuple[str, float, float, float, float]]:
+        lo, hi = np.searchsorted(self.image_ids, [image_id, image_id + 1])
+        return [(self.categories.get(int(c), str(int(c))), *map(float, b))
+                for c, b in zip(self.cat_ids[lo:hi], self.xywh[lo:hi])]
+
+
+class Labels:
+    """Names and boxes per raw tree, loaded on first use and kept (keyed on the file's identity)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._synsets: dict[tuple, dict[str, str]] = {}
+        self._boxes: dict[tuple, Boxes | None] = {}
+
+    @staticmethod
+    def _key(path: Path) -> tuple | None:
+        try:
+            st = path.stat()
+        except OSError:
+            return None
+        return (str(path), st.st_ino, st.st_size, st.st_mtime_ns)
+
+    def names(self, data_root: Path | None) -> dict[str, str]:
+        """WordNet id -> class name from the first mapping file found in `<data_root>/imagenet/`."""
+        if data_root is None:
+            return {}
+        for name in SYNSET_FILES:
+            path = data_root / "imagenet" / name
+            key = self._key(path)
+            if key is None:
+                continue
+            with self._lock:
+                if key not in self._synsets:
+                    try:
+                        if key[2] > MAX_SYNSET_FILE:
+                            raise OSError(f"larger than {MAX_SYNSET_FILE >> 20} MiB")
+                        self._synsets[key] = read_synsets(path)
+                    except OSError as exc:
+                        log.warning("%s: does not read (%s)", path, exc)
+                        self._synsets[key] = {}
+                return self._synsets[key]
+        return {}
+
+    def boxes(self, data_root: Path | None, row: dict, meta: dict | None) -> tuple[list, str | None]:
+        """(boxes of this row's image in original-image pixels, the annotation file) or ([], None)."""
+        if data_root is None or not isinstance(meta, dict):
+            return [], None
+        id_key = IMAGE_ID_KEYS.get(row.get("source"))
+        image_id = meta.get(id_key) if id_key else None
+        if not isinstance(image_id, int) or isinstance(image_id, bool):
+            return [], None
+        path = annotation_file(data_root, row.get("source"), row.get("source_split"), meta)
+        key = self._key(path) if path is not None else None
+        if key is None:
+            return [], None
+        with self._lock:  # one reader per file; other requests wait for it rather than read it again
+            if key not in self._boxes:
+                try:
+                    self._boxes[key] = Boxes(path)
+                except (OSError, LayoutError, ValueError, TypeError) as exc:
+                    log.warning("%s: does not read (%s)", path, exc)
+                    self._boxes[key] = None
+            got = self._boxes[key]
+        return (got.of(image_id) if got is not None else []), str(path)

@@ -1,0 +1,132 @@
+""""Images like this one": nearest neighbours by cosine similarity of encoder features.
+
+The encoders are the ones given on the command line (`builders serve --encoder SPEC`, any spec that
+`slotmim-eval` accepts: `timm:<arch>[@weights]`, `slotmim:<run|export>`); a page never names a file. The
+features of a catalog are computed once per (build, encoder) with the evaluations' own code
+(`evals.encoders.load_encoder`, `evals.catalogs.CatalogImages`, `evals.knn.extract_features`: the k-NN
+evaluation's resize/crop and its L2-normalised mean-pooled features), in one background thread, and
+cached next to the catalog in `<build>/.cache/serve-embeddings/<digest>.npz` (ids + float32 features,
+written through a temporary name and a rename; where the build folder is read-only they stay in memory).
+The digest covers the spec and the build's identity, so a rebuilt catalog is computed again. A query is
+one matrix product of the image's feature with all features and a top-k (at the sizes built here, a flat
+product over 1.28M x 384 float32 is ~0.2 s; no index library is needed).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+CACHE_DIR = ".cache/serve-embeddings"
+
+
+class Similarity:
+    def __init__(self, specs: list[str], *, batch_size: int = 32, threads: int | None = None):
+        self.specs = list(dict.fromkeys(specs))
+        self.batch_size = batch_size
+        self.threads = threads
+        self._lock = threading.Lock()
+        self._ready: dict[tuple, tuple[list[str], np.ndarray, dict[str, int]]] = {}
+        self._jobs: dict[tuple, dict] = {}
+        self._encoders: dict[str, object] = {}
+
+    @staticmethod
+    def cache_path(build_dir: Path, spec: str, ident: str) -> Path:
+        digest = hashlib.sha256(f"{spec}\0{ident}".encode("utf-8", "surrogatepass")).hexdigest()[:24]
+        return build_dir / CACHE_DIR / f"{digest}.npz"
+
+    def state(self, catalog: str, ident: str, build_dir: Path, spec: str) -> dict:
+        """{"ready": True} once features exist; else the job's progress (started if need be) or its error."""
+        key = (catalog, ident, spec)
+        with self._lock:
+            if key in self._ready:
+                return {"ready": True}
+            job = self._jobs.get(key)
+            if job is None or (job.get("error") and time.monotonic() - job["t0"] > 60):
+                path = self.cache_path(build_dir, spec, ident)
+                if path.is_file() and self._load(key, path):
+                    return {"ready": True}
+                job = self._jobs[key] = {"done": 0, "total": None, "error": None, "t0": time.monotonic()}
+                threading.Thread(target=self._compute, args=(key, build_dir, path, job), daemon=True,
+                                 name="embeddings").start()
+            return {"ready": False, **{k: job[k] for k in ("done", "total", "error")}}
+
+    def _load(self, key, path: Path) -> bool:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                ids = [str(i) for i in z["ids"].tolist()]
+                feats = np.ascontiguousarray(z["features"], dtype=np.float32)
+        except (OSError, ValueError, KeyError) as exc:
+            log.warning("%s: does not read (%s); computing the features again", path, exc)
+            return False
+        if feats.ndim != 2 or len(ids) != len(feats):
+            return False
+        self._ready[key] = (ids, feats, {i: n for n, i in enumerate(ids)})
+        return True
+
+    def _encoder(self, spec: str):
+        # evals (torch, timm) is needed only when similarity is asked for: imported here, not at start-up
+        from evals.encoders import load_encoder
+        if spec not in self._encoders:
+            self._encoders[spec] = load_encoder(spec, "cpu")
+        return self._encoders[spec]
+
+    def _compute(self, key, build_dir: Path, path: Path, job: dict) -> None:
+        # see _encoder: the evaluations' catalog reader and feature extraction, imported on first use
+        import torch
+
+        from evals.catalogs import CatalogImages, read_catalog
+        from evals.knn import extract_features
+        _, _, spec = key
+        try:
+            if self.threads:
+                torch.set_num_threads(self.threads)
+            enc = self._encoder(spec)
+            rows = read_catalog(build_dir / "catalog.parquet")
+            job["total"] = len(rows.ids)
+            ds = CatalogImages(rows, img_size=enc.img_size)
+            feats, _ = extract_features(enc, ds, pool="mean", batch_size=self.batch_size,
+                                        progress=lambda done, total: job.update(done=done))
+            feats = feats.numpy().astype(np.float32)
+            ids = list(rows.ids)
+            self._save(path, ids, feats)
+            with self._lock:
+                self._ready[key] = (ids, feats, {i: n for n, i in enumerate(ids)})
+                self._jobs.pop(key, None)
+        except Exception as exc:  # noqa: BLE001 - shown on the page, the server goes on
+            log.warning("features of %s with %s: %s", build_dir, spec, exc)
+            job["error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+
+    @staticmethod
+    def _save(path: Path, ids: list[str], feats: np.ndarray) -> None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            with open(tmp, "wb") as f:
+                np.savez(f, ids=np.asarray(ids, dtype=str), features=feats)
+            os.replace(tmp, path)
+        except OSError as exc:
+            log.warning("features not cached on disk (%s): kept in memory", exc)
+
+    def neighbours(self, catalog: str, ident: str, spec: str, id_: str, k: int = 24) -> list[tuple[str, float]]:
+        """The k images most similar to `id_` (itself left out), most similar first: (id, cosine)."""
+        ids, feats, index = self._ready[(catalog, ident, spec)]
+        i = index.get(id_)
+        if i is None:
+            return []
+        sims = feats @ feats[i]
+        sims[i] = -np.inf
+        k = min(k, len(ids) - 1)
+        if k <= 0:
+            return []
+        top = np.argpartition(-sims, k - 1)[:k]
+        top = top[np.argsort(-sims[top], kind="stable")]
+        return [(ids[j], float(sims[j])) for j in top]
