@@ -4,6 +4,7 @@ the CLI's one-line errors, and the bounded thumbnail cache. The real-browser tes
 from __future__ import annotations
 
 import hashlib
+import html
 import io
 import json
 import os
@@ -50,23 +51,23 @@ def test_index_and_catalog_pages(client, serve_root):
     for part in ("#Obj/Img", "Per source", "Rejects by reason", "removed as duplicate of", "evaluation set",
                  "imagenet", "train2017"):
         assert part in page, part
-    assert len(re.findall(r'<img src="/thumb/demo/', page)) == 24
+    assert len(re.findall(r'<img src="/thumb/demo\?id=', page)) == 24
 
 
 def test_sql_grid_thumbnails_and_full_image(client, serve_root):
     rows = _rows(serve_root / "demo")
     r = client.get("/sql", params={"q": "SELECT id, label FROM demo ORDER BY id", "per": "50"})
     assert r.status_code == 200
-    thumbs = re.findall(r'<img src="(/thumb/demo/[^"]+)"', r.text)
+    thumbs = re.findall(r'<img src="(/thumb/demo\?id=[^"]+)"', r.text)
     assert len(thumbs) == 50 and 'id="next"' in r.text
     for url in thumbs[:10]:
-        t = client.get(url)
+        t = client.get(html.unescape(url))
         assert t.status_code == 200 and t.headers["content-type"] == "image/jpeg"
         im = Image.open(io.BytesIO(t.content))
         im.load()
         assert max(im.size) <= 160
     page2 = client.get("/sql", params={"q": "SELECT id, label FROM demo ORDER BY id", "per": "50", "page": "7"})
-    assert len(re.findall(r'<img src="/thumb/demo/', page2.text)) == 10 and 'id="next"' not in page2.text
+    assert len(re.findall(r'<img src="/thumb/demo\?id=', page2.text)) == 10 and 'id="next"' not in page2.text
     id_ = min(rows)
     full = client.get(f"/img/demo/{id_}")
     assert hashlib.sha256(full.content).hexdigest() == rows[id_]["sha256"]
@@ -97,7 +98,7 @@ def test_video_frames_on_a_time_line(client, serve_root):
 def test_pairs_side_by_side(client, serve_root):
     page = client.get("/catalog/hostile/pairs", params={"kind": "near_duplicates"}).text
     assert page.count('class="pair"') == 4
-    assert len(re.findall(r'<img src="/thumb/hostile/', page)) == 8
+    assert len(re.findall(r'<img src="/thumb/hostile\?id=', page)) == 8
     assert client.get("/catalog/hostile/pairs", params={"kind": "../catalog"}).status_code == 404
     dup = client.get("/catalog/demo/pairs", params={"kind": "duplicates"})
     assert dup.status_code == 200 and "No rows" in dup.text

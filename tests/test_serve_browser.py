@@ -128,7 +128,7 @@ def test_image_page_serves_the_catalog_bytes(served, page):
     id_ = "imagenet/train/n02085620_1"  # the EXIF-rotated sample: stored upright
     row = rows[id_]
     page.goto(url + "sql?q=" + f"SELECT id FROM demo WHERE id = '{id_}'")
-    with page.expect_response(lambda r: "/img/demo/" in r.url) as got:
+    with page.expect_response(lambda r: "/img/demo?id=" in r.url) as got:
         page.click(".grid a.tile")
     body = got.value.body()
     assert hashlib.sha256(body).hexdigest() == row["sha256"] and len(body) == row["size"]
