@@ -249,8 +249,12 @@ def serve(
     host: str = typer.Option("127.0.0.1", help="Address to bind (default: this machine only)"),
     port: int = typer.Option(8765, min=0, max=65535, help="Port (0 picks a free one)"),
     results: Optional[Path] = typer.Option(None, help="A folder of slotmim-eval results to show (JSONs, PNGs)"),
+    encoder: Optional[list[str]] = typer.Option(
+        None, "--encoder", help="Encoder spec for 'images like this one' (as slotmim-eval takes, e.g. "
+                                "timm:vit_small_patch16_224 or slotmim:RUN); repeat for several"),
 ):
-    """A read-only local web app: catalogs and stats, an SQL box with thumbnail grids, image pages, pairs."""
+    """A read-only local web app: catalogs and stats, an explorer (facets, charts), an SQL box with thumbnail
+    grids, image pages, pairs, similar images."""
     from .serve import allowed_hosts_for, listen_socket, missing_extra
 
     if (msg := missing_extra()) is not None:
@@ -264,7 +268,11 @@ def serve(
 
     from .serve.app import create_app
 
-    app_ = create_app(out, results, allowed_hosts=allowed_hosts_for(host, port),
+    for spec in encoder or []:
+        if not isinstance(spec, str) or ":" not in spec or spec.startswith(":") or spec.endswith(":"):
+            fail(f"--encoder {spec!r}: expected KIND:REST, e.g. timm:vit_small_patch16_224 or slotmim:runs/x "
+                 "(slotmim-eval encoders lists the kinds)")
+    app_ = create_app(out, results, allowed_hosts=allowed_hosts_for(host, port), encoders=encoder or [],
                       on_warning=lambda m: console.print(f"[yellow]warning:[/] {escape(m)}", highlight=False,
                                                          soft_wrap=True))
     try:

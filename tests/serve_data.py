@@ -63,3 +63,28 @@ def make_results(res: Path) -> Path:
     (res / "pictures").mkdir(parents=True, exist_ok=True)
     Image.new("RGB", (40, 30), (200, 10, 10)).save(res / "pictures" / "maps.png")
     return res
+
+
+# WordNet id -> ImageNet class name, as ILSVRC's LOC_synset_mapping.txt gives them, for the sample's classes
+# (and two it does not have, as the real file lists all 1,000).
+SYNSETS = {
+    "n01440764": "tench, Tinca tinca", "n01443537": "goldfish, Carassius auratus",
+    "n01530575": "brambling, Fringilla montifringilla", "n01843383": "toucan", "n02085620": "Chihuahua",
+    "n02123045": "tabby, tabby cat", "n02504458": "African elephant, Loxodonta africana",
+    "n03085013": "computer keyboard, keypad", "n03417042": "garbage truck, dustcart",
+    "n03954731": "plane, carpenter's plane, woodworking plane", "n04254680": "soccer ball",
+    "n15075141": "toilet tissue, toilet paper, bathroom tissue",
+}
+
+
+def make_named_build(sample_root: Path, root: Path) -> Path:
+    """`builders build demo` from a copy of the sample tree that also carries ImageNet's synset mapping file
+    (`imagenet/LOC_synset_mapping.txt`), as the Kaggle ILSVRC release does; returns the build folder."""
+    from conftest import run_cli
+
+    data = root / "data"
+    shutil.copytree(sample_root, data)
+    (data / "sample" / "imagenet" / "LOC_synset_mapping.txt").write_text(
+        "".join(f"{k} {v}\n" for k, v in sorted(SYNSETS.items())))
+    run_cli("build", "demo", "--data-root", str(data), "--out", str(root / "cats"), "--workers", "2")
+    return root / "cats" / "demo"
