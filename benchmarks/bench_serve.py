@@ -13,12 +13,20 @@ and measures, against `tar` extracting the same 100 members from the same shard 
 The shard is read from the page cache in both cases (it was just written, and `tar` reads it first).
 
     python benchmarks/bench_serve.py [--scratch DIR] [--size-gb 1.0] [--repeat 3]
+
+With `--pages`, instead: every kind of page of the explorer on the demo catalog (`builders build demo`),
+from the real server, each fetched --repeat times after one warm-up (median, the HTML only; thumbnails are
+fetched separately by the browser), against two baselines from the same run: the server's smallest
+response (`/static/style.css`: the HTTP round trip) and `builders stats`' own DuckDB queries in-process.
+
+    python benchmarks/bench_serve.py --pages [--repeat 5]
 """
 
 from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import html
 import io
 import json
 import os
@@ -101,7 +109,7 @@ def grid(client, url: str) -> tuple[float, float, int]:
     t0 = time.perf_counter()
     page = client.get(url + "sql", params={"q": QUERY, "per": "100"})
     page.raise_for_status()
-    thumbs = re.findall(r'<img src="(/thumb/[^"]+)"', page.text)
+    thumbs = [html.unescape(u) for u in re.findall(r'<img src="(/thumb/[^"]+)"', page.text)]
     assert len(thumbs) == 100, len(thumbs)
     t1 = time.perf_counter()
     with cf.ThreadPoolExecutor(6) as pool:  # a browser's connections per host
@@ -158,13 +166,72 @@ def tar_extract(shard: Path, keys: list[str], dest: Path, thumbs: bool = False) 
     return dt, cpu
 
 
+PAGES = {
+    "front page": "/",
+    "catalog page (stats, 4 charts, 24 first images)": "/catalog/demo",
+    "explorer, no filter": "/catalog/demo/explore",
+    "explorer, 3 facets chosen": "/catalog/demo/explore?source=coco&split=train2017&objects=5%E2%80%939",
+    "explorer, page 5 by id": "/catalog/demo/explore?order=id&page=4",
+    "SQL page, 100 rows + grid + charts": "/sql?q=SELECT+*+FROM+demo&per=100",
+    "image page with COCO boxes": "/image/demo?id=coco%2Ftrain2017%2F000000000479",
+    "rejects page": "/catalog/demo/pairs?kind=rejects",
+}
+
+
+def pages_bench(scratch: Path, repeat: int) -> None:
+    import httpx
+
+    from builders.stats import catalog_stats
+
+    out = scratch / "cats"
+    subprocess.run([str(BIN / "builders"), "build", "demo", "--data-root", str(scratch / "data"), "--out", str(out),
+                    "--workers", "2"], check=True, capture_output=True)
+    proc, url = start_server(out)
+    med = statistics.median
+    try:
+        with httpx.Client(base_url=url, timeout=60) as client:
+            def timed(path: str) -> float:
+                runs = []
+                client.get(path).raise_for_status()  # warm-up: first scans, template compilation
+                for _ in range(repeat):
+                    t0 = time.perf_counter()
+                    client.get(path).raise_for_status()
+                    runs.append(time.perf_counter() - t0)
+                return med(runs)
+            floor = timed("/static/style.css")
+            stats_runs = []
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                catalog_stats(out / "demo")
+                stats_runs.append(time.perf_counter() - t0)
+            stats_s = med(stats_runs)
+            print(f"load average (1 min): {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; medians of {repeat}")
+            print(f"baseline 1, /static/style.css (HTTP round trip): {floor * 1000:.1f} ms")
+            print(f"baseline 2, builders stats' queries in-process (catalog_stats): {stats_s * 1000:.1f} ms")
+            for name, path in PAGES.items():
+                t = timed(path)
+                print(f"{name}: {t * 1000:.0f} ms ({t / floor:.1f}x baseline 1, {t / stats_s:.1f}x baseline 2)")
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scratch", type=Path)
     ap.add_argument("--size-gb", type=float, default=1.0)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--pages", action="store_true", help="time the explorer's pages on the demo catalog")
     args = ap.parse_args()
     import httpx
+
+    if args.pages:
+        scratch = Path(tempfile.mkdtemp(prefix="bench-serve-pages-", dir=args.scratch))
+        try:
+            pages_bench(scratch, args.repeat)
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+        return
 
     scratch = Path(tempfile.mkdtemp(prefix="bench-serve-", dir=args.scratch))
     try:

@@ -127,7 +127,7 @@ def bars(title: str, rows: list[tuple], names: dict | None = None, order: tuple[
     rest = rows[max_bars:]
     rows = rows[:max_bars]
     top = max(n for _, n in rows)
-    label_w, bar_w, row_h = 260, 360, 20
+    label_w, bar_w, row_h = 330, 340, 20
     out = []
     for i, (k, n) in enumerate(rows):
         name = (names or {}).get(k)
