@@ -270,3 +270,56 @@ def test_every_id_round_trips_through_the_pages(demo_build, server_of, tmp_path)
         img = re.search(r'id="full" src="([^"]+)"', r.text).group(1)
         body = srv.get(html.unescape(img)).content
         assert hashlib.sha256(body).hexdigest() == rows[id_]["sha256"], id_
+
+
+class _CountingSlots:
+    """A semaphore that records how many holders it had at once."""
+
+    def __init__(self, inner):
+        self.inner, self.now, self.most = inner, 0, 0
+        self.lock = threading.Lock()
+
+    def __enter__(self):
+        self.inner.acquire()
+        with self.lock:
+            self.now += 1
+            self.most = max(self.most, self.now)
+
+    def __exit__(self, *exc):
+        with self.lock:
+            self.now -= 1
+        self.inner.release()
+
+
+def test_thumbnail_decodes_are_capped(demo_build, tmp_path):
+    """Item 8: however many requests and prefetches ask at once, at most `decode_slots` images are decoded
+    at the same time (16 distinct 2400x2400 PNGs, asked for by 16 threads and a prefetch of all of them)."""
+    from builders.serve.store import Store
+
+    out = tmp_path / "cats"
+    build = out / "big"
+    shutil.copytree(demo_build, build)
+    blobs = []
+    for i in range(16):
+        buf = io.BytesIO()
+        Image.new("RGB", (2400, 2400), (i * 15, 80, 200 - i * 10)).save(buf, "PNG")
+        blobs.append(buf.getvalue())
+    (build / "shards" / "big.tar").write_bytes(b"".join(blobs))
+    offsets = [sum(len(b) for b in blobs[:i]) for i in range(16)]
+    tbl = pq.read_table(build / "catalog.parquet")
+    extra = {c: [None] * 16 for c in tbl.column_names}
+    extra.update(id=[f"big/{i}" for i in range(16)], source=["big"] * 16, shard=["big.tar"] * 16, offset=offsets,
+                 size=[len(b) for b in blobs], sha256=[hashlib.sha256(b).hexdigest() for b in blobs])
+    write_catalog(build, pa.concat_tables([tbl, pa.table(extra, schema=tbl.schema)]))
+    store = Store(out, decode_slots=2)
+    store._decodes = slots = _CountingSlots(store._decodes)
+    locs = [store.locate("big", f"big/{i}") for i in range(16)]
+    store.prefetch(locs)
+    got = []
+    threads = [threading.Thread(target=lambda loc=loc: got.append(store.thumbnail(loc))) for loc in locs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(got) == 16 and all(Image.open(io.BytesIO(g)).size == (160, 160) for g in got)
+    assert slots.most == 2
