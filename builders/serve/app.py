@@ -183,12 +183,17 @@ class App:
         return tiles
 
     def report_columns(self, catalog: str) -> dict[str, set[str]]:
+        key = ("report-columns", catalog, self.store.ident(catalog))
+        hit = self._stats.get(key)
+        if hit is not None:
+            return hit
         cols = {}
         for table, view in self.store.cats.reports.get(catalog, {}).items():
             try:
                 cols[table] = {r["column_name"] for r in self.store.select(f"DESCRIBE {quote_ident(view)}")}
             except Exception:  # noqa: BLE001 - a report that does not describe gives no status facet arm
                 cols[table] = set()
+        self._stats[key] = cols
         return cols
 
     # -- pages ------------------------------------------------------------------------------------------
@@ -225,31 +230,38 @@ class App:
         reports = {k: k in self.store.cats.reports.get(name, {}) for k in REPORT_TABLES}
         names = self.label_names(name)
         charts = self._catalog_charts(name, names)
-        return self.page("catalog.html", name=name, decon=_decontaminated(st), view=self.store.view(name), st=st, info=info,
+        return self.page("catalog.html", name=name, decon=_decontaminated(st), view=self.store.view(name), st=st,
+                         info=info,
                          tiles=self.tiles(sample, [name] * len(sample)), reports=reports, charts=charts,
                          report_views=self.store.cats.reports.get(name, {}),
                          query=f"SELECT * FROM {self.store.view(name)} LIMIT 100")
 
     def _catalog_charts(self, name: str, names: dict) -> list[dict]:
         view = quote_ident(self.store.view(name))
-        rows = self.store.select(
-            f"SELECT source, label, {explore.size_expr()} AS sz, {explore.objects_expr()} AS ob, count(*) AS n "
-            f"FROM {view} GROUP BY GROUPING SETS ((source), (label), (sz), (ob))")
-        return self._charts_from_sets(rows, names)
+        facets = [f for f in explore.facets_for(None) if f.key in ("source", "label", "size", "objects")]
+        keyed = ", ".join(f"({f.expr}) AS {quote_ident('f_' + f.key)}" for f in facets)
+        sets = ", ".join(f"({quote_ident('f_' + f.key)})" for f in facets)
+        rows = self.store.select(f"SELECT *, count(*) AS n FROM (SELECT {keyed} FROM {view}) "
+                                 f"GROUP BY GROUPING SETS ({sets})")
+        out = []
+        for r in rows:
+            for f in facets:
+                if r["f_" + f.key] is not None and all(r["f_" + o.key] is None for o in facets if o is not f):
+                    out.append((f.key, r["f_" + f.key], r["n"]))
+        return self._charts(out, names)
 
     @staticmethod
-    def _charts_from_sets(rows: list[dict], names: dict) -> list[dict]:
-        def pick(col, others):
-            return [(r[col], r["n"]) for r in rows if all(r[o] is None for o in others) and
-                    (r[col] is not None or col == "label")]
-        src = [(k, n) for k, n in pick("source", ("label", "sz", "ob")) if k is not None]
-        lab = [(k, n) for k, n in pick("label", ("source", "sz", "ob")) if k is not None]
-        charts = [explore.bars("images per source", src, chart_id="chart-source"),
-                  explore.bars("images per class (top 20)", lab, names, chart_id="chart-class"),
-                  explore.bars("original size, longer side (px)", pick("sz", ("source", "label", "ob")),
-                               order=explore.SIZE_BUCKETS, chart_id="chart-size"),
-                  explore.bars("objects per image", pick("ob", ("source", "label", "sz")),
-                               order=explore.OBJECT_BUCKETS, chart_id="chart-objects")]
+    def _charts(rows: list[tuple], names: dict) -> list[dict]:
+        """The four distributions from (facet key, value, count) rows; images without a label (or source) are
+        left out of the per-class (per-source) chart."""
+        def pick(key):
+            return [(k, n) for fk, k, n in rows if fk == key and k != explore.NONE]
+        charts = [explore.bars("images per source", pick("source"), chart_id="chart-source"),
+                  explore.bars("images per class (top 20)", pick("label"), names, chart_id="chart-class"),
+                  explore.bars("original size, longer side (px)", pick("size"), order=explore.SIZE_BUCKETS,
+                               chart_id="chart-size"),
+                  explore.bars("objects per image", pick("objects"), order=explore.OBJECT_BUCKETS,
+                               chart_id="chart-objects")]
         return [c for c in charts if c]
 
     def explore(self, request: Request):
@@ -273,42 +285,54 @@ class App:
         names = self.label_names(name)
         try:
             w_all, p_all = explore.where(facets, chosen)
-            total = self.store.select(f"SELECT count(*) AS n FROM {view}{w_all}", p_all)[0]["n"]
+            # One grouped scan under all filters gives the charts and the counts of every facet nobody chose;
+            # a chosen facet's counts need its own scan without its own filter.
+            keyed = ", ".join(f"({f.expr}) AS {quote_ident('f_' + f.key)}" for f in facets)
+            sets = ", ".join(f"({quote_ident('f_' + f.key)})" for f in facets)
+            grouped = self.store.select(f"SELECT *, count(*) AS n FROM (SELECT {keyed} FROM {view}{w_all}) "
+                                        f"GROUP BY GROUPING SETS ({sets})", p_all)
+            by_facet: dict[str, list[tuple]] = {f.key: [] for f in facets}
+            for r in grouped:
+                for f in facets:
+                    if r["f_" + f.key] is not None and all(r["f_" + o.key] is None for o in facets if o is not f):
+                        by_facet[f.key].append((r["f_" + f.key], r["n"]))
+            total = sum(n for _, n in by_facet["source"])
             n_pages = max(1, -(-total // per))
-            if page * per > MAX_OFFSET:
-                return self.error(400, "page out of range")
             page = min(page, n_pages - 1)
             sort = "hash(id), id" if order == "mixed" else "id"
-            ids = [r["id"] for r in self.store.select(
-                f"SELECT id FROM {view}{w_all} ORDER BY {sort} LIMIT ? OFFSET ?", [*p_all, per, page * per])]
+            got = self.store.select(f"SELECT id, label FROM {view}{w_all} ORDER BY {sort} LIMIT ? OFFSET ?",
+                                    [*p_all, per, page * per])
+            ids = [r["id"] for r in got]
             facet_views = []
             for f in facets:
-                w, p = explore.where(facets, chosen, skip=f.key)
-                counts = self.store.select(f"SELECT ({f.expr}) AS k, count(*) AS n FROM {view}{w} GROUP BY k "
-                                           f"ORDER BY n DESC, k LIMIT {explore.MAX_VALUES + 1}", p)
-                vals = explore.ordered([(r["k"], r["n"]) for r in counts], f.order)
+                if f.key in chosen:
+                    w, p = explore.where(facets, chosen, skip=f.key)
+                    counts = [(r["k"], r["n"]) for r in self.store.select(
+                        f"SELECT ({f.expr}) AS k, count(*) AS n FROM {view}{w} GROUP BY k", p)]
+                else:
+                    counts = by_facet[f.key]
+                counts = sorted(counts, key=lambda kn: (-kn[1], kn[0]))
+                more = len(counts) > explore.MAX_VALUES
+                vals = explore.ordered(counts[:explore.MAX_VALUES], f.order)
                 on = chosen.get(f.key, [])
                 shown = {v for v, _ in vals}
                 vals += [(v, 0) for v in on if v not in shown]  # a chosen value with no rows left stays clickable
-                facet_views.append({"key": f.key, "title": f.title, "more": len(counts) > explore.MAX_VALUES,
+                facet_views.append({"key": f.key, "title": f.title, "more": more,
                                     "clear": explore.toggle_url(base, {k: v for k, v in chosen.items()
                                                                        if k != f.key}, extra, None, None)
                                     if on else None,
                                     "values": [{"value": v, "n": n, "on": v in on,
                                                 "name": names.get(v) if f.key == "label" else None,
                                                 "url": explore.toggle_url(base, chosen, extra, f.key, v)}
-                                               for v, n in vals[:explore.MAX_VALUES]]})
-            sets = self.store.select(
-                f"SELECT source, label, {explore.size_expr()} AS sz, {explore.objects_expr()} AS ob, count(*) AS n "
-                f"FROM {view}{w_all} GROUP BY GROUPING SETS ((source), (label), (sz), (ob))", p_all)
+                                               for v, n in vals]})
+            chart_rows = [(f.key, k, n) for f in facets for k, n in
+                          (by_facet[f.key] if f.key in ("source", "label", "size", "objects") else [])]
         except Exception as exc:  # noqa: BLE001 - a catalog without the columns: one line, not a 500
             return self.error(422, f"{name}: cannot be explored ({type(exc).__name__}: {str(exc).splitlines()[0]})")
-        charts = self._charts_from_sets(sets, names)
-        labels = {r["id"]: r for r in self.store.select(
-            f"SELECT id, label, source FROM {view} WHERE id IN (SELECT unnest(?::VARCHAR[]))", [ids])}
+        charts = self._charts(chart_rows, names)
         captions = []
-        for id_ in ids:
-            lab = (labels.get(id_) or {}).get("label")
+        for r in got:
+            lab = r["label"]
             captions.append(names.get(lab, lab) if lab else None)
         sql_where = " AND ".join(f"{f.expr} IN ({', '.join(_sql_lit(v) for v in chosen[f.key])})"
                                  for f in facets if f.key in chosen and f.key != "status")
@@ -346,9 +370,11 @@ class App:
             tbl, has_more = self.store.sql(q, limit=per, offset=page * per)
             names = tbl.column_names
             cols = [_pylist(col) for col in tbl.columns]  # by position: result names may repeat
-            ctx["total"] = self.store.aggregate(q, "1")[0][1] if has_more or page else len(cols[0] if cols else [])
-            if request.query_params.get("charts") != "0":
-                ctx["charts"] = self._sql_charts(q, names)
+            if has_more or page or request.query_params.get("charts") != "0":
+                ctx["total"], charts = self._sql_result_stats(q, names)
+                ctx["charts"] = charts if request.query_params.get("charts") != "0" else []
+            else:
+                ctx["total"] = len(cols[0]) if cols else 0
         except QueryError as exc:
             ctx["error"] = _text(exc)
             return self.page("sql.html", status=400, **ctx)
@@ -367,35 +393,31 @@ class App:
         ctx["page_links"] = explore.pages(page, n_pages, lambda p: "/sql?" + urlencode({**base, "page": p}))
         return self.page("sql.html", **ctx)
 
-    def _sql_charts(self, q: str, names: list[str]) -> list[dict]:
-        """Distributions over the whole result (not just the page) of the columns it has."""
-        cols = set(names)
-        label_names: dict = {}
-        for cat in self.store.names:
-            label_names.update(self.label_names(cat))
-        specs = []
+    def _sql_result_stats(self, q: str, names: list[str]) -> tuple[int, list[dict]]:
+        """The whole result's row count and the distributions of the columns it has (not just the page's)."""
+        cols = {n for n in names if names.count(n) == 1}  # a repeated column name cannot be grouped by name
+        exprs = {}
         if "source" in cols:
-            specs.append(("images per source", quote_ident("source"), None, None, "chart-source"))
+            exprs["source"] = quote_ident("source")
         if "label" in cols:
-            specs.append(("images per class (top 20)", quote_ident("label"), label_names, None, "chart-class"))
+            exprs["label"] = quote_ident("label")
         if {"orig_width", "orig_height"} <= cols:
-            specs.append(("original size, longer side (px)", explore.size_expr('"orig_width"', '"orig_height"'),
-                          None, explore.SIZE_BUCKETS, "chart-size"))
+            exprs["size"] = explore.size_expr('"orig_width"', '"orig_height"')
         if "num_objects" in cols:
-            specs.append(("objects per image", explore.objects_expr('"num_objects"'), None, explore.OBJECT_BUCKETS,
-                          "chart-objects"))
-        charts = []
-        for title, expr, nm, order, cid in specs:
-            if names.count(expr.strip('"')) > 1:
-                continue  # a repeated column name cannot be grouped by name
+            exprs["objects"] = explore.objects_expr('"num_objects"')
+        try:
+            total, groups = self.store.grouped(q, exprs)
+        except QueryError:  # e.g. a column of another type under a known name: no charts, the count alone
             try:
-                rows = self.store.aggregate(q, expr, limit=200)
-            except QueryError:
-                continue
-            chart = explore.bars(title, rows, nm, order, chart_id=cid)
-            if chart:
-                charts.append(chart)
-        return charts
+                total, groups = self.store.grouped(q, {})
+            except QueryError:  # a result that cannot be scanned again (EXPLAIN): no count, no charts
+                return None, []
+        label_names: dict = {}
+        if "label" in groups:
+            for cat in self.store.names:
+                label_names.update(self.label_names(cat))
+        rows = [(key, v, n) for key, vals in groups.items() for v, n in vals if v is not None]
+        return total, self._charts(rows, label_names)
 
     def image(self, request: Request):
         catalog, id_ = request.path_params["catalog"], _id_of(request)

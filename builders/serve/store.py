@@ -293,20 +293,35 @@ class Store:
                 return False
         return _Timed()
 
-    def aggregate(self, sql: str, group: str, *, order: str = "n DESC", limit: int = 50) -> list[tuple]:
-        """(key, count) over the full result of the user's statement `sql`, grouped by the SQL expression
-        `group` (ours, over the result's columns), within the same time limit as the page."""
+    def grouped(self, sql: str, exprs: dict[str, str]) -> tuple[int, dict[str, list[tuple]]]:
+        """(row count, name -> [(value, count)]) over the full result of the user's statement `sql`: one scan,
+        GROUPING SETS of our own expressions `exprs` over the result's columns, within the page's time limit."""
         queries = check_read_only(sql)
         if len(queries) != 1:
             raise QueryError("the SQL box runs one statement at a time")
+        names = list(exprs)
+        keyed = ", ".join([f"({exprs[n]}) AS {quote_ident('g_' + n)}" for n in names] +
+                          [f"grouping({quote_ident('g_' + n)}) AS {quote_ident('x_' + n)}" for n in names])
+        sets = ", ".join([f"({quote_ident('g_' + n)})" for n in names] + ["()"])
         with self._timed() as cur:
             rel = self._relation(cur, queries[0])
             try:
-                return rel.aggregate(f"{group} AS k, count(*) AS n", group).order(order).limit(limit).fetchall()
+                rows = rel.query("result_rows", f"SELECT {keyed}, count(*) AS n FROM result_rows "
+                                                f"GROUP BY GROUPING SETS ({sets})").fetchall()
             except duckdb.InterruptException:
                 raise
             except duckdb.Error as exc:
                 raise self.sql_error(exc) from None
+        k = len(names)
+        total, out = 0, {n: [] for n in names}
+        for r in rows:
+            values, flags, n = r[:k], r[k:2 * k], r[-1]
+            ungrouped = [i for i, f in enumerate(flags) if f == 0]
+            if not ungrouped:
+                total = n
+            elif len(ungrouped) == 1:
+                out[names[ungrouped[0]]].append((values[ungrouped[0]], n))
+        return total, out
 
     def select(self, sql: str, params: list | None = None) -> list[dict]:
         """Our own parameterised SQL on the sandboxed connection (views only; values bound, never pasted)."""
