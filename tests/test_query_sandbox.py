@@ -90,13 +90,16 @@ def test_sandbox_reads_catalogs_only(demo_build, tmp_path, home):
     for sql in ("SELECT * FROM read_text('/etc/hostname')", "SELECT * FROM read_csv('/etc/passwd')",
                 "SELECT * FROM glob('/root/*')", f"SELECT * FROM glob('{out}/*')",
                 "SELECT * FROM read_csv('https://example.com/data.csv')",
-                f"SELECT * FROM read_parquet('{out}/demo/rejects.parquet')",  # beside a catalog, still not one
                 f"SELECT * FROM read_text('{out}/demo/build.json')"):
         _refused(_query(sql, out, home, tmp_path), "disabled by configuration")
     assert not (home / ".duckdb").exists(), "DuckDB created its home folder (an extension install?)"
     assert list(home.iterdir()) == []
     ok = _query("SELECT count(*) AS n FROM catalogs", out, home, tmp_path, "--format", "json")
     assert ok.returncode == 0 and json.loads(ok.stdout) == [{"n": 360}]
+    # A build's report tables are views (issue 25), so their files are readable; nothing else of the build is.
+    ok = _query("SELECT (SELECT count(*) FROM demo__rejects) AS a, count(*) AS b FROM "
+                f"read_parquet('{out}/demo/rejects.parquet')", out, home, tmp_path, "--format", "json")
+    assert ok.returncode == 0 and json.loads(ok.stdout) == [{"a": 0, "b": 0}], ok.stderr
     # The parquet output is written by the CLI, not by the locked-down connection.
     res = tmp_path / "r.parquet"
     ok = _query("SELECT id FROM demo", out, home, tmp_path, "--format", "parquet", "--output", str(res))

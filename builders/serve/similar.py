@@ -19,6 +19,7 @@ import logging
 import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,7 @@ class Similarity:
         self._ready: dict[tuple, tuple[list[str], np.ndarray, dict[str, int]]] = {}
         self._jobs: dict[tuple, dict] = {}
         self._encoders: dict[str, object] = {}
+        self._worker = ThreadPoolExecutor(1, thread_name_prefix="embeddings")  # one job at a time, in order
 
     @staticmethod
     def cache_path(build_dir: Path, spec: str, ident: str) -> Path:
@@ -55,8 +57,7 @@ class Similarity:
                 if path.is_file() and self._load(key, path):
                     return {"ready": True}
                 job = self._jobs[key] = {"done": 0, "total": None, "error": None, "t0": time.monotonic()}
-                threading.Thread(target=self._compute, args=(key, build_dir, path, job), daemon=True,
-                                 name="embeddings").start()
+                self._worker.submit(self._compute, key, build_dir, path, job)
             return {"ready": False, **{k: job[k] for k in ("done", "total", "error")}}
 
     def _load(self, key, path: Path) -> bool:
