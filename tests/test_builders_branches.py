@@ -640,7 +640,7 @@ def test_store_sql_without_limit_location_cap_and_reports(store):
     ids = [r["id"] for r in store.select(f"SELECT id FROM {store.view('demo')} ORDER BY id LIMIT 3")]
     found = store.locate_many(ids, ["demo"] * 3)
     assert sorted(found) == [0, 1, 2] and [found[i].id for i in range(3)] == ids
-    assert len(store._locations) == 2 and {k[1] for k in store._locations} < set(ids)  # capped at 2
+    assert len(store._locations) == 2 and {k[2] for k in store._locations} < set(ids)  # capped at 2
     assert store.report_table("demo", "rejects") == ([], 0)  # the demo build rejects nothing: an empty table
     (store.build_dir("demo") / "rejects.parquet").unlink()
     assert store.report_table("demo", "rejects") == (None, 0)
@@ -672,7 +672,7 @@ def test_store_thumbnail_from_cache_and_from_a_request_already_making_it(store):
     other = Location("demo", row["id"], row["shard"], row["offset"], row["size"], "another-sha")
     fut: Future = Future()
     fut.set_result(b"made elsewhere")
-    store._inflight[("demo", other.id, "another-sha", store.thumb_side)] = fut
+    store._inflight[store._thumb_key(other)] = fut
     try:
         assert store.thumbnail(other) == b"made elsewhere"  # joins the request in flight, makes nothing
     finally:
@@ -693,8 +693,9 @@ def test_app_page_size_results_without_folder_and_hosts(tmp_path, demo_build):
     c = TestClient(create_app(demo_build.parent, tmp_path))
     png = c.get("/results/file/0")  # before the results page listed the pictures
     assert png.status_code == 200 and Image.open(io.BytesIO(png.content)).size == (4, 3)
-    assert _cache_headers(SimpleNamespace(sha256=None)) == {"Cache-Control": "private, max-age=3600"}
-    assert _cache_headers(SimpleNamespace(sha256="ab"))["ETag"] == '"ab"'
+    assert _cache_headers(SimpleNamespace(sha256=None, ident="x")) == {"Cache-Control": "private, no-cache"}
+    assert _cache_headers(SimpleNamespace(sha256="ab", ident="x")) == {"Cache-Control": "private, no-cache"}
+    assert _cache_headers(SimpleNamespace(sha256="ab" * 32, ident="x"))["ETag"] == f'"{"ab" * 32}"'
     assert HostCheck.host_of("[::1]:8000") == "[::1]" and HostCheck.host_of("[::1") == "[::1"
     assert HostCheck.host_of("Example.org:80") == "example.org"
 

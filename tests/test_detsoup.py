@@ -242,7 +242,9 @@ def test_hash_pool_matches_inline_and_uses_cache(world, tmp_path):
 def test_serve_shows_duplicate_and_leakage_pairs(world, soup):
     """`builders serve` over the real DetSoup build: the stats page's dedup/overlap tables, duplicate pairs
     (the kept copy as a thumbnail, the removed one by provenance), leakage pairs, and the image page's report rows."""
+    import html
     import re
+    from urllib.parse import quote
 
     from starlette.testclient import TestClient
 
@@ -258,17 +260,17 @@ def test_serve_shows_duplicate_and_leakage_pairs(world, soup):
     page = c.get("/catalog/detsoup/pairs", params={"kind": "duplicates"}).text
     assert page.count('class="pair"') == len(dups)
     shown = [d for d in dups if d["duplicate_of"] in kept]  # a kept copy can itself be left out later
-    assert shown and len(re.findall(r'<img src="/thumb/detsoup/', page)) == len(shown)
+    assert shown and len(re.findall(r'<img src="/thumb/detsoup\?id=', page)) == len(shown)
     assert page.count('class="noimg">not stored') == 2 * len(dups) - len(shown)
     for d in dups:
-        assert d["id"] in page and (f'/thumb/detsoup/{d["duplicate_of"]}' in page) == (d in shown)
-    thumbs = re.findall(r'<img src="(/thumb/detsoup/[^"]+)"', page)
-    assert thumbs and all(c.get(u).status_code == 200 for u in thumbs[:5])
+        assert d["id"] in page and (f'/thumb/detsoup?id={quote(d["duplicate_of"], safe="")}' in page) == (d in shown)
+    thumbs = re.findall(r'<img src="(/thumb/detsoup\?id=[^"]+)"', page)
+    assert thumbs and all(c.get(html.unescape(u)).status_code == 200 for u in thumbs[:5])
     leaks = pq.read_table(out / "detsoup" / "leakage.parquet").to_pylist()
     page = c.get("/catalog/detsoup/pairs", params={"kind": "leakage"}).text
     assert page.count('class="pair"') == len(leaks) == 5
     for r in leaks:
-        assert r["eval_path"] in page and f'/thumb/detsoup/{r["id"]}' in page
+        assert r["eval_path"] in page and f'/thumb/detsoup?id={quote(r["id"], safe="")}' in page
     lvis = world.facts["planted"]["lvis_val2017"][0]
     page = c.get(f"/image/detsoup/{lvis}").text
     assert "leakage naming this image" in page and "coco-val2017" in page

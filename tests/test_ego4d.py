@@ -429,7 +429,7 @@ def test_serve_shows_a_video_s_kept_frames_on_a_time_line(ego_builds):
     mid = frames[len(frames) // 2]
     page = c.get(f"/image/all-w1/{mid['id']}").text
     assert page.count("<circle cx=") == len(frames)
-    titles = [f"{r['frame_time_s']:.1f} s: {r['id']}" for r in frames]
+    titles = [f"{r['frame_time_s']:.3f} s: {r['id']}" for r in frames]
     positions = [page.index(t) for t in titles]
     assert positions == sorted(positions)  # left to right in time order
     assert f"{mid['frame_time_s']:.3f} s (frame {mid['frame_index']:,})" in page and uid in page

@@ -547,7 +547,11 @@ class App:
                 rt = self.tiles(right, [name] * len(right)) if right is not None else [None] * len(rows)
             pairs = [{"row": r, "left": a, "right": b} for r, a, b in zip(rows, lt, rt)]
         nav = {"prev": page - 1 if page > 0 else None, "next": page + 1 if (page + 1) * per < total else None}
+        n_pages = max(1, -(-total // per))
+        links = explore.pages(min(page, n_pages - 1), n_pages, lambda p: f"/catalog/{_u(name)}/pairs?" +
+                              urlencode({"kind": kind, "page": p}))
         return self.page("pairs.html", name=name, kind=kind, pairs=pairs, total=total, page=page, per=per, nav=nav,
+                         n_pages=n_pages, page_links=links,
                          view=self.store.cats.reports.get(name, {}).get(kind))
 
     def results_page(self, request: Request):

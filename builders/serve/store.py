@@ -83,12 +83,12 @@ class Generation:
 @dataclass(frozen=True)
 class Location:
     catalog: str
-    ident: str  # the build's identity when the row was read
     id: str
     shard: str
     offset: int
     size: int
     sha256: str | None
+    ident: str = ""  # the build's identity when the row was read
 
 
 class LRUBytes:
@@ -361,7 +361,7 @@ class Store:
             rows = self.select(f"SELECT {cols} FROM {quote_ident(self.cats.views[name])} "
                                "WHERE id IN (SELECT unnest(?::VARCHAR[]))", [list(by_id)])
             for r in rows:
-                loc = Location(name, ident, r["id"], r["shard"], r["offset"], r["size"], r["sha256"])
+                loc = Location(name, r["id"], r["shard"], r["offset"], r["size"], r["sha256"], ident)
                 self._remember(loc)
                 for i in by_id.get(r["id"], []):
                     found.setdefault(i, loc)
