@@ -13,6 +13,7 @@ in one build are never served for another."""
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import logging
@@ -275,23 +276,20 @@ class Store:
             msg += " (queries read the catalogs' views only: no other files, URLs or extensions)"
         return QueryError(msg)
 
+    @contextlib.contextmanager
     def _timed(self):
-        store = self
-
-        class _Timed:
-            def __enter__(self_):
-                self_.cur = store.cursor()
-                self_.timer = threading.Timer(store.sql_timeout_s, self_.cur.interrupt)
-                self_.timer.start()  # a runaway query must not hold a thread
-                return self_.cur
-
-            def __exit__(self_, typ, exc, tb):
-                self_.timer.cancel()
-                if typ is not None and issubclass(typ, duckdb.InterruptException):
-                    raise QueryError(f"the query ran longer than {store.sql_timeout_s:g} s and was stopped; "
-                                     "narrow it (WHERE, LIMIT) or use builders query") from None
-                return False
-        return _Timed()
+        """This thread's cursor, interrupted if the statement runs past the time limit (a runaway query must
+        not hold a thread); the interruption is one QueryError."""
+        cur = self.cursor()
+        timer = threading.Timer(self.sql_timeout_s, cur.interrupt)
+        timer.start()
+        try:
+            yield cur
+        except duckdb.InterruptException:
+            raise QueryError(f"the query ran longer than {self.sql_timeout_s:g} s and was stopped; "
+                             "narrow it (WHERE, LIMIT) or use builders query") from None
+        finally:
+            timer.cancel()
 
     def grouped(self, sql: str, exprs: dict[str, str]) -> tuple[int, dict[str, list[tuple]]]:
         """(row count, name -> [(value, count)]) over the full result of the user's statement `sql`: one scan,
