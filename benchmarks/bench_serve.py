@@ -20,6 +20,13 @@ fetched separately by the browser), against two baselines from the same run: the
 response (`/static/style.css`: the HTTP round trip) and `builders stats`' own DuckDB queries in-process.
 
     python benchmarks/bench_serve.py --pages [--repeat 5]
+
+With `--similar SPEC`: the features of the demo catalog with that encoder, computed as `builders serve
+--encoder SPEC` does (wall and CPU, once), then one "images like this one" query (the matrix product and
+top-k over the cached features) against a baseline of the same product in numpy on random features of
+the demo catalog's size and of 1.28M images.
+
+    python benchmarks/bench_serve.py --similar timm:vit_tiny_patch16_224
 """
 
 from __future__ import annotations
@@ -216,14 +223,60 @@ def pages_bench(scratch: Path, repeat: int) -> None:
         proc.wait(timeout=20)
 
 
+def similar_bench(scratch: Path, spec: str) -> None:
+    from builders.serve.similar import Similarity
+
+    out = scratch / "cats"
+    subprocess.run([str(BIN / "builders"), "build", "demo", "--data-root", str(scratch / "data"), "--out", str(out),
+                    "--workers", "2"], check=True, capture_output=True)
+    sim = Similarity([spec])
+    t0, c0 = time.perf_counter(), time.process_time()
+    while True:
+        state = sim.state("demo", "bench", out / "demo", spec)
+        if state["ready"] or state["error"]:
+            break
+        time.sleep(0.2)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    if state.get("error"):
+        raise SystemExit(f"features failed: {state['error']}")
+    ids, feats, _ = sim._ready[("demo", "bench", spec)]
+    cache = Similarity.cache_path(out / "demo", spec, "bench")
+    print(f"load average (1 min): {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"features of {len(ids)} images with {spec}: {wall:.1f} s wall, {cpu:.1f} s CPU "
+          f"({len(ids) / wall:.1f} images/s); cache {cache.stat().st_size / 1e3:.0f} kB")
+    runs = []
+    for id_ in ids[:20]:
+        t = time.perf_counter()
+        sim.neighbours("demo", "bench", spec, id_)
+        runs.append(time.perf_counter() - t)
+    print(f"one query over {len(ids)} features: {statistics.median(runs) * 1e3:.2f} ms (median of 20)")
+    rng = np.random.default_rng(0)
+    for n in (len(ids), 1_281_167):
+        f = rng.standard_normal((n, feats.shape[1]), dtype=np.float32)
+        t = time.perf_counter()
+        s = f @ f[0]
+        np.argpartition(-s, 24)[:24]
+        print(f"baseline, flat product + top-24 over {n:,} x {feats.shape[1]} float32: "
+              f"{(time.perf_counter() - t) * 1e3:.1f} ms")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scratch", type=Path)
     ap.add_argument("--size-gb", type=float, default=1.0)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--pages", action="store_true", help="time the explorer's pages on the demo catalog")
+    ap.add_argument("--similar", metavar="SPEC", help="time features and a similarity query with this encoder")
     args = ap.parse_args()
     import httpx
+
+    if args.similar:
+        scratch = Path(tempfile.mkdtemp(prefix="bench-serve-similar-", dir=args.scratch))
+        try:
+            similar_bench(scratch, args.similar)
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+        return
 
     if args.pages:
         scratch = Path(tempfile.mkdtemp(prefix="bench-serve-pages-", dir=args.scratch))

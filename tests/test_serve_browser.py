@@ -123,6 +123,7 @@ def test_query_shows_a_grid_of_thumbnails_that_decode(served, page):
     SHOTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(SHOTS / "serve-sql-grid.png"))
     page.click("#next")
+    page.wait_for_load_state("load")
     assert len(_all_decoded(page, ".grid img")) == 100
 
 

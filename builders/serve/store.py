@@ -298,13 +298,13 @@ class Store:
         if len(queries) != 1:
             raise QueryError("the SQL box runs one statement at a time")
         names = list(exprs)
-        keyed = ", ".join([f"({exprs[n]}) AS {quote_ident('g_' + n)}" for n in names] +
-                          [f"grouping({quote_ident('g_' + n)}) AS {quote_ident('x_' + n)}" for n in names])
+        keyed = "".join([f"({exprs[n]}) AS {quote_ident('g_' + n)}, " for n in names] +
+                         [f"grouping({quote_ident('g_' + n)}) AS {quote_ident('x_' + n)}, " for n in names])
         sets = ", ".join([f"({quote_ident('g_' + n)})" for n in names] + ["()"])
         with self._timed() as cur:
             rel = self._relation(cur, queries[0])
             try:
-                rows = rel.query("result_rows", f"SELECT {keyed}, count(*) AS n FROM result_rows "
+                rows = rel.query("result_rows", f"SELECT {keyed}count(*) AS n FROM result_rows "
                                                 f"GROUP BY GROUPING SETS ({sets})").fetchall()
             except duckdb.InterruptException:
                 raise
