@@ -134,7 +134,8 @@ class App:
                                autoescape=select_autoescape(default=True, default_for_string=True))
         self.env.filters.update(u=_u, q=_q, cell=_cell, num=_num, text=_text)
         self.env.globals.update(page_sizes=PAGE_SIZES)
-        self._stats: dict[tuple, dict] = {}
+        self._stats: dict[tuple, dict] = {}  # (catalog, build identity) -> builders stats
+        self._report_cols: dict[str, tuple[str, dict]] = {}  # catalog -> (build identity, report columns)
         self._result_files: list[Path] | None = None
         self.labels = Labels()
         self.similar = Similarity(encoders or [])
@@ -183,17 +184,17 @@ class App:
         return tiles
 
     def report_columns(self, catalog: str) -> dict[str, set[str]]:
-        key = ("report-columns", catalog, self.store.ident(catalog))
-        hit = self._stats.get(key)
-        if hit is not None:
-            return hit
+        ident = self.store.ident(catalog)
+        hit = self._report_cols.get(catalog)
+        if hit is not None and hit[0] == ident:
+            return hit[1]
         cols = {}
         for table, view in self.store.cats.reports.get(catalog, {}).items():
             try:
                 cols[table] = {r["column_name"] for r in self.store.select(f"DESCRIBE {quote_ident(view)}")}
             except Exception:  # noqa: BLE001 - a report that does not describe gives no status facet arm
                 cols[table] = set()
-        self._stats[key] = cols
+        self._report_cols[catalog] = (ident, cols)
         return cols
 
     # -- pages ------------------------------------------------------------------------------------------
