@@ -8,8 +8,9 @@ evaluation's resize/crop and its L2-normalised mean-pooled features), in one bac
 cached next to the catalog in `<build>/.cache/serve-embeddings/<digest>.npz` (ids + float32 features,
 written through a temporary name and a rename; where the build folder is read-only they stay in memory).
 The digest covers the spec and the build's identity, so a rebuilt catalog is computed again. A query is
-one matrix product of the image's feature with all features and a top-k (at the sizes built here, a flat
-product over 1.28M x 384 float32 is ~0.2 s; no index library is needed).
+one matrix product of the image's feature with all features and a top-k: 0.03 ms over the demo's 360
+features, and 0.66 s for a flat product + top-24 over 1.28M x 192 float32 on a 2-core box at load 21
+(`benchmarks/bench_serve.py --similar`), so no index library is needed at these sizes.
 """
 
 from __future__ import annotations
