@@ -178,6 +178,8 @@ def test_thumbnail_cache_is_bounded():
 def test_cli_errors_are_one_line(tmp_path, demo_build):
     proc = run_cli("serve", "--out", str(tmp_path / "nope"), check=False)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "not a folder" in proc.stderr
+    proc = run_cli("serve", "--out", str(tmp_path), "--encoder", "vit_small", check=False)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "expected KIND:REST" in proc.stderr
     out = tmp_path / "cats"
     shutil.copytree(demo_build, out / "demo")
     with socket.socket() as s:
