@@ -3,6 +3,9 @@
 One helper for every such file (plans, tables, build.json, checkpoints, result files): a crash at any point
 leaves either the old file or the new one, never a truncated one. The temporary name is ``.NAME.tmp-PID`` in the
 same folder (a rename does not cross file systems); :func:`sweep_stale_temps` removes those of dead processes.
+The file that lands gets the mode a plain ``open(path, "w")`` would give it (``0o666`` less the umask), whatever
+the writer used for the temporary (safetensors' writer makes it ``0o600``), so collaborators read what a user's
+umask lets them read.
 """
 
 from __future__ import annotations
@@ -47,14 +50,35 @@ def fsync_file(path: str | os.PathLike) -> None:
         os.close(fd)
 
 
+def current_umask() -> int:
+    """This process's umask, read without changing it (``/proc``), else by setting and restoring it."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def chmod_like_open(path: str | os.PathLike) -> None:
+    """Give a regular file the mode ``open()`` would have created it with: ``0o666 & ~umask``."""
+    os.chmod(path, 0o666 & ~current_umask())
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, *, fsync: bool = True) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; when the block succeeds, the file written there replaces
-    ``path`` (fsync of the file, rename, fsync of the folder). On any exception the temporary is removed."""
+    ``path`` (fsync of the file, rename, fsync of the folder) with the mode ``open()`` would give it. On any
+    exception the temporary is removed."""
     path = Path(path)
     tmp = temp_path(path)
     try:
         yield tmp
+        chmod_like_open(tmp)
         if fsync:
             fsync_file(tmp)
         os.replace(tmp, path)
