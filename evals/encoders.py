@@ -51,16 +51,38 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import pathlib
+import hashlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
+import timm
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from safetensors import safe_open
+from safetensors.torch import load_file
 
 from evals.errors import EvalInputError
+from slotmim.checkpoint import (
+    CHECKPOINT_FORMAT,
+    EXPORT_FORMAT,
+    KNOWN_LAYOUTS,
+    REFERENCE_FORMAT,
+    SAFE_PICKLE_GLOBALS,
+    NoPrototypesError,
+    export_build_args,
+    export_int,
+    export_weights_file,
+    heads_path,
+    is_export_folder,
+    is_reference_checkpoint,
+    key_prefixes,
+    load_backbone,
+    load_teacher,
+    load_weights_only,
+)
+from slotmim.errors import SlotMIMError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -69,6 +91,11 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 # "student" and "teacher": the teacher is the one evaluated, as in DINO's own eval scripts).
 _WRAPPER_KEYS = ("teacher", "target_encoder", "model_ema", "state_dict", "model", "module", "backbone", "encoder")
 _KEY_PREFIXES = ("module.", "backbone.", "encoder.", "_orig_mod.")
+# Momentum-encoder prefixes (MoCo naming, kept by the CVMI-Lab SlotMIM reference: encoder_q = student,
+# encoder_k = EMA teacher): where a state dict holds one, its tensors are the backbone evaluated.
+_TEACHER_PREFIXES = ("encoder_k.",)
+TIMM_LAYOUTS = ("a timm / DINO / iBOT / MAE / DINOv2 backbone state dict, optionally under "
+                + "/".join(_WRAPPER_KEYS) + " and prefixed " + ", ".join(_KEY_PREFIXES + _TEACHER_PREFIXES))
 
 
 class Encoder(nn.Module):
@@ -87,6 +114,7 @@ class Encoder(nn.Module):
         std: Sequence[float] = IMAGENET_STD,
         prototype_head: Optional[nn.Module] = None,
         info: Optional[dict] = None,
+        weights_digest: Optional[str] = None,
     ) -> None:
         super().__init__()
         self.backbone = backbone
@@ -118,11 +146,25 @@ class Encoder(nn.Module):
             self.num_heads = 0
             self.has_cls_token = False
         self.grid_size = (self.img_size // self.patch_size, self.img_size // self.patch_size)
+        # Identity of the encoder evaluated: its architecture and a digest of the backbone tensors as trained
+        # (before any resampling to img_size), so a run, its export and a backbone-only copy are one encoder.
+        digest = weights_digest or tensor_digest(backbone.state_dict())
+        self.info.setdefault("encoder_id", f"{self._signature()}:{digest}")
         self.eval()
         for p in self.parameters():
             p.requires_grad_(False)
 
     # ------------------------------------------------------------------ helpers
+    def _signature(self) -> str:
+        if self.is_vit:
+            return (f"vit-w{self.embed_dim}-d{len(self.backbone.blocks)}-h{self.num_heads}-p{self.patch_size}"
+                    f"-x{self.num_prefix_tokens}")
+        return f"{type(self.backbone).__name__.lower()}-w{self.embed_dim}"
+
+    @property
+    def encoder_id(self) -> str:
+        return str(self.info["encoder_id"])
+
     @property
     def has_prototypes(self) -> bool:
         return self.prototype_head is not None
@@ -295,36 +337,100 @@ def _cls_attention(attn: nn.Module, x: torch.Tensor, num_prefix_tokens: int) -> 
 # ---------------------------------------------------------------------- weight files
 def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     """Load a local weight file and unwrap it to a flat ``name -> tensor`` dict."""
+    return read_weights(path)[0]
+
+
+def load_weights_object(path: Path) -> Any:
+    """The object a local weights file holds (safetensors: its tensors), read weights-only."""
     path = Path(path)
     if not path.is_file():
         raise EvalInputError(f"weights file {path} does not exist; pass an existing local file (nothing is downloaded)")
     suffix = path.suffix.lower()
     if suffix == ".safetensors":
-        from safetensors.torch import load_file
-
         try:
-            state = load_file(str(path), device="cpu")
+            return load_file(str(path), device="cpu")
         except Exception as exc:  # corrupt / not safetensors
             raise EvalInputError(f"weights file {path} is not a readable safetensors file ({exc})") from None
-    elif suffix in (".pth", ".pt", ".bin", ".ckpt"):
-        state = torch_load_weights_only(path)
-    else:
-        raise EvalInputError(
-            f"weights file {path} has suffix {suffix or '(none)'}; expected .safetensors, .pth, .pt, .bin or .ckpt"
-        )
-    return unwrap_state_dict(state, path)
+    if suffix in (".pth", ".pt", ".bin", ".ckpt"):
+        return torch_load_weights_only(path)
+    raise EvalInputError(
+        f"weights file {path} has suffix {suffix or '(none)'}; expected .safetensors, .pth, .pt, .bin or .ckpt"
+    )
 
 
-# Classes that torch's weights-only unpickler may rebuild too: plain attribute bags with no code of their own
-# (DINO, iBOT and MAE pickle their argparse Namespace as "args" next to the weights).
-SAFE_PICKLE_GLOBALS = (argparse.Namespace, pathlib.PosixPath)
+def read_weights(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
+    """(flat ``name -> tensor`` backbone state, what the file says about itself: :func:`identify_source`)."""
+    path = Path(path)
+    obj = load_weights_object(path)
+    source = identify_source(obj)
+    if path.suffix.lower() == ".safetensors":
+        source.update(_export_source(path))
+    return unwrap_state_dict(obj, path), source
+
+
+def identify_source(obj: Any) -> dict:
+    """Which released format a loaded file is, from its own entries (never from its name): ``source_format``,
+    ``method`` and ``step`` where the file says so. DINO and iBOT save ``{student, teacher, optimizer, epoch, args,
+    dino_loss | ibot_loss}``, MAE ``{model, optimizer, epoch, scaler, args}`` (args.model ``mae_vit_*``), the
+    CVMI-Lab SlotMIM reference ``{args, model: encoder_q/encoder_k/..., optimizer, epoch}``."""
+    if not isinstance(obj, dict):
+        return {}
+    args = obj.get("args")
+    fields = vars(args) if isinstance(args, argparse.Namespace) else (args if isinstance(args, dict) else {})
+    epoch = obj.get("epoch")
+    step = {"step": epoch} if isinstance(epoch, int) and not isinstance(epoch, bool) else {}
+    if obj.get("format") == CHECKPOINT_FORMAT:
+        config = obj.get("config") if isinstance(obj.get("config"), dict) else {}
+        method = config.get("method", "slotmim")
+        return {"source_format": CHECKPOINT_FORMAT, "method": str(method)}
+    if is_reference_checkpoint(obj):
+        return {"source_format": REFERENCE_FORMAT, "method": "slotmim", **step}
+    if "teacher" in obj and "student" in obj:
+        if "ibot_loss" in obj or any(k in fields for k in ("pred_ratio", "pred_shape", "lambda1")):
+            return {"source_format": "ibot", "method": "ibot", **step}
+        if "dino_loss" in obj or "local_crops_number" in fields:
+            return {"source_format": "dino", "method": "dino", **step}
+    if isinstance(obj.get("model"), dict) and (str(fields.get("model", "")).startswith("mae_")
+                                               or "mask_ratio" in fields):
+        return {"source_format": "mae", "method": "mae", **step}
+    return {}
+
+
+def _export_source(path: Path) -> dict:
+    """What a slotmim export's metadata says (method, step, pretrain_dataset, run_config); {} for other files."""
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            meta = handle.metadata() or {}
+    except Exception:  # read_weights has already said what is wrong with the file
+        return {}
+    if meta.get("format") != EXPORT_FORMAT:
+        return {}
+    out: dict = {"source_format": meta.get("source_format") or EXPORT_FORMAT}
+    for key in ("method", "pretrain_dataset", "run_config"):
+        if meta.get(key):
+            out[key] = str(meta[key])
+    try:
+        step = export_int(meta, "step", path)
+    except SlotMIMError as exc:
+        raise EvalInputError(str(exc)) from None
+    if step is not None:
+        out["step"] = step
+    return out
+
+
+def tensor_digest(state: dict[str, torch.Tensor]) -> str:
+    """sha256 (first 16 hex digits) over every tensor's name, dtype, shape and bytes, in name order."""
+    digest = hashlib.sha256()
+    for name in sorted(state):
+        tensor = state[name].detach().to("cpu").contiguous()
+        digest.update(f"{name}|{tensor.dtype}|{tuple(tensor.shape)}\n".encode())
+        if tensor.numel():
+            digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()[:16]
 
 
 def torch_load_weights_only(path: Path):
     """`torch.load(weights_only=True)`: a file that needs full unpickling is refused (one line), never loaded."""
-    from slotmim.checkpoint import load_weights_only
-    from slotmim.errors import SlotMIMError
-
     try:
         return load_weights_only(path, "cpu", "weights file", allowed_globals=SAFE_PICKLE_GLOBALS)
     except SlotMIMError as exc:
@@ -349,6 +455,11 @@ def unwrap_state_dict(state, path: Path | str = "<memory>") -> dict[str, torch.T
         raise EvalInputError(f"weights file {path} holds no tensor state dict "
                              f"(looked under {', '.join(_WRAPPER_KEYS)})")
     state = {k: v for k, v in state.items() if isinstance(v, torch.Tensor)}
+    for prefix in _TEACHER_PREFIXES:
+        if any(k.replace("module.", "").startswith(prefix) for k in state):
+            state = {k.replace("module.", "")[len(prefix):]: v for k, v in state.items()
+                     if k.replace("module.", "").startswith(prefix)}
+            state.pop("mask_token", None)  # the reference's masked-image token: a training-time input, no layer
     changed = True
     while changed:
         changed = False
@@ -383,8 +494,9 @@ def load_timm_weights(model: nn.Module, state: dict[str, torch.Tensor], path: Pa
     missing = [k for k in result.missing_keys if not k.startswith(("head.", "fc_norm.", "head_drop"))]
     if missing:
         raise EvalInputError(
-            f"weights file {path} lacks {len(missing)} backbone tensors of the architecture (first: {missing[0]}); "
-            "check the arch in the spec or the file's format"
+            f"weights file {path} lacks {len(missing)} backbone tensors of the architecture (first: {missing[0]}): "
+            f"its tensors have the key prefixes {key_prefixes(state)}; known layouts: {TIMM_LAYOUTS}; "
+            + "; ".join(KNOWN_LAYOUTS) + " (check the arch in the spec, or the file's format)"
         )
     return {"unexpected_keys": len(result.unexpected_keys), "loaded_tensors": len(state) - len(result.unexpected_keys)}
 
@@ -441,8 +553,6 @@ def load_encoder(
 
 
 def _create_timm(arch: str, img_size: int, seed: int, spec: str) -> nn.Module:
-    import timm
-
     if not timm.is_model(arch):
         close = timm.list_models(f"*{arch.split('_')[0]}*")[:5]
         hint = f" (similar: {', '.join(close)})" if close else ""
@@ -458,21 +568,40 @@ def _create_timm(arch: str, img_size: int, seed: int, spec: str) -> nn.Module:
     return model
 
 
+def _file_digest(model: nn.Module, state: dict[str, torch.Tensor]) -> str:
+    """Digest of the tensors a file gave the model, as stored (position embeddings before any resampling), so
+    the same weights digest alike whatever size they are evaluated at and whichever wrapper held them; a file
+    in another layout (timm's filter renamed its keys) digests the loaded model."""
+    own = model.state_dict()
+    used = {k: v for k, v in state.items() if k in own}
+    return tensor_digest(used) if len(used) >= 0.9 * len(own) else tensor_digest(own)
+
+
+def _source_info(source: dict) -> dict:
+    return {k: source[k] for k in ("method", "pretrain_dataset", "step", "source_format", "run_config")
+            if source.get(k) not in (None, "")}
+
+
 @register_encoder_kind("timm", "timm:<arch> random init, "
                                "or timm:<arch>@<local weights> (DINO/iBOT/MAE/DINOv2 in timm form)")
 def _load_timm(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
     arch, sep, weights = rest.partition("@")
     if sep and not weights:
         raise EvalInputError(f"bad encoder spec {spec!r}: nothing after '@' (expected a local weights file)")
+    if weights and is_export_folder(weights):
+        weights = str(export_weights_file(weights))
     if weights and not Path(weights).is_file():
         raise EvalInputError(f"weights file {weights} does not exist; "
                              "pass an existing local file (nothing is downloaded)")
     model = _create_timm(arch, img_size, seed, spec)
     info: dict = {"init": "random", "seed": seed}
+    digest = None
     if weights:
-        state = read_state_dict(Path(weights))
-        info = {"init": "weights", **load_timm_weights(model, state, weights)}
-    return Encoder(model, spec=spec, kind="timm", arch=arch, weights=weights or None, img_size=img_size, info=info)
+        state, source = read_weights(Path(weights))
+        info = {"init": "weights", **_source_info(source), **load_timm_weights(model, state, weights)}
+        digest = _file_digest(model, {k: v for k, v in state.items() if not k.startswith("head.")})
+    return Encoder(model, spec=spec, kind="timm", arch=arch, weights=weights or None, img_size=img_size, info=info,
+                   weights_digest=digest)
 
 
 class _TeacherPrototypeHead(nn.Module):
@@ -514,24 +643,23 @@ def _rebuild_at_size(backbone: nn.Module, img_size: int, spec: str) -> nn.Module
 
 
 @register_encoder_kind(
-    "slotmim", "slotmim:<run dir | checkpoint .pt | export .safetensors> (with its .heads.safetensors: prototypes too)"
+    "slotmim", "slotmim:<run dir | checkpoint .pt | CVMI-Lab ckpt_epoch_*.pth | export folder or .safetensors> "
+               "(prototypes where the file has them)"
 )
 def _load_slotmim(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
     path = Path(rest)
     if not path.exists():
         raise EvalInputError(f"SlotMIM checkpoint {path} does not exist; "
-                             "pass a run folder, checkpoint or export of slotmim-train")
-    if path.is_dir():
+                             "pass a run folder, checkpoint or export of slotmim-train, or a CVMI-Lab checkpoint")
+    if path.is_dir() and is_export_folder(path):
+        path = export_weights_file(path)
+    elif path.is_dir():
         candidates = [path / "checkpoints" / "last.pt", path / "last.pt"]
         found = [c for c in candidates if c.is_file()] or sorted(path.glob("checkpoints/*.pt"))
         if not found:
-            raise EvalInputError(f"SlotMIM run folder {path} holds no checkpoints/last.pt; pass the checkpoint file")
+            raise EvalInputError(f"SlotMIM run folder {path} holds no checkpoints/last.pt (nor an export's "
+                                 "config.json + model.safetensors); pass the checkpoint file")
         path = found[0]
-    try:
-        from slotmim.checkpoint import NoPrototypesError, heads_path, load_teacher
-        from slotmim.errors import SlotMIMError
-    except ImportError as exc:
-        raise EvalInputError(f"cannot load {path}: the slotmim package lacks its checkpoint API ({exc})") from None
     if path.name.endswith(".safetensors") and not heads_path(path).is_file():
         return _load_slotmim_export(spec, path, img_size=img_size)  # backbone only: no prototypes
     try:
@@ -541,7 +669,10 @@ def _load_slotmim(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
     except SlotMIMError as exc:
         raise EvalInputError(str(exc)) from None
     backbone = teacher.backbone
-    info: dict = {"init": "slotmim-checkpoint"}
+    digest = tensor_digest(backbone.state_dict())
+    source = getattr(teacher, "source", {})
+    info: dict = {"init": "slotmim-export" if path.name.endswith(".safetensors") else "slotmim-checkpoint",
+                  **_source_info(source)}
     if getattr(teacher, "pretrain_dataset", None):
         info["pretrain_dataset"] = teacher.pretrain_dataset
     trained_size = int(backbone.patch_embed.img_size[0])
@@ -557,19 +688,19 @@ def _load_slotmim(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
         img_size=img_size,
         prototype_head=_TeacherPrototypeHead(teacher),
         info=info,
+        weights_digest=digest,
     )
 
 
 def _load_method_checkpoint(spec: str, path: Path, *, img_size: int) -> Encoder:
     """A slotmim-train checkpoint of MAE, DINO or iBOT: its teacher backbone (MAE: its encoder)."""
-    from slotmim.checkpoint import load_backbone
-    from slotmim.errors import SlotMIMError
-
     try:
         backbone, meta = load_backbone(path)
     except SlotMIMError as exc:
         raise EvalInputError(str(exc)) from None
-    info: dict = {"init": "slotmim-checkpoint", "method": meta["method"], "step": meta["step"]}
+    digest = tensor_digest(backbone.state_dict())
+    info: dict = {"init": "slotmim-checkpoint", "method": meta["method"], "step": meta["step"],
+                  "source_format": CHECKPOINT_FORMAT, "run_config": meta["run_config"]}
     if meta.get("pretrain_dataset"):
         info["pretrain_dataset"] = meta["pretrain_dataset"]
     trained_size = int(backbone.patch_embed.img_size[0])
@@ -578,46 +709,32 @@ def _load_method_checkpoint(spec: str, path: Path, *, img_size: int) -> Encoder:
         if trained_size != img_size:
             info["trained_img_size"] = trained_size
     return Encoder(backbone, spec=spec, kind="slotmim", arch=_backbone_arch(backbone), weights=str(path),
-                   img_size=img_size, info=info)
+                   img_size=img_size, info=info, weights_digest=digest)
 
 
 def _load_slotmim_export(spec: str, path: Path, *, img_size: int) -> Encoder:
-    import json
-
-    from safetensors import safe_open
-
     try:
         with safe_open(str(path), framework="pt") as handle:
             metadata = handle.metadata() or {}
     except Exception as exc:  # not safetensors, a truncated header, ...
         raise EvalInputError(f"weights file {path} is not a readable safetensors file ({exc})") from None
-    arch = metadata.get("timm_model")
-    if not arch:
+    if not metadata.get("timm_model"):
         raise EvalInputError(f"{path} carries no 'timm_model' metadata (not a slotmim-train export); "
                              f"load it as timm:<arch>@{path}")
     try:
-        kwargs = json.loads(metadata.get("timm_kwargs") or "{}")
-        if not isinstance(kwargs, dict):
-            raise ValueError("not a JSON object")
-    except ValueError as exc:
-        raise EvalInputError(f"{path}: its timm_kwargs metadata is not a JSON object ({exc}); "
-                             "export it again") from None
-    kwargs["img_size"] = img_size
-    import timm
-
+        arch, kwargs = export_build_args(metadata, path)
+    except SlotMIMError as exc:
+        raise EvalInputError(str(exc)) from None
+    kwargs = {**kwargs, "img_size": img_size}
     try:
         model = timm.create_model(arch, pretrained=False, num_classes=0, **kwargs)
-    except Exception as exc:  # an unknown architecture or arguments it does not take
+    except Exception as exc:  # an architecture that takes none of these arguments
         raise EvalInputError(f"{path}: its metadata (timm_model={arch!r}) does not build a timm model "
                              f"({type(exc).__name__}: {exc}); export it again") from None
-    info = {"init": "slotmim-export", **load_timm_weights(model, read_state_dict(path), path)}
-    if metadata.get("step"):
-        info["step"] = int(metadata["step"])
-    if metadata.get("pretrain_dataset"):
-        info["pretrain_dataset"] = metadata["pretrain_dataset"]
-    if metadata.get("method"):  # slotmim, mae, dino or ibot: the pre-training method, the report's column
-        info["method"] = metadata["method"]
-    return Encoder(model, spec=spec, kind="slotmim", arch=arch, weights=str(path), img_size=img_size, info=info)
+    state, source = read_weights(path)
+    info = {"init": "slotmim-export", **_source_info(source), **load_timm_weights(model, state, path)}
+    return Encoder(model, spec=spec, kind="slotmim", arch=arch, weights=str(path), img_size=img_size, info=info,
+                   weights_digest=_file_digest(model, state))
 
 
 @contextlib.contextmanager

@@ -2,7 +2,7 @@
 
     slotmim-train --catalog PATH|RECIPE [--preset NAME] [--out DIR] [--epochs N | --max-steps N]
                   [--batch-size B] [--resume] [--stop-at STEP] [--set SECTION.KEY=VALUE ...]
-    slotmim-train export CKPT OUT.safetensors
+    slotmim-train export CKPT OUT        (a timm model folder; OUT.safetensors: the older file pair)
     slotmim-train presets
 
 Runs the same under `torchrun --nproc_per_node N [--nnodes ...] -m slotmim ...`. Bad input ends with
@@ -132,9 +132,11 @@ def train_command(
 @app.command("export")
 def export_command(
     checkpoint: Path = typer.Argument(..., help="a training checkpoint, e.g. RUN/checkpoints/last.pt"),
-    out: Path = typer.Argument(..., help="output file ending in .safetensors; heads go to <name>.heads.safetensors"),
+    out: Path = typer.Argument(..., help="output folder (config.json + model.safetensors + model.heads.safetensors, "
+                               "loadable with timm.create_model('local-dir:OUT', pretrained=True)); a name ending "
+                               "in .safetensors writes the older file pair instead"),
 ) -> None:
-    """Write the teacher backbone as a timm-loadable safetensors file (and its heads beside it)."""
+    """Write the teacher backbone as a timm model folder (and its heads beside it)."""
     from slotmim.checkpoint import export_teacher
 
     backbone, heads = export_teacher(checkpoint, out)
