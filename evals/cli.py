@@ -301,6 +301,30 @@ def segments_command(
     typer.echo(f"wrote {path}")
 
 
+@app.command("convert")
+@friendly
+def convert_command(
+    src: Path = typer.Argument(..., help="a CVMI-Lab SlotMIM ckpt_epoch_*.pth, a slotmim-train checkpoint or run "
+                               "folder, an export, or a DINO / iBOT / MAE / DINOv2 / timm weights file"),
+    out: Path = typer.Argument(..., help="export folder to write (config.json + model.safetensors "
+                               "[+ model.heads.safetensors]); timm loads it as local-dir:OUT"),
+    arch: Optional[str] = typer.Option(None, help="timm architecture of the backbone [default: from the file's "
+                                       "own args and tensor shapes]"),
+    method: MethodOpt = None,
+    pretrain_dataset: PretrainDatasetOpt = None,
+) -> None:
+    """Convert a released or trained checkpoint into this project's export, prototypes included where it has them."""
+    from evals.convert import convert
+
+    summary = convert(src, out, arch=arch, method=method, pretrain_dataset=pretrain_dataset)
+    carried = "backbone" + (f" + projector + {summary['num_prototypes']} prototypes" if summary["heads"] else
+                            " only (the source has no prototypes)")
+    step = f", step {summary['step']}" if summary["step"] not in (None, "") else ""
+    dropped = f"; dropped {', '.join(summary['dropped'])}" if summary["dropped"] else ""
+    typer.echo(f"{src}: {summary['format_name']} (method {summary['method'] or 'unknown'}{step}) -> "
+               f"{summary['folder'] or summary['backbone']}: {carried}{dropped}")
+
+
 @app.command("report")
 @friendly
 def report_command(

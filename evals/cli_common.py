@@ -176,6 +176,7 @@ def labels(enc, method: Optional[str], pretrain_dataset: Optional[str]) -> tuple
     """(method, pre-training dataset) labels of an encoder's results."""
     from evals.results import infer_method
 
-    # A random init was trained on nothing; a checkpoint records its catalog's recipe (slotmim-train).
+    # A random init was trained on nothing; a checkpoint records its catalog's recipe (slotmim-train). A method
+    # or dataset the file does not state is "unknown" (the report keeps each such encoder in its own row).
     default = "none" if enc.info.get("init") == "random" else "unknown"
     return method or infer_method(enc.describe()), pretrain_dataset or enc.info.get("pretrain_dataset") or default

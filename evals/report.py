@@ -32,7 +32,7 @@ from typing import Optional
 import numpy as np
 
 from evals.errors import EvalInputError
-from evals.results import load_all_records
+from evals.results import UNKNOWN, load_all_records
 
 MANIPULATION_KIND = "manipulation"
 METRIC_ORDER = ("jaccard", "jaccard_void_bug", "instance_jaccard", "instance_jaccard_void_bug", "kbar", "top1", "top5",
@@ -73,27 +73,53 @@ def protocol_of(record: dict, fields: Optional[tuple[str, ...]] = None) -> str:
     return ", ".join(f"{f}={record[f]}" for f in fields if record.get(f) is not None)
 
 
+def method_label(record: dict) -> str:
+    """The method column of a record: the method its weights state; a record whose method is unknown is its own
+    column, labelled by the encoder (its weights file), so it is never averaged with another encoder's."""
+    method = record.get("method") or UNKNOWN
+    return f"{UNKNOWN}: {record['encoder']}" if method == UNKNOWN else str(method)
+
+
+def sample_key(record: dict, index: int) -> tuple:
+    """Records that measure one encoder (same encoder_id) with one seed are one sample (a run and its export, a
+    checkpoint and its backbone-only copy, a rerun); records from before encoder ids are each their own."""
+    if record.get("encoder_id"):
+        return ("encoder", record["encoder_id"], record.get("seed"))
+    return ("record", index)
+
+
+def _samples(members: list[tuple[int, dict]]) -> list[float]:
+    per: dict[tuple, list[float]] = defaultdict(list)
+    for index, m in members:
+        if m["value"] is not None and not math.isnan(m["value"]):
+            per[sample_key(m, index)].append(m["value"])
+    return [float(np.mean(v)) for v in per.values()]
+
+
 def aggregate(records: list[dict]) -> list[dict]:
-    """One cell per (kind, task, metric, protocol, pretrain_dataset, method): mean, std, n, unit."""
-    groups: dict[tuple, list[dict]] = defaultdict(list)
-    for r in records:
-        groups[(r["kind"], r["task"], r["metric"], protocol_of(r), r["pretrain_dataset"], r["method"])].append(r)
+    """One cell per (kind, task, metric, protocol, pretrain_dataset, method): mean, std, n (samples: distinct
+    encoders x seeds), records (how many records went in), unit."""
+    groups: dict[tuple, list[tuple[int, dict]]] = defaultdict(list)
+    for index, r in enumerate(records):
+        groups[(r["kind"], r["task"], r["metric"], protocol_of(r), r["pretrain_dataset"], method_label(r))].append(
+            (index, r))
     cells = []
     for (kind, task, metric, protocol, dataset, method), members in groups.items():
-        mean, std, n = _mean_std([m["value"] for m in members])
+        mean, std, n = _mean_std(_samples(members))
         cells.append(dict(kind=kind, task=task, metric=metric, protocol=protocol, pretrain_dataset=dataset,
-                          method=method, mean=mean, std=std, n=n, unit=members[0].get("unit", ""),
-                          encoders=sorted({m["encoder"] for m in members})))
-    # manipulation: average over tasks per (dataset, method, seed, metric, protocol), then over seeds
+                          method=method, mean=mean, std=std, n=n, records=len(members),
+                          unit=members[0][1].get("unit", ""), encoders=sorted({m["encoder"] for _, m in members})))
+    # manipulation: average over tasks per (dataset, method, encoder, seed, metric, protocol), then over samples
     per_seed: dict[tuple, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     suites_of: dict[str, str] = {}
-    for r in records:
+    for index, r in enumerate(records):
         if r["kind"] == MANIPULATION_KIND and r["value"] is not None:
-            key = (r["metric"], protocol_of(r, MEAN_PROTOCOL_FIELDS), r["pretrain_dataset"], r["method"], r["seed"])
+            key = (r["metric"], protocol_of(r, MEAN_PROTOCOL_FIELDS), r["pretrain_dataset"], method_label(r),
+                   r.get("encoder_id") or r["encoder"], r["seed"])
             per_seed[key][r["task"]].append(r["value"])
             suites_of[r["task"]] = str(r.get("suite", "metaworld"))
     by_group: dict[tuple, list[float]] = defaultdict(list)
-    for (metric, protocol, dataset, method, _seed), tasks in per_seed.items():
+    for (metric, protocol, dataset, method, _encoder, _seed), tasks in per_seed.items():
         counts = defaultdict(int)
         for task in tasks:
             counts[suites_of[task]] += 1
@@ -104,8 +130,8 @@ def aggregate(records: list[dict]) -> list[dict]:
     for (metric, protocol, dataset, method, num_tasks), values in by_group.items():
         mean, std, n = _mean_std(values)
         cells.append(dict(kind=MANIPULATION_KIND, task=MEAN_OVER_TASKS, metric=metric, protocol=protocol,
-                          pretrain_dataset=dataset, method=method, mean=mean, std=std, n=n, unit="percent",
-                          num_tasks=num_tasks, encoders=[]))
+                          pretrain_dataset=dataset, method=method, mean=mean, std=std, n=n, records=n,
+                          unit="percent", num_tasks=num_tasks, encoders=[]))
     return cells
 
 
@@ -167,40 +193,99 @@ def _safe(name: str) -> str:
 DEFAULT_OBJECTNESS_PROTOCOLS = ("map_kind=attention, fraction=0.9", "map_kind=prototypes, fraction=0.99")
 
 
-def _one_per_key(cells: list[dict]) -> dict[tuple, dict]:
-    """(dataset, method) -> one cell: the default objectness protocol first (attention maps at mass 0.9,
-    prototype maps at 0.99), then the most tasks and items, then the first protocol by name."""
-    out: dict[tuple, dict] = {}
-    for c in sorted(cells, key=lambda c: (c["protocol"] not in DEFAULT_OBJECTNESS_PROTOCOLS,
-                                          -c.get("num_tasks", 0), -c["n"], c["protocol"])):
-        out.setdefault((c["pretrain_dataset"], c["method"]), c)
+def pair_key(record: dict) -> Optional[str]:
+    """What the scatter pairs objectness and success on: the training run's config digest (so the pre-training
+    seeds of one recipe are one point), else the encoder identity; None for records that carry neither."""
+    return record.get("run_config") or record.get("encoder_id") or None
+
+
+def _per_key(records: list[dict], choose_default: bool) -> dict[str, dict]:
+    """key -> {"mean", "protocol", "label"}: per pairing key, one protocol (the default objectness protocols
+    first, then the most records), the mean over its distinct encoders."""
+    by_key: dict[str, dict[str, list[tuple[int, dict]]]] = defaultdict(lambda: defaultdict(list))
+    for index, r in enumerate(records):
+        by_key[pair_key(r)][protocol_of(r)].append((index, r))
+    out = {}
+    for key, protocols in by_key.items():
+        protocol = sorted(protocols, key=lambda p: (choose_default and p not in DEFAULT_OBJECTNESS_PROTOCOLS,
+                                                    -len(protocols[p]), p))[0]
+        members = protocols[protocol]
+        out[key] = {"mean": float(np.mean(_samples(members))), "protocol": protocol,
+                    "label": (members[0][1]["pretrain_dataset"], method_label(members[0][1]))}
     return out
 
 
-def scatter_points(cells: list[dict], objectness_metric: str, success_metric: str) -> list[dict]:
-    """One point per (dataset, method) with both numbers. y comes from ONE manipulation protocol: the one with
-    the most tasks (then the most points), so the points never mix protocols."""
-    objectness = _one_per_key([c for c in cells if c["kind"] == "objectness" and c["metric"] == objectness_metric
-                               and c["n"]])
-    ours = _one_per_key([c for c in cells if c["kind"] == "objectness" and c["metric"] == "jaccard" and c["n"]])
-    means = [c for c in cells if c["kind"] == MANIPULATION_KIND and c["task"] == MEAN_OVER_TASKS
-             and c["metric"] == success_metric and c["n"]]
-    if not means:
-        return []
-    by_protocol: dict[str, int] = defaultdict(int)
-    for c in means:
-        if (c["pretrain_dataset"], c["method"]) in objectness:
-            by_protocol[c["protocol"]] += 1
-    if not by_protocol:
-        return []
-    tasks_of = {c["protocol"]: c["num_tasks"] for c in means}
-    chosen = max(by_protocol, key=lambda p: (tasks_of[p], by_protocol[p], p))
-    success = {(c["pretrain_dataset"], c["method"]): c for c in means if c["protocol"] == chosen}
-    return [dict(pretrain_dataset=key[0], method=key[1], objectness=objectness[key]["mean"],
-                 jaccard_ours=ours[key]["mean"] if key in ours else float("nan"),
-                 success=success[key]["mean"], success_std=success[key]["std"], seeds=success[key]["n"],
-                 num_tasks=success[key]["num_tasks"], protocol=chosen)
-            for key in sorted(set(objectness) & set(success))]
+def scatter_points(records: list[dict], objectness_metric: str, success_metric: str) -> tuple[list[dict], dict]:
+    """(points, unpaired). One point per training recipe (run config digest) or encoder (identity) with both an
+    objectness and a manipulation number; y comes from ONE manipulation protocol, the one with the most tasks
+    (then the most points), so the points never mix protocols. ``unpaired`` counts what found no partner:
+    {"objectness": [labels], "manipulation": [labels], "no_identity": records without an encoder identity}."""
+    def usable(r: dict) -> bool:
+        return r["value"] is not None and not math.isnan(r["value"])
+
+    x_records = [r for r in records if r["kind"] == "objectness" and r["metric"] == objectness_metric and usable(r)]
+    ours_records = [r for r in records if r["kind"] == "objectness" and r["metric"] == "jaccard" and usable(r)]
+    y_records = [r for r in records if r["kind"] == MANIPULATION_KIND and r["metric"] == success_metric and usable(r)]
+    unpaired: dict = {"objectness": [], "manipulation": [],
+                      "no_identity": sum(1 for r in x_records + y_records if pair_key(r) is None)}
+    objectness = _per_key([r for r in x_records if pair_key(r)], True)
+    ours = _per_key([r for r in ours_records if pair_key(r)], True)
+    # manipulation: per (protocol, key, encoder, seed) the mean over tasks; then per (coverage protocol, key)
+    per_seed: dict[tuple, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    suites_of: dict[str, str] = {}
+    labels: dict[str, tuple] = {}
+    for r in y_records:
+        key = pair_key(r)
+        if key is None:
+            continue
+        per_seed[(protocol_of(r, MEAN_PROTOCOL_FIELDS), key, r.get("encoder_id"), r["seed"])][r["task"]].append(
+            r["value"])
+        suites_of[r["task"]] = str(r.get("suite", "metaworld"))
+        labels.setdefault(key, (r["pretrain_dataset"], method_label(r)))
+    success_samples: dict[tuple, list[float]] = defaultdict(list)
+    tasks_of: dict[str, int] = {}
+    for (protocol, key, _encoder, _seed), tasks in per_seed.items():
+        counts: dict[str, int] = defaultdict(int)
+        for task in tasks:
+            counts[suites_of[task]] += 1
+        coverage = f"{len(tasks)} tasks: " + " + ".join(f"{s} {n}" for s, n in sorted(counts.items()))
+        full = f"{coverage}, {protocol}" if protocol else coverage
+        tasks_of[full] = len(tasks)
+        success_samples[(full, key)].append(float(np.mean([np.mean(v) for v in tasks.values()])))
+    if not success_samples:
+        unpaired["objectness"] = sorted("/".join(v["label"]) for v in objectness.values())
+        return [], unpaired
+    paired_per_protocol: dict[str, int] = defaultdict(int)
+    for full, key in success_samples:
+        paired_per_protocol[full] += key in objectness
+    chosen = max(paired_per_protocol, key=lambda p: (tasks_of[p], paired_per_protocol[p], p))
+    success = {key: values for (full, key), values in success_samples.items() if full == chosen}
+    points = []
+    for key in sorted(set(objectness) & set(success), key=lambda k: (objectness[k]["label"], k)):
+        mean, std, n = _mean_std(success[key])
+        dataset, method = objectness[key]["label"]
+        points.append(dict(pretrain_dataset=dataset, method=method, key=key, objectness=objectness[key]["mean"],
+                           jaccard_ours=ours[key]["mean"] if key in ours else float("nan"), success=mean,
+                           success_std=std, seeds=n, num_tasks=tasks_of[chosen], protocol=chosen))
+    unpaired["objectness"] = sorted("/".join(objectness[k]["label"]) for k in set(objectness) - set(success))
+    unpaired["manipulation"] = sorted("/".join(labels[k]) for k in set(success) - set(objectness))
+    return points, unpaired
+
+
+def unpaired_note(unpaired: dict) -> str:
+    def names(labels: list[str]) -> str:
+        return ", ".join(labels[:4]) + (" ..." if len(labels) > 4 else "")
+
+    parts = []
+    if unpaired.get("objectness"):
+        parts.append(f"{len(unpaired['objectness'])} objectness point(s) without manipulation results "
+                     f"({names(unpaired['objectness'])})")
+    if unpaired.get("manipulation"):
+        parts.append(f"{len(unpaired['manipulation'])} manipulation point(s) without objectness results "
+                     f"({names(unpaired['manipulation'])})")
+    if unpaired.get("no_identity"):
+        parts.append(f"{unpaired['no_identity']} record(s) without an encoder identity (written before encoder ids)")
+    return "unpaired: " + "; ".join(parts) if parts else "unpaired: none"
 
 
 def plot_scatter(points: list[dict], r: float, out: Path, objectness_metric: str, success_metric: str) -> Path:
@@ -290,7 +375,7 @@ def build_report(
                     row.append("" if cell is None or cell["n"] == 0 else f"{cell['mean']:.4f}")
                 writer.writerow([d, *row])
 
-    points = scatter_points(cells, objectness_metric, success_metric)
+    points, unpaired = scatter_points(records, objectness_metric, success_metric)
     r = pearson_r([p["objectness"] for p in points], [p["success"] for p in points])
     scatter_png = None
     has_manipulation = any(c["kind"] == MANIPULATION_KIND for c in cells)
@@ -304,11 +389,12 @@ def build_report(
                 writer.writerow([p["pretrain_dataset"], p["method"], f"{p['objectness']:.4f}",
                                  f"{p['jaccard_ours']:.4f}", f"{p['success']:.4f}", f"{p['success_std']:.4f}",
                                  p["seeds"], p["num_tasks"], p["protocol"]])
-        notes.append(f"objectness vs success: Pearson r = {r:.3f} over {len(points)} (dataset, method) points"
-                     if not math.isnan(r) else f"objectness vs success: {len(points)} point(s), r undefined")
+        notes.append((f"objectness vs success: Pearson r = {r:.3f} over {len(points)} points paired by encoder"
+                      if not math.isnan(r) else f"objectness vs success: {len(points)} point(s), r undefined")
+                     + f"; {unpaired_note(unpaired)}")
     elif has_manipulation:
-        notes.append(f"scatter skipped: no (dataset, method) has both objectness {objectness_metric!r} and "
-                     f"manipulation {success_metric!r} results")
+        notes.append(f"scatter skipped: no encoder (or training recipe) has both objectness {objectness_metric!r} "
+                     f"and manipulation {success_metric!r} results; {unpaired_note(unpaired)}")
     else:
         notes.append("scatter skipped: no manipulation results yet")
 
@@ -316,8 +402,12 @@ def build_report(
              f"{len(records)} records from {len({r['source_file'] for r in records})} result files. "
              "Cells: mean over seeds/runs (± std, n when more than one). Objectness and k-NN in %, K̄ in prototypes.",
              ""]
+    merged = sum(c["records"] - c["n"] for c in cells if c["task"] != MEAN_OVER_TASKS and c["n"])
+    if merged:
+        lines += [f"{merged} records repeat an encoder already counted under the same protocol (a run and its "
+                  "export, a copy of the same weights, a rerun): each encoder and seed is one sample.", ""]
     if skipped:
-        lines += [f"Skipped {len(skipped)} JSON files that are not results: " + ", ".join(skipped[:5])
+        lines += [f"Skipped {len(skipped)} files that are not result files: " + ", ".join(skipped[:5])
                   + (" ..." if len(skipped) > 5 else ""), ""]
     current_kind = None
     for table in all_tables:
@@ -331,7 +421,8 @@ def build_report(
     lines += ["## Objectness vs. manipulation success", ""]
     if scatter_png is not None:
         r_text = "undefined" if math.isnan(r) else f"{r:.3f}"
-        lines += [f"Pearson r = {r_text} over {len(points)} (pre-training dataset, method) pairs "
+        lines += [f"Pearson r = {r_text} over {len(points)} encoders (paired by training run config or encoder "
+                  f"identity; {unpaired_note(unpaired)}) "
                   f"(x: objectness {METRIC_LABELS.get(objectness_metric, objectness_metric)}; y: {success_metric} "
                   f"averaged over tasks, then seeds; manipulation protocol: {points[0]['protocol']}).", "",
                   f"![objectness vs success]({scatter_png.name})", ""]
@@ -348,6 +439,7 @@ def build_report(
         "num_records": len(records),
         "num_files": len({r["source_file"] for r in records}),
         "skipped": skipped,
+        "unpaired": unpaired,
         "notes": notes,
         "tables": [(t["kind"], t["task"], t["metric"]) for t in all_tables],
     }

@@ -28,21 +28,27 @@ from slotmim_data.atomic import write_json_atomic
 
 SCHEMA = "slotmim-eval/result/v1"
 REQUIRED_FIELDS = ("kind", "encoder", "metric", "value")
+STRING_FIELDS = ("kind", "encoder", "metric", "method", "pretrain_dataset", "task", "unit", "encoder_id", "run_config")
+# Identity of the evaluated encoder, copied from Encoder.describe() into every record: encoder_id (architecture +
+# digest of the backbone tensors: a run and its export are one encoder) and run_config (digest of the training
+# config without its seed: the pre-training seeds of one recipe share it).
+IDENTITY_FIELDS = ("encoder_id", "run_config")
 GROUP_FIELDS = ("kind", "encoder", "method", "pretrain_dataset", "task", "seed", "metric")
 KNOWN_UNITS = ("percent", "fraction", "count", "seconds")
 
 
+UNKNOWN = "unknown"
+
+
 def infer_method(encoder_info: dict) -> str:
-    """Default method label: the method a slotmim-train export records (slotmim, mae, dino, ibot), slotmim for
-    our other checkpoints, random-init for unweighted timm, else the file stem."""
+    """Default method label: what the weights file states (its format and metadata: a slotmim-train checkpoint
+    or export, the CVMI-Lab SlotMIM, DINO, iBOT and MAE formats), random-init for unweighted timm, else
+    ``unknown`` -- never a guess from the file name (DINO's and iBOT's files are both ``checkpoint.pth``)."""
     if encoder_info.get("method"):
         return str(encoder_info["method"])
-    if encoder_info.get("kind") == "slotmim":
-        return "slotmim"
-    weights = encoder_info.get("weights")
-    if not weights:
+    if not encoder_info.get("weights"):
         return "random-init"
-    return Path(weights).stem
+    return UNKNOWN
 
 
 def make_record(
@@ -93,6 +99,9 @@ def write_result(
         "details": details or {},
         "records": records,
     }
+    identity = {k: (encoder_info or {}).get(k) for k in IDENTITY_FIELDS if (encoder_info or {}).get(k)}
+    records = [{**identity, **record} for record in records]  # each record names the encoder it measured
+    payload["records"] = records
     for record in records:
         validate_record(record, path)
     # strict JSON: NaN/Infinity are not JSON, so a non-finite number is stored as null
@@ -127,11 +136,15 @@ def validate_record(record: Any, where: Path | str) -> dict:
     missing = [f for f in REQUIRED_FIELDS if f not in record]
     if missing:
         raise EvalInputError(f"{where}: result record lacks {', '.join(missing)} (see docs/evals.md for the schema)")
+    for field in STRING_FIELDS:
+        value = record.get(field)
+        if value is not None and not isinstance(value, str):
+            raise EvalInputError(f"{where}: record field {field!r} must be a string, got a {type(value).__name__}")
     value = record["value"]
-    if value is not None and not isinstance(value, (int, float)):
+    if isinstance(value, bool) or (value is not None and not isinstance(value, (int, float))):
         raise EvalInputError(f"{where}: record value for {record['metric']!r} must be a number or null, got {value!r}")
     seed = record.get("seed")
-    if seed is not None and not isinstance(seed, int):
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
         raise EvalInputError(f"{where}: record seed must be an integer or null, got {seed!r}")
     return record
 
@@ -161,11 +174,10 @@ def read_records(path: Path | str) -> list[dict]:
     for record in records:
         validate_record(record, path)
         record = dict(record)
-        record.setdefault("method", "unknown")
-        record.setdefault("pretrain_dataset", "unknown")
-        record.setdefault("task", "")
+        for field, default in (("method", UNKNOWN), ("pretrain_dataset", UNKNOWN), ("task", ""), ("unit", "")):
+            if record.get(field) in (None, ""):
+                record[field] = default  # absent or null: the same as not stated
         record.setdefault("seed", None)
-        record.setdefault("unit", "")
         record["source_file"] = str(path)
         out.append(record)
     return out
@@ -186,7 +198,9 @@ def collect_result_files(paths: Iterable[Path | str]) -> list[Path]:
 
 
 def load_all_records(paths: Iterable[Path | str]) -> tuple[list[dict], list[str]]:
-    """(records, skipped) over the files: JSON files that are not results (e.g. build.json) are skipped."""
+    """(records, skipped) over the files. A file that is not a result file (build.json, a training run's
+    metrics.jsonl, a result file with a malformed record) is skipped with its reason, never fatal: the report
+    says how many and which."""
     records, skipped = [], []
     for path in collect_result_files(paths):
         try:
@@ -200,8 +214,6 @@ def load_all_records(paths: Iterable[Path | str]) -> tuple[list[dict], list[str]
         try:
             records.extend(read_records(path))
         except EvalInputError as exc:
-            if path.suffix == ".json" and SCHEMA not in payload_head:
-                skipped.append(f"{path} (not a result file)")
-                continue
-            raise exc
+            reason = "not a result file" if SCHEMA not in payload_head else str(exc).split(": ", 1)[-1]
+            skipped.append(f"{path} ({reason})")
     return records, skipped

@@ -505,6 +505,11 @@ def export_metadata(path: str | Path) -> dict[str, str]:
     return _safetensors_metadata(export_weights_file(path), "exported backbone")
 
 
+def heads_metadata(path: str | Path) -> dict[str, str]:
+    """The metadata of the heads file beside an export's backbone (folder or file)."""
+    return _safetensors_metadata(heads_path(path), "heads file")
+
+
 def _safetensors_tensors(path: Path, what: str, device: str) -> dict[str, torch.Tensor]:
     try:
         return load_file(str(path), device=device)

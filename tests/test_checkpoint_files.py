@@ -102,10 +102,11 @@ def test_not_a_checkpoint(tmp_path):
     path = tmp_path / "other.pt"
     torch.save({"weights": torch.zeros(2)}, path)
     assert _message(SlotMIMError, read_checkpoint, path) == \
-        f"{path} is not a slotmim-train checkpoint (no format='slotmim-train-checkpoint' entry)"
+        f"{path} is not a slotmim-train checkpoint (no format='slotmim-train-checkpoint' entry; it holds weights(1))"
     torch.save([torch.zeros(2)], path)
-    assert _message(SlotMIMError, read_checkpoint, path) == \
-        f"{path} is not a slotmim-train checkpoint (no format='slotmim-train-checkpoint' entry)"
+    assert _message(SlotMIMError, read_checkpoint, path) == (
+        f"{path} is not a slotmim-train checkpoint (no format='slotmim-train-checkpoint' entry; it holds a list, "
+        "not a dict)")
 
 
 def test_rng_state_version_1_lists_restore_the_same_streams():
@@ -136,11 +137,16 @@ def test_method_without_prototypes_has_no_teacher(files):
         "load its backbone with slotmim.checkpoint.load_backbone or `slotmim-train export` it")
 
 
-def test_export_target_must_be_safetensors(files, tmp_path):
+def test_export_target_that_is_not_an_export_folder_is_refused(files, tmp_path):
     out = tmp_path / "teacher.pt"
+    out.write_text("someone's file")
     assert _message(SlotMIMError, export_teacher, files["slotmim"], out) == \
-        f"export target {out} must end in .safetensors"
-    assert not out.exists()
+        f"export target {out} exists and is not an export folder; pass a new folder name"
+    assert out.read_text() == "someone's file"
+    (tmp_path / "x.safetensors").mkdir()
+    assert _message(SlotMIMError, export_teacher, files["slotmim"], tmp_path / "x.safetensors") == (
+        f"export target {tmp_path / 'x.safetensors'} is a folder; pass a new name (a folder export takes a path "
+        "without .safetensors)")
 
 
 def test_create_timm_backbone_errors(files, tmp_path, images):
@@ -189,7 +195,9 @@ def test_load_teacher_from_damaged_heads(files, tmp_path):
 def test_slotmim_encoder_from_checkpoint_export_and_run_folder(files, images, tmp_path):
     native = load_encoder(f"slotmim:{files['slotmim']}", img_size=SIZE)
     assert native.has_prototypes and native.num_prototypes == 16
-    assert native.info == {"init": "slotmim-checkpoint"}  # no pretrain_dataset recorded in this checkpoint
+    assert native.info["init"] == "slotmim-checkpoint" and "pretrain_dataset" not in native.info  # none recorded
+    assert (native.info["method"], native.info["step"], native.info["source_format"]) == \
+        ("slotmim", 3, "slotmim-train-checkpoint")
     exported = load_encoder(f"slotmim:{files['export']}", img_size=SIZE)
     torch.testing.assert_close(exported.prototype_scores(images), native.prototype_scores(images))
     features, scores, prototypes = native.prototype_features(images)
@@ -198,12 +206,14 @@ def test_slotmim_encoder_from_checkpoint_export_and_run_folder(files, images, tm
     empty_run = tmp_path / "run"
     (empty_run / "checkpoints").mkdir(parents=True)
     assert _message(EvalInputError, load_encoder, f"slotmim:{empty_run}") == \
-        f"SlotMIM run folder {empty_run} holds no checkpoints/last.pt; pass the checkpoint file"
+        f"SlotMIM run folder {empty_run} holds no checkpoints/last.pt (nor an export's config.json + model.safetensors); "
+        "pass the checkpoint file"
 
 
 def test_method_checkpoint_encoder_at_its_size_and_another(files, images):
     same = load_encoder(f"slotmim:{files['mae']}", img_size=SIZE)
-    assert same.info == {"init": "slotmim-checkpoint", "method": "mae", "step": 3, "pretrain_dataset": "toy-recipe"}
+    assert {k: same.info[k] for k in ("init", "method", "step", "pretrain_dataset")} == \
+        {"init": "slotmim-checkpoint", "method": "mae", "step": 3, "pretrain_dataset": "toy-recipe"}
     assert not same.has_prototypes and same.grid_size == (4, 4)
     larger = load_encoder(f"slotmim:{files['mae']}", img_size=48)
     assert larger.info["trained_img_size"] == SIZE and larger.grid_size == (6, 6)
@@ -211,7 +221,7 @@ def test_method_checkpoint_encoder_at_its_size_and_another(files, images):
     # DINO's backbone takes any input size (dynamic_img_size, for its local crops): rebuilt as a plain ViT at the
     # size asked for, which here is its own
     dino = load_encoder(f"slotmim:{files['dino']}", img_size=SIZE)
-    assert dino.info == {"init": "slotmim-checkpoint", "method": "dino", "step": 3}
+    assert (dino.info["method"], dino.info["step"]) == ("dino", 3) and "pretrain_dataset" not in dino.info
     assert not getattr(dino.backbone, "dynamic_img_size", False)
     from slotmim.checkpoint import load_backbone
 
@@ -239,7 +249,7 @@ def test_export_without_heads_and_with_bad_metadata(files, tmp_path, images):
         f"{plain} carries no 'timm_model' metadata (not a slotmim-train export); load it as timm:<arch>@{plain}")
     save_file(backbone, str(plain), metadata={"timm_model": "vit_tiny_patch16_224", "timm_kwargs": "[8]"})
     assert _message(EvalInputError, load_encoder, f"slotmim:{plain}") == (
-        f"{plain}: its timm_kwargs metadata is not a JSON object (not a JSON object); export it again")
+        f"{plain}: its timm_kwargs metadata is not a JSON object; export it again")
 
 
 def test_encoder_input_and_pooling_errors(files, images):

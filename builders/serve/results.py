@@ -75,11 +75,12 @@ def load(root: Path, objectness_metric: str = "jaccard", success_metric: str = "
     if records:
         cells = aggregate(records)
         for t in tables(cells):
+            protocol = f" · protocol: {t['protocol']}" if t["protocol"] else ""  # as report.md heads each table
             out["tables"].append({
-                "title": f"{t['kind']}: {t['task']} — {t['metric']}", "methods": t["methods"],
+                "title": f"{t['kind']}: {t['task']} — {t['metric']}{protocol}", "methods": t["methods"],
                 "rows": [{"dataset": d, "cells": [_fmt(t["lookup"].get((d, m))) for m in t["methods"]]}
                          for d in t["datasets"]]})
-        points = scatter_points(cells, objectness_metric, success_metric)
+        points, _unpaired = scatter_points(records, objectness_metric, success_metric)
         if points:
             r = pearson_r([p["objectness"] for p in points], [p["success"] for p in points])
             out["scatter"] = _scatter_svg(points, r, objectness_metric, success_metric)
