@@ -342,6 +342,9 @@ def report_command(
     summary = build_report(results or [Path("runs")], out, objectness_metric=objectness_metric,
                            success_metric=success_metric)
     typer.echo(f"{summary['num_records']} records from {summary['num_files']} files -> {summary['markdown']}")
+    if summary["skipped"]:
+        typer.echo(f"skipped {len(summary['skipped'])} files that are not result files (listed in "
+                   f"{summary['markdown'].name})")
     for line in summary["notes"]:
         typer.echo(line)
 

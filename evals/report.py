@@ -193,10 +193,15 @@ def _safe(name: str) -> str:
 DEFAULT_OBJECTNESS_PROTOCOLS = ("map_kind=attention, fraction=0.9", "map_kind=prototypes, fraction=0.99")
 
 
-def pair_key(record: dict) -> Optional[str]:
+def pair_key(record: dict) -> str:
     """What the scatter pairs objectness and success on: the training run's config digest (so the pre-training
-    seeds of one recipe are one point), else the encoder identity; None for records that carry neither."""
-    return record.get("run_config") or record.get("encoder_id") or None
+    seeds of one recipe are one point), else the encoder identity, else (records from before encoder ids) the
+    encoder spec itself -- never the (dataset, method) labels, which two different encoders can share."""
+    if record.get("run_config"):
+        return f"run:{record['run_config']}"
+    if record.get("encoder_id"):
+        return f"encoder:{record['encoder_id']}"
+    return f"spec:{record['encoder']}"
 
 
 def _per_key(records: list[dict], choose_default: bool) -> dict[str, dict]:
@@ -219,7 +224,7 @@ def scatter_points(records: list[dict], objectness_metric: str, success_metric: 
     """(points, unpaired). One point per training recipe (run config digest) or encoder (identity) with both an
     objectness and a manipulation number; y comes from ONE manipulation protocol, the one with the most tasks
     (then the most points), so the points never mix protocols. ``unpaired`` counts what found no partner:
-    {"objectness": [labels], "manipulation": [labels], "no_identity": records without an encoder identity}."""
+    {"objectness": [labels], "manipulation": [labels], "no_identity": records paired by spec for lack of an id}."""
     def usable(r: dict) -> bool:
         return r["value"] is not None and not math.isnan(r["value"])
 
@@ -227,17 +232,15 @@ def scatter_points(records: list[dict], objectness_metric: str, success_metric: 
     ours_records = [r for r in records if r["kind"] == "objectness" and r["metric"] == "jaccard" and usable(r)]
     y_records = [r for r in records if r["kind"] == MANIPULATION_KIND and r["metric"] == success_metric and usable(r)]
     unpaired: dict = {"objectness": [], "manipulation": [],
-                      "no_identity": sum(1 for r in x_records + y_records if pair_key(r) is None)}
-    objectness = _per_key([r for r in x_records if pair_key(r)], True)
-    ours = _per_key([r for r in ours_records if pair_key(r)], True)
+                      "no_identity": sum(1 for r in x_records + y_records if pair_key(r).startswith("spec:"))}
+    objectness = _per_key(x_records, True)
+    ours = _per_key(ours_records, True)
     # manipulation: per (protocol, key, encoder, seed) the mean over tasks; then per (coverage protocol, key)
     per_seed: dict[tuple, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     suites_of: dict[str, str] = {}
     labels: dict[str, tuple] = {}
     for r in y_records:
         key = pair_key(r)
-        if key is None:
-            continue
         per_seed[(protocol_of(r, MEAN_PROTOCOL_FIELDS), key, r.get("encoder_id"), r["seed"])][r["task"]].append(
             r["value"])
         suites_of[r["task"]] = str(r.get("suite", "metaworld"))
@@ -284,7 +287,7 @@ def unpaired_note(unpaired: dict) -> str:
         parts.append(f"{len(unpaired['manipulation'])} manipulation point(s) without objectness results "
                      f"({names(unpaired['manipulation'])})")
     if unpaired.get("no_identity"):
-        parts.append(f"{unpaired['no_identity']} record(s) without an encoder identity (written before encoder ids)")
+        parts.append(f"{unpaired['no_identity']} record(s) without an encoder identity paired by their encoder spec")
     return "unpaired: " + "; ".join(parts) if parts else "unpaired: none"
 
 

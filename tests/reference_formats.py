@@ -51,7 +51,8 @@ def cvmi_slotmim(path: pathlib.Path, *, arch: str = "vit_tiny_patch16", img_size
         model.update({f"{name}.{key}": v for key, v in net.state_dict().items()})
         model[f"{name}.mask_token"] = torch.zeros(1, dim)
     for name in ("projector_q", "projector_k"):
-        model.update({f"{name}.mlp.{key}": v for key, v in _dino_head_mlp(dim, hidden, out_dim, 3).state_dict().items()})
+        head = _dino_head_mlp(dim, hidden, out_dim, 3)
+        model.update({f"{name}.mlp.{key}": v for key, v in head.state_dict().items()})
     for name in ("grouping_q", "grouping_k"):
         model[f"{name}.prototypes_patch.weight"] = torch.randn(num_prototypes, out_dim)
     model.update({f"predictor_slot.mlp.{key}": v for key, v in

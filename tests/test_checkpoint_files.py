@@ -205,9 +205,9 @@ def test_slotmim_encoder_from_checkpoint_export_and_run_folder(files, images, tm
     torch.testing.assert_close(features.norm(dim=-1), torch.ones(2, 16))
     empty_run = tmp_path / "run"
     (empty_run / "checkpoints").mkdir(parents=True)
-    assert _message(EvalInputError, load_encoder, f"slotmim:{empty_run}") == \
-        f"SlotMIM run folder {empty_run} holds no checkpoints/last.pt (nor an export's config.json + model.safetensors); "
-        "pass the checkpoint file"
+    assert _message(EvalInputError, load_encoder, f"slotmim:{empty_run}") == (
+        f"SlotMIM run folder {empty_run} holds no checkpoints/last.pt (nor an export's config.json + "
+        "model.safetensors); pass the checkpoint file")
 
 
 def test_method_checkpoint_encoder_at_its_size_and_another(files, images):

@@ -9,7 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from conftest import run_cli
+from safetensors.torch import save_file
 
 from slotmim_data import atomic, catalogs, tomlcfg
 from slotmim_data.errors import UserError
@@ -77,9 +79,6 @@ def test_atomic_write_leaves_old_or_new_never_partial(tmp_path):
 def test_atomic_files_follow_the_umask_like_open(tmp_path, umask):
     """Issue 24 item 11: files landed by atomic_path get 0o666 & ~umask, also when the writer made its temporary
     0o600 (safetensors' save_file does), so collaborators can read checkpoints and exports."""
-    from safetensors.torch import save_file
-    import torch
-
     previous = os.umask(umask)
     try:
         assert atomic.current_umask() == umask

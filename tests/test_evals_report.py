@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -114,9 +115,10 @@ def test_result_file_parser_errors_are_one_line(tmp_path, text, message):
     with pytest.raises(EvalInputError, match=message) as info:
         read_records(path)
     assert "\n" not in str(info.value) and str(path) in str(info.value)
-    if SCHEMA in text:  # it says it is a result file: the error stands
-        with pytest.raises(EvalInputError, match=message):
-            load_all_records([tmp_path])
+    if SCHEMA in text:  # a result file with a malformed record: skipped with the reason, never fatal to a report
+        records, skipped = load_all_records([tmp_path])
+        assert records == [] and len(skipped) == 1 and skipped[0].startswith(f"{path} (")
+        assert re.search(message, skipped[0])
     else:  # a .json without the schema may be any JSON (build.json): skipped and named
         assert load_all_records([tmp_path]) == ([], [f"{path} (not a result file)"])
 
