@@ -9,10 +9,11 @@ Spec grammar (``slotmim-eval encoders`` prints this list)::
     timm:<arch>                      any timm architecture, random init (seeded, default seed 0)
     timm:<arch>@<weights file>       local weights in timm form (.safetensors, .pth, .pt, .bin):
                                      DINO, iBOT, MAE, DINOv2, our exported teacher backbone, ...
-    slotmim:<run dir | .pt | .safetensors>
+    slotmim:<run dir | .pt | ckpt_epoch_*.pth | export folder | .safetensors>
                                      our SlotMIM teacher via ``slotmim.checkpoint.load_teacher``: a run folder
-                                     (its checkpoints/last.pt), a training checkpoint, or the export of
-                                     ``slotmim-train export`` with its ``.heads.safetensors`` beside it
+                                     (its checkpoints/last.pt), a training checkpoint, a CVMI-Lab SlotMIM
+                                     checkpoint (encoder_k + projector_k + grouping_k), or an export folder /
+                                     ``slotmim-train export`` file with its ``.heads.safetensors`` beside it
                                      (backbone + projector + prototypes: prototype maps and K̄ work); an
                                      export without the heads file loads as a plain backbone. A teacher
                                      trained at another size is rebuilt at ``img_size`` (position
@@ -37,7 +38,8 @@ Encoder API (an ``nn.Module`` in eval mode with ``requires_grad`` off everywhere
     enc.has_prototypes                     # True for SlotMIM checkpoints
     enc.prototype_scores(images)           # -> B×C×h×w cosine scores, projected patch tokens vs prototypes
     enc.prototype_features(images)         # -> (B×N×D normalised projected tokens, scores, C×D prototypes)
-    enc.describe()                         # dict for result files: spec, kind, arch, weights, ...
+    enc.describe()                         # dict for result files: spec, kind, arch, weights, encoder_id, ...
+    enc.encoder_id                         # architecture + digest of the backbone tensors as trained
 
 All methods run under ``torch.inference_mode``; call ``enc.to(device)`` freely. Images are normalised
 inside (``mean``/``std``), so callers hand over plain [0, 1] RGB.
@@ -438,6 +440,7 @@ def torch_load_weights_only(path: Path):
 
 
 def unwrap_state_dict(state, path: Path | str = "<memory>") -> dict[str, torch.Tensor]:
+    original = state
     for _ in range(3):  # nested wrappers, e.g. {"teacher": {"backbone.x": ...}} or {"model": {"module.x": ...}}
         if not isinstance(state, dict):
             break
@@ -452,8 +455,9 @@ def unwrap_state_dict(state, path: Path | str = "<memory>") -> dict[str, torch.T
         else:
             break
     if not isinstance(state, dict) or not any(isinstance(v, torch.Tensor) for v in state.values()):
-        raise EvalInputError(f"weights file {path} holds no tensor state dict "
-                             f"(looked under {', '.join(_WRAPPER_KEYS)})")
+        raise EvalInputError(f"weights file {path} holds no tensor state dict (looked under "
+                             f"{', '.join(_WRAPPER_KEYS)}): it holds {key_prefixes(original)}; known layouts: "
+                             f"{TIMM_LAYOUTS}; " + "; ".join(KNOWN_LAYOUTS))
     state = {k: v for k, v in state.items() if isinstance(v, torch.Tensor)}
     for prefix in _TEACHER_PREFIXES:
         if any(k.replace("module.", "").startswith(prefix) for k in state):

@@ -196,12 +196,12 @@ DEFAULT_OBJECTNESS_PROTOCOLS = ("map_kind=attention, fraction=0.9", "map_kind=pr
 def pair_key(record: dict) -> str:
     """What the scatter pairs objectness and success on: the training run's config digest (so the pre-training
     seeds of one recipe are one point), else the encoder identity, else (records from before encoder ids) the
-    encoder spec itself -- never the (dataset, method) labels, which two different encoders can share."""
+    encoder spec with its labels -- never the (dataset, method) labels alone, which two encoders can share."""
     if record.get("run_config"):
         return f"run:{record['run_config']}"
     if record.get("encoder_id"):
         return f"encoder:{record['encoder_id']}"
-    return f"spec:{record['encoder']}"
+    return f"spec:{record['encoder']}|{record['pretrain_dataset']}|{method_label(record)}"
 
 
 def _per_key(records: list[dict], choose_default: bool) -> dict[str, dict]:

@@ -15,7 +15,10 @@ API for evaluation code (stable):
 Images are float tensors normalised with the ImageNet mean/std (`slotmim.model.IMAGENET_MEAN/STD`).
 The returned module is in eval mode with requires_grad off.
 
-Export (`slotmim-train export CKPT OUT`) writes two safetensors files:
+Export (`slotmim-train export CKPT OUT`, `write_export`): OUT a folder name gives a timm model folder,
+OUT/config.json (architecture, model_args, pretrained_cfg: `timm.create_model("local-dir:OUT", pretrained=True)`
+loads it as it is) + OUT/model.safetensors + OUT/model.heads.safetensors (SlotMIM), staged and swapped in whole.
+OUT ending in .safetensors gives the older pair of two safetensors files:
 
 - OUT: the teacher backbone's state dict with timm's own key names, loadable with
   `timm.create_model(meta["timm_model"], pretrained=False, num_classes=0, **json.loads(meta["timm_kwargs"]))`
@@ -24,6 +27,9 @@ Export (`slotmim-train export CKPT OUT`) writes two safetensors files:
   `create_timm_backbone(OUT)` does exactly this.
 - OUT with `.safetensors` -> `.heads.safetensors`: `projector.*` and `prototype_layer.weight`
   (raw, un-normalised), with the full training config as JSON metadata.
+
+Readers honour only the timm kwargs an export writes (EXPORT_KWARGS). `load_teacher` also reads the CVMI-Lab
+SlotMIM reference's ckpt_epoch_*.pth (its EMA teacher encoder_k, projector_k and grouping_k prototypes).
 
 Training checkpoints (`<out>/checkpoints/last.pt`, written via a temporary file and an atomic
 rename) hold the model (student, teacher, center), optimizer, grad scaler, step, RNG states, the

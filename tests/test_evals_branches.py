@@ -130,7 +130,9 @@ def test_write_result_converts_arrays_and_paths(tmp_path):
 
 
 def test_infer_method_and_result_files(tmp_path):
-    assert infer_method({"kind": "timm", "weights": "/w/dino_vitb16.pth"}) == "dino_vitb16"
+    # never a guess from the file name (issue 24: DINO's and iBOT's files are both checkpoint.pth)
+    assert infer_method({"kind": "timm", "weights": "/w/dino_vitb16.pth"}) == "unknown"
+    assert infer_method({"kind": "timm", "weights": "/w/checkpoint.pth", "method": "ibot"}) == "ibot"
     assert infer_method({"kind": "timm", "weights": None}) == "random-init"
     (tmp_path / "sub").mkdir()
     for name in ("a.json", "sub/b.jsonl", "sub/c.txt"):
