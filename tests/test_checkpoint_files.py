@@ -6,8 +6,11 @@ from __future__ import annotations
 
 import fractions
 import json
+import os
 import pickle
 import random
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -292,8 +295,10 @@ def test_state_dict_unwrapping_and_plain_modules(tmp_path):
     assert set(unwrap_state_dict(nested)) == {"weight", "bias"}
     with pytest.raises(EvalInputError) as info:
         unwrap_state_dict([w], "list.pt")
-    assert str(info.value) == ("weights file list.pt holds no tensor state dict (looked under teacher, target_encoder, "
-                               "model_ema, state_dict, model, module, backbone, encoder)")
+    assert str(info.value).startswith(
+        "weights file list.pt holds no tensor state dict (looked under teacher, target_encoder, model_ema, "
+        "state_dict, model, module, backbone, encoder): it holds a list, not a dict; known layouts: a timm / DINO")
+    assert "CVMI-Lab SlotMIM ckpt_epoch_*.pth" in str(info.value)
     missing = tmp_path / "none.pth"
     assert _message(EvalInputError, read_state_dict, missing) == \
         f"weights file {missing} does not exist; pass an existing local file (nothing is downloaded)"
@@ -355,3 +360,42 @@ def test_segments_command_with_chosen_prototypes(files, tmp_path):
     bad = CliRunner().invoke(app, [*common, "--prototypes", "2,x", "--out", str(tmp_path / "bad.png")])
     assert bad.exit_code == 2 and bad.output.strip() == "error: --prototypes '2,x': expected comma-separated integers"
     assert not (tmp_path / "bad.png").exists()
+
+
+# ------------------------------------------------------------------------------------- export folders (issue 24)
+def test_export_folder_loads_in_timm_alone_and_is_replaced_as_a_pair(files, images, tmp_path):
+    """A patch-8, 32 px, one-block export: config.json carries the true kwargs, so timm's local-dir loader builds
+    exactly this model in a fresh process; a later export onto the folder replaces backbone and heads together."""
+    folder = tmp_path / "teacher"
+    previous = os.umask(0o027)
+    try:
+        backbone_file, heads_file = export_teacher(files["slotmim"], folder)
+    finally:
+        os.umask(previous)
+    assert (backbone_file, heads_file) == (folder / "model.safetensors", folder / "model.heads.safetensors")
+    assert {p.name: os.stat(p).st_mode & 0o777 for p in folder.iterdir()} == {
+        "config.json": 0o640, "model.safetensors": 0o640, "model.heads.safetensors": 0o640}
+    config = json.loads((folder / "config.json").read_text())
+    assert config["model_args"] == {"img_size": SIZE, "patch_size": 8, "depth": 1, "num_classes": 0}
+    assert config["slotmim"]["method"] == "slotmim" and config["pretrained_cfg"]["input_size"] == [3, SIZE, SIZE]
+    teacher = load_teacher(files["slotmim"])
+    x = (images - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(
+        1, 3, 1, 1)
+    torch.save(x, tmp_path / "x.pt")
+    code = ("import sys, torch, timm; m = timm.create_model('local-dir:' + sys.argv[1], pretrained=True).eval(); "
+            "torch.save(m.forward_features(torch.load(sys.argv[2])), sys.argv[3]); "
+            "print(m.patch_embed.patch_size[0], len(m.blocks), m.patch_embed.img_size[0])")
+    proc = subprocess.run([sys.executable, "-c", code, str(folder), str(tmp_path / "x.pt"), str(tmp_path / "y.pt")],
+                          capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": ""})
+    assert proc.returncode == 0, proc.stderr[-1500:]
+    assert proc.stdout.split() == ["8", "1", str(SIZE)]
+    torch.testing.assert_close(torch.load(tmp_path / "y.pt"), teacher.backbone.forward_features(x))
+    exported = load_encoder(f"slotmim:{folder}", img_size=SIZE)
+    native = load_encoder(f"slotmim:{files['slotmim']}", img_size=SIZE)
+    torch.testing.assert_close(exported.prototype_scores(images), native.prototype_scores(images))
+    assert exported.encoder_id == native.encoder_id and exported.info["run_config"] == native.info["run_config"]
+    # MAE exported onto the same folder: its backbone, and no stale SlotMIM heads beside it
+    export_teacher(files["mae"], folder)
+    assert sorted(p.name for p in folder.iterdir()) == ["config.json", "model.safetensors"]
+    assert not load_encoder(f"slotmim:{folder}", img_size=SIZE).has_prototypes
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no staging left

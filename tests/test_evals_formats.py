@@ -20,6 +20,7 @@ from typer.testing import CliRunner
 
 from builders.serve import results as results_page
 from evals.cli import app
+from evals.cli_common import labels
 from evals.convert import convert
 from evals.encoders import load_encoder
 from evals.errors import EvalInputError
@@ -109,6 +110,12 @@ def test_cvmi_lab_checkpoint_prototype_objectness_on_voc(released, tmp_path):
     records = {r["metric"]: r for r in json.loads(out.read_text())["records"]}
     assert records["jaccard"]["map_kind"] == "prototypes" and 1 <= records["kbar"]["value"] <= 16
     assert records["jaccard"]["method"] == "slotmim" and records["jaccard"]["encoder_id"].startswith("vit-w192")
+    segments = tmp_path / "segments.png"
+    result = CliRunner().invoke(app, ["segments", "-e", f"slotmim:{released['ref']}", "--voc-root", str(voc),
+                                      "--num-images", "4", "--img-size", str(SIZE), "--num-prototypes", "3",
+                                      "--top", "2", "--out", str(segments)])
+    assert result.exit_code == 0, result.output
+    assert segments.stat().st_size > 1000
 
 
 def test_one_weights_only_loader_allows_namespace_everywhere(released, tmp_path):
@@ -213,11 +220,14 @@ def test_export_metadata_is_honoured_only_as_written(released, tmp_path):
 
 
 # ------------------------------------------------------------------------------------- items 5-9
+_ENCODERS: dict = {}  # one load per (spec, size): these tests are about labels and grouping, not loading
+
+
 def _evaluate(spec: str, out: Path, value: float, kind="objectness", task="voc2012-val", metric="jaccard_void_bug",
               seed=None, img_size=SIZE, **extra):
-    from evals.cli_common import labels
-
-    enc = load_encoder(spec, img_size=img_size)
+    if (spec, img_size) not in _ENCODERS:
+        _ENCODERS[(spec, img_size)] = load_encoder(spec, img_size=img_size)
+    enc = _ENCODERS[(spec, img_size)]
     method, dataset = labels(enc, None, None)
     record = make_record(kind, spec, metric, value, method=method, pretrain_dataset=dataset, task=task, seed=seed,
                          **extra)
