@@ -671,6 +671,11 @@ def _load_slotmim(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
     except NoPrototypesError:  # MAE / DINO / iBOT: the backbone alone
         return _load_method_checkpoint(spec, path, img_size=img_size)
     except SlotMIMError as exc:
+        stated = identify_source(load_weights_object(path)) if "matches no known layout" in str(exc) else {}
+        if stated.get("method"):  # a released DINO / iBOT / MAE file: the timm kind reads it
+            raise EvalInputError(f"{path} holds a {stated['method']} checkpoint in its repository's own format, "
+                                 f"which has no SlotMIM prototypes; evaluate it as timm:<arch>@{path}, or convert "
+                                 f"it with `slotmim-eval convert {path} OUT`") from None
         raise EvalInputError(str(exc)) from None
     backbone = teacher.backbone
     digest = tensor_digest(backbone.state_dict())

@@ -311,3 +311,10 @@ def test_teacher_from_cvmi_lab_file_through_the_slotmim_api(released):
     teacher = load_teacher(released["ref"])
     assert teacher.num_prototypes == 16 and teacher.source["source_format"] == "cvmi-lab-slotmim"
     assert teacher.source["source_args"]["dataset"] == "ImgList"
+
+
+def test_slotmim_kind_points_released_baselines_to_timm(released):
+    path = released["ibot"]
+    assert _one_line(load_encoder, f"slotmim:{path}") == (
+        f"{path} holds a ibot checkpoint in its repository's own format, which has no SlotMIM prototypes; "
+        f"evaluate it as timm:<arch>@{path}, or convert it with `slotmim-eval convert {path} OUT`")
