@@ -318,3 +318,32 @@ def test_slotmim_kind_points_released_baselines_to_timm(released):
     assert _one_line(load_encoder, f"slotmim:{path}") == (
         f"{path} holds a ibot checkpoint in its repository's own format, which has no SlotMIM prototypes; "
         f"evaluate it as timm:<arch>@{path}, or convert it with `slotmim-eval convert {path} OUT`")
+
+
+def test_scatter_pairs_pretraining_seeds_of_one_recipe_on_the_run_config(tmp_path):
+    """Two pre-training seeds of one recipe (same config digest, different encoders) are one point whose x is the
+    mean over both encoders; an encoder of another recipe with the same labels stays its own point."""
+    from slotmim.checkpoint import config_digest
+    from slotmim.config import load_preset
+
+    cfg = load_preset("cpu-smoke").to_dict()
+    other_seed = json.loads(json.dumps(cfg))
+    other_seed["train"]["seed"] = 7
+    other_recipe = json.loads(json.dumps(cfg))
+    other_recipe["model"]["num_prototypes"] = 32
+    assert config_digest(cfg) == config_digest(other_seed) != config_digest(other_recipe)
+    runs = [("enc-a", config_digest(cfg), 40.0, 60.0), ("enc-b", config_digest(other_seed), 44.0, 64.0),
+            ("enc-c", config_digest(other_recipe), 20.0, 30.0)]
+    records = []
+    for encoder_id, run_config, jaccard, success in runs:
+        ids = dict(encoder_id=encoder_id, run_config=run_config)
+        records.append(make_record("objectness", f"slotmim:{encoder_id}", "jaccard_void_bug", jaccard,
+                                   method="slotmim", pretrain_dataset="coco-plus", task="voc2012-val",
+                                   map_kind="attention", fraction=0.9, **ids))
+        records += [make_record("manipulation", f"slotmim:{encoder_id}", "success_rate", success, method="slotmim",
+                                pretrain_dataset="coco-plus", task=task, seed=0, suite="metaworld", **ids)
+                    for task in ("hammer", "door-open")]
+    write_result(tmp_path / "r.json", "mixed", records)
+    summary = build_report([tmp_path], tmp_path / "out")
+    points = sorted(summary["points"], key=lambda p: p["objectness"])
+    assert [(p["objectness"], p["success"], p["seeds"]) for p in points] == [(20.0, 30.0, 1), (42.0, 62.0, 2)]
