@@ -68,7 +68,7 @@ from safetensors.torch import load_file, save_file
 from slotmim.config import Config
 from slotmim.errors import SlotMIMError
 from slotmim.model import IMAGENET_MEAN, IMAGENET_STD, Prototypes, SlotMIMTeacher, build_teacher, mlp, timm_kwargs
-from slotmim_data.atomic import atomic_path, chmod_like_open, fsync_dir
+from slotmim_data.atomic import atomic_path, fsync_dir
 from slotmim_data.atomic import sweep_stale_temps as sweep_temps
 
 CHECKPOINT_FORMAT = "slotmim-train-checkpoint"
@@ -730,7 +730,6 @@ def write_export(out: str | Path, backbone: torch.nn.Module, *, name: str, kwarg
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    chmod_like_open(out / EXPORT_WEIGHTS)  # already so from atomic_path; kept explicit for the folder's files
     return out / EXPORT_WEIGHTS, heads_path(out) if heads is not None else None
 
 
