@@ -403,7 +403,8 @@ def build_report(
 
     lines = ["# Evaluation report", "",
              f"{len(records)} records from {len({r['source_file'] for r in records})} result files. "
-             "Cells: mean over samples, one per distinct encoder and seed (± std, n when more than one). Objectness and k-NN in %, K̄ in prototypes.",
+             "Cells: mean over samples, one per distinct encoder and seed (± std, n when more than one). "
+             "Objectness and k-NN in %, K̄ in prototypes.",
              ""]
     merged = sum(c["records"] - c["n"] for c in cells if c["task"] != MEAN_OVER_TASKS and c["n"])
     if merged:
