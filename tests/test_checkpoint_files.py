@@ -6,8 +6,11 @@ from __future__ import annotations
 
 import fractions
 import json
+import os
 import pickle
 import random
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -102,10 +105,11 @@ def test_not_a_checkpoint(tmp_path):
     path = tmp_path / "other.pt"
     torch.save({"weights": torch.zeros(2)}, path)
     assert _message(SlotMIMError, read_checkpoint, path) == \
-        f"{path} is not a slotmim-train checkpoint (no format='slotmim-train-checkpoint' entry)"
+        f"{path} is not a slotmim-train checkpoint (no format='slotmim-train-checkpoint' entry; it holds weights(1))"
     torch.save([torch.zeros(2)], path)
-    assert _message(SlotMIMError, read_checkpoint, path) == \
-        f"{path} is not a slotmim-train checkpoint (no format='slotmim-train-checkpoint' entry)"
+    assert _message(SlotMIMError, read_checkpoint, path) == (
+        f"{path} is not a slotmim-train checkpoint (no format='slotmim-train-checkpoint' entry; it holds a list, "
+        "not a dict)")
 
 
 def test_rng_state_version_1_lists_restore_the_same_streams():
@@ -136,11 +140,16 @@ def test_method_without_prototypes_has_no_teacher(files):
         "load its backbone with slotmim.checkpoint.load_backbone or `slotmim-train export` it")
 
 
-def test_export_target_must_be_safetensors(files, tmp_path):
+def test_export_target_that_is_not_an_export_folder_is_refused(files, tmp_path):
     out = tmp_path / "teacher.pt"
+    out.write_text("someone's file")
     assert _message(SlotMIMError, export_teacher, files["slotmim"], out) == \
-        f"export target {out} must end in .safetensors"
-    assert not out.exists()
+        f"export target {out} exists and is not an export folder; pass a new folder name"
+    assert out.read_text() == "someone's file"
+    (tmp_path / "x.safetensors").mkdir()
+    assert _message(SlotMIMError, export_teacher, files["slotmim"], tmp_path / "x.safetensors") == (
+        f"export target {tmp_path / 'x.safetensors'} is a folder; pass a new name (a folder export takes a path "
+        "without .safetensors)")
 
 
 def test_create_timm_backbone_errors(files, tmp_path, images):
@@ -189,7 +198,9 @@ def test_load_teacher_from_damaged_heads(files, tmp_path):
 def test_slotmim_encoder_from_checkpoint_export_and_run_folder(files, images, tmp_path):
     native = load_encoder(f"slotmim:{files['slotmim']}", img_size=SIZE)
     assert native.has_prototypes and native.num_prototypes == 16
-    assert native.info == {"init": "slotmim-checkpoint"}  # no pretrain_dataset recorded in this checkpoint
+    assert native.info["init"] == "slotmim-checkpoint" and "pretrain_dataset" not in native.info  # none recorded
+    assert (native.info["method"], native.info["step"], native.info["source_format"]) == \
+        ("slotmim", 3, "slotmim-train-checkpoint")
     exported = load_encoder(f"slotmim:{files['export']}", img_size=SIZE)
     torch.testing.assert_close(exported.prototype_scores(images), native.prototype_scores(images))
     features, scores, prototypes = native.prototype_features(images)
@@ -197,13 +208,15 @@ def test_slotmim_encoder_from_checkpoint_export_and_run_folder(files, images, tm
     torch.testing.assert_close(features.norm(dim=-1), torch.ones(2, 16))
     empty_run = tmp_path / "run"
     (empty_run / "checkpoints").mkdir(parents=True)
-    assert _message(EvalInputError, load_encoder, f"slotmim:{empty_run}") == \
-        f"SlotMIM run folder {empty_run} holds no checkpoints/last.pt; pass the checkpoint file"
+    assert _message(EvalInputError, load_encoder, f"slotmim:{empty_run}") == (
+        f"SlotMIM run folder {empty_run} holds no checkpoints/last.pt (nor an export's config.json + "
+        "model.safetensors); pass the checkpoint file")
 
 
 def test_method_checkpoint_encoder_at_its_size_and_another(files, images):
     same = load_encoder(f"slotmim:{files['mae']}", img_size=SIZE)
-    assert same.info == {"init": "slotmim-checkpoint", "method": "mae", "step": 3, "pretrain_dataset": "toy-recipe"}
+    assert {k: same.info[k] for k in ("init", "method", "step", "pretrain_dataset")} == \
+        {"init": "slotmim-checkpoint", "method": "mae", "step": 3, "pretrain_dataset": "toy-recipe"}
     assert not same.has_prototypes and same.grid_size == (4, 4)
     larger = load_encoder(f"slotmim:{files['mae']}", img_size=48)
     assert larger.info["trained_img_size"] == SIZE and larger.grid_size == (6, 6)
@@ -211,7 +224,7 @@ def test_method_checkpoint_encoder_at_its_size_and_another(files, images):
     # DINO's backbone takes any input size (dynamic_img_size, for its local crops): rebuilt as a plain ViT at the
     # size asked for, which here is its own
     dino = load_encoder(f"slotmim:{files['dino']}", img_size=SIZE)
-    assert dino.info == {"init": "slotmim-checkpoint", "method": "dino", "step": 3}
+    assert (dino.info["method"], dino.info["step"]) == ("dino", 3) and "pretrain_dataset" not in dino.info
     assert not getattr(dino.backbone, "dynamic_img_size", False)
     from slotmim.checkpoint import load_backbone
 
@@ -239,7 +252,7 @@ def test_export_without_heads_and_with_bad_metadata(files, tmp_path, images):
         f"{plain} carries no 'timm_model' metadata (not a slotmim-train export); load it as timm:<arch>@{plain}")
     save_file(backbone, str(plain), metadata={"timm_model": "vit_tiny_patch16_224", "timm_kwargs": "[8]"})
     assert _message(EvalInputError, load_encoder, f"slotmim:{plain}") == (
-        f"{plain}: its timm_kwargs metadata is not a JSON object (not a JSON object); export it again")
+        f"{plain}: its timm_kwargs metadata is not a JSON object; export it again")
 
 
 def test_encoder_input_and_pooling_errors(files, images):
@@ -282,8 +295,10 @@ def test_state_dict_unwrapping_and_plain_modules(tmp_path):
     assert set(unwrap_state_dict(nested)) == {"weight", "bias"}
     with pytest.raises(EvalInputError) as info:
         unwrap_state_dict([w], "list.pt")
-    assert str(info.value) == ("weights file list.pt holds no tensor state dict (looked under teacher, target_encoder, "
-                               "model_ema, state_dict, model, module, backbone, encoder)")
+    assert str(info.value).startswith(
+        "weights file list.pt holds no tensor state dict (looked under teacher, target_encoder, model_ema, "
+        "state_dict, model, module, backbone, encoder): it holds a list, not a dict; known layouts: a timm / DINO")
+    assert "CVMI-Lab SlotMIM ckpt_epoch_*.pth" in str(info.value)
     missing = tmp_path / "none.pth"
     assert _message(EvalInputError, read_state_dict, missing) == \
         f"weights file {missing} does not exist; pass an existing local file (nothing is downloaded)"
@@ -345,3 +360,42 @@ def test_segments_command_with_chosen_prototypes(files, tmp_path):
     bad = CliRunner().invoke(app, [*common, "--prototypes", "2,x", "--out", str(tmp_path / "bad.png")])
     assert bad.exit_code == 2 and bad.output.strip() == "error: --prototypes '2,x': expected comma-separated integers"
     assert not (tmp_path / "bad.png").exists()
+
+
+# ------------------------------------------------------------------------------------- export folders (issue 24)
+def test_export_folder_loads_in_timm_alone_and_is_replaced_as_a_pair(files, images, tmp_path):
+    """A patch-8, 32 px, one-block export: config.json carries the true kwargs, so timm's local-dir loader builds
+    exactly this model in a fresh process; a later export onto the folder replaces backbone and heads together."""
+    folder = tmp_path / "teacher"
+    previous = os.umask(0o027)
+    try:
+        backbone_file, heads_file = export_teacher(files["slotmim"], folder)
+    finally:
+        os.umask(previous)
+    assert (backbone_file, heads_file) == (folder / "model.safetensors", folder / "model.heads.safetensors")
+    assert {p.name: os.stat(p).st_mode & 0o777 for p in folder.iterdir()} == {
+        "config.json": 0o640, "model.safetensors": 0o640, "model.heads.safetensors": 0o640}
+    config = json.loads((folder / "config.json").read_text())
+    assert config["model_args"] == {"img_size": SIZE, "patch_size": 8, "depth": 1, "num_classes": 0}
+    assert config["slotmim"]["method"] == "slotmim" and config["pretrained_cfg"]["input_size"] == [3, SIZE, SIZE]
+    teacher = load_teacher(files["slotmim"])
+    x = (images - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(
+        1, 3, 1, 1)
+    torch.save(x, tmp_path / "x.pt")
+    code = ("import sys, torch, timm; m = timm.create_model('local-dir:' + sys.argv[1], pretrained=True).eval(); "
+            "torch.save(m.forward_features(torch.load(sys.argv[2])), sys.argv[3]); "
+            "print(m.patch_embed.patch_size[0], len(m.blocks), m.patch_embed.img_size[0])")
+    proc = subprocess.run([sys.executable, "-c", code, str(folder), str(tmp_path / "x.pt"), str(tmp_path / "y.pt")],
+                          capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": ""})
+    assert proc.returncode == 0, proc.stderr[-1500:]
+    assert proc.stdout.split() == ["8", "1", str(SIZE)]
+    torch.testing.assert_close(torch.load(tmp_path / "y.pt"), teacher.backbone.forward_features(x))
+    exported = load_encoder(f"slotmim:{folder}", img_size=SIZE)
+    native = load_encoder(f"slotmim:{files['slotmim']}", img_size=SIZE)
+    torch.testing.assert_close(exported.prototype_scores(images), native.prototype_scores(images))
+    assert exported.encoder_id == native.encoder_id and exported.info["run_config"] == native.info["run_config"]
+    # MAE exported onto the same folder: its backbone, and no stale SlotMIM heads beside it
+    export_teacher(files["mae"], folder)
+    assert sorted(p.name for p in folder.iterdir()) == ["config.json", "model.safetensors"]
+    assert not load_encoder(f"slotmim:{folder}", img_size=SIZE).has_prototypes
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no staging left
