@@ -111,7 +111,10 @@ class TrainConfig:
     epochs: float = 800.0
     max_steps: int | None = None  # when set, the run (and every schedule) spans this many steps
     batch_size: int = 1024  # global, over all ranks
-    precision: str = "bf16"  # "bf16", "fp16" (with a grad scaler) or "fp32"; CPU always runs fp32
+    precision: str = "bf16"  # "bf16", "fp16" (with a grad scaler) or "fp32"; CPU runs fp32 unless autocast_cpu
+    # CPU autocast in `precision` (and fp16's grad scaler): the GPU's op lists on CPU, for tests, benchmarks and
+    # smoke runs of bf16/fp16 without a GPU (slow: CPU kernels in half precision are not faster)
+    autocast_cpu: bool = False
     seed: int = 0
     num_workers: int = 8
     shuffle_buffer: int = 1000  # samples (raw JPEG bytes) per loader worker

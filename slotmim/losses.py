@@ -21,9 +21,18 @@ def _dist_on() -> bool:
     return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
 
 
+def full_precision(device: torch.device) -> torch.autocast:
+    """Autocast switched off for `device`'s type: inside, every op runs in its inputs' dtype, so the
+    numerically sensitive parts (cosine scores against prototypes / head weights, their softmax and
+    centering, the cross-entropies, Sinkhorn) run in fp32 whatever the surrounding autocast dtype,
+    once their inputs are cast with `.float()`. Outside autocast it changes nothing."""
+    return torch.autocast(device_type=torch.device(device).type, enabled=False)
+
+
 def teacher_assignments(scores: torch.Tensor, center: torch.Tensor, temp: float) -> torch.Tensor:
     """DINO centering + sharpening: softmax((scores - center) / temp) over the last (prototype) axis."""
-    return F.softmax((scores.float() - center) / temp, dim=-1)
+    with full_precision(scores.device):
+        return F.softmax((scores.float() - center) / temp, dim=-1)
 
 
 @torch.no_grad()
@@ -36,7 +45,12 @@ def sinkhorn_knopp(scores: torch.Tensor, temp: float, n_iters: int = 3,
     Returns [M, C]; rows of weight 1 sum to 1. With cosine scores (<= 1) exp(scores / temp) cannot
     overflow in fp32 for temp >= 0.012, so no max-subtraction (which would need a cross-rank max) is needed.
     """
-    q = torch.exp(scores.float() / temp).t()  # C x M
+    with full_precision(scores.device):
+        return _sinkhorn_knopp(scores.float(), temp, n_iters, weights)
+
+
+def _sinkhorn_knopp(scores: torch.Tensor, temp: float, n_iters: int, weights: torch.Tensor | None) -> torch.Tensor:
+    q = torch.exp(scores / temp).t()  # C x M
     if weights is not None:
         q = q * weights.float().unsqueeze(0)
         num_samples = weights.float().sum()
@@ -71,13 +85,14 @@ def within_view_loss(
     mean="image" (iBOT): per image over its masked patches, then over images. Either way no
     data-dependent indexing, so nothing waits for the device.
     """
-    log_p = F.log_softmax(student_scores.float() / student_temp, dim=-1)
-    ce = -(teacher_probs * log_p).sum(dim=-1)  # B x N
-    mask = mask.float()
-    if mean == "image":
-        per_image = (ce * mask).sum(dim=1) / mask.sum(dim=1).clamp(min=1.0)
-        return per_image.mean()
-    return (ce * mask).sum() / mask.sum().clamp(min=1.0)
+    with full_precision(student_scores.device):
+        log_p = F.log_softmax(student_scores.float() / student_temp, dim=-1)
+        ce = -(teacher_probs.float() * log_p).sum(dim=-1)  # B x N
+        mask = mask.float()
+        if mean == "image":
+            per_image = (ce * mask).sum(dim=1) / mask.sum(dim=1).clamp(min=1.0)
+            return per_image.mean()
+        return (ce * mask).sum() / mask.sum().clamp(min=1.0)
 
 
 def cross_view_loss(student_scores: torch.Tensor, teacher_probs: torch.Tensor, student_temp: float) -> torch.Tensor:
@@ -85,8 +100,9 @@ def cross_view_loss(student_scores: torch.Tensor, teacher_probs: torch.Tensor, s
 
     student_scores, teacher_probs: [..., C] for the same matched cells.
     """
-    log_p = F.log_softmax(student_scores.float() / student_temp, dim=-1)
-    return -(teacher_probs * log_p).sum(dim=-1).mean()
+    with full_precision(student_scores.device):
+        log_p = F.log_softmax(student_scores.float() / student_temp, dim=-1)
+        return -(teacher_probs.float() * log_p).sum(dim=-1).mean()
 
 
 def attentive_pool(features: torch.Tensor, scores: torch.Tensor, temp: float, eps: float = 1e-6) -> torch.Tensor:
@@ -96,9 +112,10 @@ def attentive_pool(features: torch.Tensor, scores: torch.Tensor, temp: float, ep
     patches) at temperature `temp`, then normalised over patches (SlotCon's grouping).
     features: [B, N, D]; scores: [B, N, C].
     """
-    attn = F.softmax(scores.float() / temp, dim=-1) + eps  # B x N x C
-    attn = attn / attn.sum(dim=1, keepdim=True)
-    return torch.einsum("bnc,bnd->bcd", attn, features.float())
+    with full_precision(scores.device):
+        attn = F.softmax(scores.float() / temp, dim=-1) + eps  # B x N x C
+        attn = attn / attn.sum(dim=1, keepdim=True)
+        return torch.einsum("bnc,bnd->bcd", attn, features.float())
 
 
 def present_prototypes(scores: torch.Tensor) -> torch.Tensor:
@@ -150,14 +167,16 @@ def slot_contrastive_loss(
     queries: [Q, D] student slots after the predictor; keys: [K, D] every present teacher slot of the
     other view in the global batch; positive: [Q] index of each query's own slot in `keys`.
     `query_valid` / `key_valid` mark the real rows of padded (fixed-length) lists: invalid keys get a
-    logit of -1e9 (exp() = 0 exactly), invalid queries weight 0. Both sides are L2-normalised
-    (cosine logits). Mean over the valid positive pairs (1/K in Eq. 2).
+    logit of the dtype's lowest value (exp() = 0 exactly), invalid queries weight 0. Both sides are
+    L2-normalised (cosine logits), in fp32 whatever the autocast dtype. Mean over the valid positive
+    pairs (1/K in Eq. 2).
     """
-    logits = F.normalize(queries.float(), dim=-1) @ F.normalize(keys.float(), dim=-1).t() / temp
-    if key_valid is not None:
-        logits = logits.masked_fill(~key_valid.unsqueeze(0), -1e9)
-    if query_valid is None:
-        query_valid = torch.ones(queries.shape[0], dtype=torch.bool, device=queries.device)
-    ce = F.cross_entropy(logits, torch.where(query_valid, positive, 0), reduction="none")
-    loss = (ce * query_valid).sum() / query_valid.sum().clamp(min=1)
+    with full_precision(queries.device):
+        logits = F.normalize(queries.float(), dim=-1) @ F.normalize(keys.float(), dim=-1).t() / temp
+        if key_valid is not None:
+            logits = logits.masked_fill(~key_valid.unsqueeze(0), torch.finfo(logits.dtype).min)
+        if query_valid is None:
+            query_valid = torch.ones(queries.shape[0], dtype=torch.bool, device=queries.device)
+        ce = F.cross_entropy(logits, torch.where(query_valid, positive, 0), reduction="none")
+        loss = (ce * query_valid).sum() / query_valid.sum().clamp(min=1)
     return loss * (2 * temp) if scale_2tau else loss

@@ -29,6 +29,7 @@ from slotmim.losses import (
     attentive_pool,
     compact_indices,
     cross_view_loss,
+    full_precision,
     present_prototypes,
     sinkhorn_knopp,
     slot_contrastive_loss,
@@ -141,7 +142,9 @@ class Prototypes(nn.Module):
         return F.normalize(self.weight, dim=-1)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return F.normalize(features, dim=-1) @ self.normalized().t().to(features.dtype)
+        """Cosine scores in fp32 whatever the autocast dtype (they are divided by tau_t = 0.04 and argmaxed)."""
+        with full_precision(features.device):
+            return F.normalize(features.float(), dim=-1) @ self.normalized().t()
 
 
 def patch_tokens(backbone: nn.Module, images: torch.Tensor, mask: torch.Tensor | None = None,

@@ -129,11 +129,18 @@ def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
     return out
 
 
+def autocasts(cfg: Config, device: torch.device) -> bool:
+    """Whether the step runs under autocast: on CUDA in bf16/fp16, on CPU only with train.autocast_cpu."""
+    if cfg.train.precision == "fp32":
+        return False
+    return device.type == "cuda" or (device.type == "cpu" and cfg.train.autocast_cpu)
+
+
 def autocast_for(cfg: Config, device: torch.device):
-    if device.type != "cuda" or cfg.train.precision == "fp32":
-        return contextlib.nullcontext()  # CPU trains in fp32
+    if not autocasts(cfg, device):
+        return contextlib.nullcontext()  # CPU trains in fp32 unless train.autocast_cpu
     dtype = torch.bfloat16 if cfg.train.precision == "bf16" else torch.float16
-    return torch.autocast("cuda", dtype=dtype)
+    return torch.autocast(device.type, dtype=dtype)
 
 
 def train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool = False, stop_at: int | None = None,
@@ -343,7 +350,7 @@ def build_optimizer(model: Method, cfg: Config, device: torch.device):
     fused = fused_adamw_supported(device)
     optimizer = torch.optim.AdamW(param_groups(model.student), lr=0.0, betas=cfg.optim.betas,
                                   **({"fused": True} if fused else {}))
-    scaler = torch.amp.GradScaler(device.type, enabled=device.type == "cuda" and cfg.train.precision == "fp16")
+    scaler = torch.amp.GradScaler(device.type, enabled=autocasts(cfg, device) and cfg.train.precision == "fp16")
     return optimizer, scaler
 
 

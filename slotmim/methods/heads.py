@@ -16,6 +16,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from slotmim.losses import full_precision
 from slotmim.model import mlp as head_mlp  # the Linear-GELU stack SlotMIM's projector uses too
 
 
@@ -32,7 +33,10 @@ class WeightNormLinear(nn.Module):
         return self.weight_g * self.weight_v / self.weight_v.norm(dim=1, keepdim=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x @ self.weight().t().to(x.dtype)
+        """In fp32 whatever the autocast dtype: x is the L2-normalised bottleneck, so these are the
+        (gain-scaled) cosine scores that the temperatures sharpen."""
+        with full_precision(x.device):
+            return x.float() @ self.weight().t()
 
 
 class DINOHead(nn.Module):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from slotmim.losses import full_precision
 from slotmim.model import QueuedCenter
 
 
@@ -21,13 +22,14 @@ def cross_crop_loss(student_logits: torch.Tensor, teacher_probs: torch.Tensor, n
 
     The teacher's crop q is the student's crop q for q < G; those same-crop pairs are skipped.
     """
-    log_p = F.log_softmax(student_logits.float() / student_temp, dim=-1).unflatten(0, (num_student_crops, -1))
-    q = teacher_probs.float().unflatten(0, (num_teacher_crops, -1))
-    batch = q.shape[1]
-    # ce[g, v] = mean over the batch of -sum_k q[g] log p[v]
-    ce = -torch.einsum("gbk,vbk->gv", q, log_p) / batch
-    same = min(num_teacher_crops, num_student_crops)  # the (q, q) pairs, left out (static count: no sync)
-    return (ce.sum() - ce.diagonal()[:same].sum()) / (ce.numel() - same)
+    with full_precision(student_logits.device):  # the reduction in fp32 too (autocast would run the einsum in bf16)
+        log_p = F.log_softmax(student_logits.float() / student_temp, dim=-1).unflatten(0, (num_student_crops, -1))
+        q = teacher_probs.float().unflatten(0, (num_teacher_crops, -1))
+        batch = q.shape[1]
+        # ce[g, v] = mean over the batch of -sum_k q[g] log p[v]
+        ce = -torch.einsum("gbk,vbk->gv", q, log_p) / batch
+        same = min(num_teacher_crops, num_student_crops)  # the (q, q) pairs, left out (static count: no sync)
+        return (ce.sum() - ce.diagonal()[:same].sum()) / (ce.numel() - same)
 
 
 class DINOClsLoss(QueuedCenter):
@@ -38,7 +40,8 @@ class DINOClsLoss(QueuedCenter):
         self.register_buffer("center", torch.zeros(1, out_dim))
 
     def targets(self, teacher_logits: torch.Tensor, teacher_temp: float) -> torch.Tensor:
-        return F.softmax((teacher_logits.float() - self.center) / teacher_temp, dim=-1)
+        with full_precision(teacher_logits.device):
+            return F.softmax((teacher_logits.float() - self.center) / teacher_temp, dim=-1)
 
     def forward(self, student_logits: torch.Tensor, teacher_logits: torch.Tensor, num_student_crops: int,
                 num_teacher_crops: int, teacher_temp: float) -> torch.Tensor:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from slotmim.losses import full_precision
 from slotmim.model import QueuedCenter
 
 
@@ -19,9 +20,11 @@ def masked_patch_loss(student_logits: torch.Tensor, teacher_probs: torch.Tensor,
                       student_temp: float) -> torch.Tensor:
     """student_logits and teacher_probs [I, N, K] at every patch of the I = crops x images, masks [I, N]
     bool. Returns the mean over the I of each one's mean over its masked patches."""
-    ce = -(teacher_probs.float() * F.log_softmax(student_logits.float() / student_temp, dim=-1)).sum(dim=-1)  # I x N
-    weights = masks.float()
-    return ((ce * weights).sum(dim=1) / weights.sum(dim=1).clamp(min=1.0)).mean()
+    with full_precision(student_logits.device):
+        log_p = F.log_softmax(student_logits.float() / student_temp, dim=-1)
+        ce = -(teacher_probs.float() * log_p).sum(dim=-1)  # I x N
+        weights = masks.float()
+        return ((ce * weights).sum(dim=1) / weights.sum(dim=1).clamp(min=1.0)).mean()
 
 
 class IBOTPatchLoss(QueuedCenter):
@@ -34,7 +37,8 @@ class IBOTPatchLoss(QueuedCenter):
     def forward(self, student_patch_logits: torch.Tensor, teacher_patch_logits: torch.Tensor, masks: torch.Tensor,
                 teacher_temp: float) -> torch.Tensor:
         """student_patch_logits and teacher_patch_logits [I, N, K]; masks [I, N] bool."""
-        probs = F.softmax((teacher_patch_logits.float() - self.center) / teacher_temp, dim=-1).detach()
+        with full_precision(teacher_patch_logits.device):
+            probs = F.softmax((teacher_patch_logits.float() - self.center) / teacher_temp, dim=-1).detach()
         return masked_patch_loss(student_patch_logits, probs, masks, self.student_temp)
 
     @torch.no_grad()
