@@ -34,6 +34,10 @@ class MultiCropConfig:
     grayscale_p: float = 0.2
     blur_p: tuple[float, float, float] = (1.0, 0.1, 0.5)
     solarize_p: tuple[float, float, float] = (0.0, 0.2, 0.0)
+    # position embeddings of crops off the img_size grid (DINO/iBOT's local crops): "dino" = DINO's and
+    # iBOT's interpolate_pos_encoding (bicubic, scale factor (grid + 0.1) / old grid, no antialias);
+    # "timm" = timm's resample_abs_pos_embed (bicubic to the size, antialias=True)
+    pos_interp: str = "dino"
 
 
 @dataclass

@@ -1,6 +1,7 @@
 """MAE / DINO / iBOT pieces against slow loop formulations of the reference implementations, and the
 multi-crop views."""
 
+import dataclasses
 import io
 import math
 import random
@@ -275,3 +276,107 @@ def test_to_crops_is_crop_major_and_normalised():
         for c in range(4):
             expected = (batch["locals"][b, c].float() / 255 - mean) / std
             assert torch.allclose(crops.locals_[c * 3 + b], expected, atol=1e-5)
+
+
+def _dino_interpolate_pos_encoding(pos_embed, npatch, w, h, patch_size):
+    """vision_transformer.VisionTransformer.interpolate_pos_encoding of DINO (iBOT's is the same), step by step."""
+    n = pos_embed.shape[1] - 1
+    if npatch == n and w == h:
+        return pos_embed
+    class_pos_embed, patch_pos_embed, dim = pos_embed[:, 0], pos_embed[:, 1:], pos_embed.shape[-1]
+    w0, h0 = w // patch_size + 0.1, h // patch_size + 0.1
+    patch_pos_embed = F.interpolate(
+        patch_pos_embed.reshape(1, int(math.sqrt(n)), int(math.sqrt(n)), dim).permute(0, 3, 1, 2),
+        scale_factor=(w0 / math.sqrt(n), h0 / math.sqrt(n)), mode="bicubic")
+    assert int(w0) == patch_pos_embed.shape[-2] and int(h0) == patch_pos_embed.shape[-1]
+    patch_pos_embed = patch_pos_embed.permute(0, 2, 3, 1).view(1, -1, dim)
+    return torch.cat((class_pos_embed.unsqueeze(0), patch_pos_embed), dim=1)
+
+
+def _dino_tokens(backbone, images, masks=None, masked_embed=None):
+    """DINO's / iBOT's prepare_tokens (iBOT: masked patch embeddings replaced), then the blocks and the norm."""
+    batch, _, w, h = images.shape
+    x = backbone.patch_embed.proj(images).flatten(2).transpose(1, 2)
+    if masks is not None:
+        x = torch.where(masks.flatten(1).unsqueeze(-1), masked_embed.to(x.dtype), x)
+    x = torch.cat((backbone.cls_token.expand(batch, -1, -1), x), dim=1)
+    x = x + _dino_interpolate_pos_encoding(backbone.pos_embed, x.shape[1] - 1, w, h,
+                                           backbone.patch_embed.patch_size[0])
+    return backbone.norm(backbone.blocks(x))
+
+
+def _local_crop_setup(method: str, pos_interp: str):
+    cfg = load_preset(f"{method}-cpu-smoke")
+    cfg.model.depth, cfg.model.drop_path_rate, cfg.model.img_size = 1, 0.0, 64
+    cfg.multicrop.local_crops, cfg.multicrop.local_size, cfg.multicrop.pos_interp = 2, 32, pos_interp
+    cfg.head.out_dim, cfg.head.hidden_dim, cfg.head.bottleneck_dim, cfg.head.patch_out_dim = 64, 32, 16, 48
+    torch.manual_seed(0)
+    model = build_method(cfg).train()
+    with torch.no_grad():  # a position table with structure at every scale, the same for student and teacher
+        for net in (model.student, model.teacher):
+            net.backbone.pos_embed.copy_(torch.randn(net.backbone.pos_embed.shape, generator=torch.Generator()
+                                                     .manual_seed(1)))
+        model.cls_loss.center.normal_(0, 0.1)
+    g = torch.Generator().manual_seed(2)
+    from slotmim.multicrop import Crops
+
+    masks = torch.rand(4, 8, 8, generator=g) < 0.4 if method == "ibot" else None
+    crops = Crops(globals_=torch.randn(4, 3, 64, 64, generator=g), locals_=torch.randn(4, 3, 32, 32, generator=g),
+                  masks=masks, num_globals=2, num_locals=2)
+    return cfg, model, crops
+
+
+@pytest.mark.parametrize("method", ["dino", "ibot"])
+def test_local_crop_losses_equal_the_official_position_interpolation(method):
+    """multicrop.pos_interp = "dino" (the default): DINO's / iBOT's loss with local crops equals the loss of
+    their own token path (interpolate_pos_encoding: bicubic, +0.1, no antialias); timm's resampling differs."""
+    from slotmim.schedules import Schedules
+
+    losses, grads = {}, {}
+    for mode in ("dino", "timm"):
+        cfg, model, crops = _local_crop_setup(method, mode)
+        schedules = Schedules.from_config(cfg, 10, 100)
+        out = model.compute_losses(crops, 50, schedules)
+        out["loss"].backward()
+        losses[mode], grads[mode] = out["loss"].detach(), model.student.backbone.pos_embed.grad.clone()
+    cfg, model, crops = _local_crop_setup(method, "dino")
+    temp = Schedules.from_config(cfg, 10, 100).teacher_temp_at(50)
+    s, t = model.student, model.teacher
+    n = crops.num_globals + crops.num_locals
+    if method == "dino":
+        s_cls = s.head(torch.cat([_dino_tokens(s.backbone, crops.globals_)[:, 0],
+                                  _dino_tokens(s.backbone, crops.locals_)[:, 0]]))
+        with torch.no_grad():
+            t_cls = t.head(_dino_tokens(t.backbone, crops.globals_)[:, 0])
+        official = model.cls_loss(s_cls, t_cls, n, crops.num_globals, temp)
+    else:
+        tokens = _dino_tokens(s.backbone, crops.globals_, crops.masks, s.mask_token)
+        s_cls = s.head(torch.cat([tokens[:, 0], _dino_tokens(s.backbone, crops.locals_)[:, 0]]))
+        s_patch = s.head.forward_patches(tokens[:, 1:])
+        with torch.no_grad():
+            t_tokens = _dino_tokens(t.backbone, crops.globals_)
+            t_cls, t_patch = t.head(t_tokens[:, 0]), t.head.forward_patches(t_tokens[:, 1:])
+        patch_temp = dataclasses.replace(Schedules.from_config(cfg, 10, 100), teacher_temp_start=
+                                         cfg.ibot.warmup_teacher_patch_temp,
+                                         teacher_temp=cfg.ibot.teacher_patch_temp).teacher_temp_at(50)
+        official = (cfg.ibot.lambda1 * model.cls_loss(s_cls, t_cls, n, crops.num_globals, temp)
+                    + cfg.ibot.lambda2 * model.patch_loss(s_patch, t_patch, crops.masks.flatten(1), patch_temp))
+    official.backward()
+    assert abs(losses["dino"].item() - official.item()) < 1e-6
+    assert torch.allclose(grads["dino"], s.backbone.pos_embed.grad, rtol=1e-5, atol=1e-8)
+    assert abs(losses["timm"].item() - official.item()) > 1e-4  # timm's antialiased resampling is another table
+
+
+def test_dino_pos_embed_is_the_table_on_its_own_grid_and_refuses_nothing_else():
+    from slotmim.methods.vit import add_pos_embed, dino_pos_embed
+
+    table = torch.randn(1, 1 + 49, 8)
+    assert dino_pos_embed(table, 7, 7) is table
+    assert dino_pos_embed(table, 3, 3).shape == (1, 10, 8)
+    assert torch.equal(dino_pos_embed(table, 3, 3)[:, :1], table[:, :1])
+    cfg = load_preset("dino-cpu-smoke").model
+    cfg.depth = 1
+    vit = create_vit(cfg).eval()
+    x = torch.randn(2, 4, 4, vit.embed_dim)
+    assert torch.equal(add_pos_embed(vit, x, "timm"), vit._pos_embed(x))
+    assert not torch.allclose(add_pos_embed(vit, x, "dino"), vit._pos_embed(x))

@@ -1,7 +1,9 @@
 """DINO (facebookresearch/dino, main_dino.py): self-distillation of the [CLS] token with multi-crop.
 
-Student: ViT (drop-path) + DINOHead on the [CLS] token of every crop (2 global at img_size, 10 local
-at 96 px; one backbone pass per crop size). Teacher: EMA copy (no drop-path) on the 2 global crops.
+Student: ViT (drop-path) + DINOHead on the [CLS] token of every crop (2 global at img_size, 8 local
+at 96 px; one backbone pass per crop size; the local crops' position table resampled as DINO's
+interpolate_pos_encoding does, or timm's way: `multicrop.pos_interp`). Teacher: EMA copy (no
+drop-path) on the 2 global crops.
 Loss: `DINOClsLoss` over all (teacher global q, student crop v != q) pairs; centering + sharpening.
 """
 
@@ -15,7 +17,7 @@ from slotmim.errors import SlotMIMError
 from slotmim.methods.base import Method, check_vit_grid
 from slotmim.methods.heads import DINOHead
 from slotmim.methods.loss_dino import DINOClsLoss
-from slotmim.methods.vit import create_vit, vit_tokens
+from slotmim.methods.vit import POS_INTERPS, create_vit, vit_tokens
 from slotmim.multicrop import Crops, MultiCropStream, to_crops
 
 
@@ -31,11 +33,12 @@ class DINONet(nn.Module):
         super().__init__()
         self.backbone = create_vit(cfg.model, drop_path_rate)
         self.head = head_for(cfg, self.backbone.embed_dim)
+        self.pos_interp = cfg.multicrop.pos_interp
 
     def forward(self, globals_: torch.Tensor, locals_: torch.Tensor | None = None) -> torch.Tensor:
-        cls = [vit_tokens(self.backbone, globals_)[:, 0]]
+        cls = [vit_tokens(self.backbone, globals_, pos_interp=self.pos_interp)[:, 0]]
         if locals_ is not None:
-            cls.append(vit_tokens(self.backbone, locals_)[:, 0])
+            cls.append(vit_tokens(self.backbone, locals_, pos_interp=self.pos_interp)[:, 0])
         return self.head(torch.cat(cls))
 
 
@@ -51,6 +54,9 @@ def validate_multicrop(cfg: Config, where: str) -> None:
         if len(getattr(mc, name)) != 3:
             raise SlotMIMError(f"{where}: multicrop.{name} needs 3 values (global crop 1, global crop 2, local crops), "
                                f"got {list(getattr(mc, name))}")
+    if mc.pos_interp not in POS_INTERPS:
+        raise SlotMIMError(f"{where}: multicrop.pos_interp must be one of {', '.join(POS_INTERPS)}, "
+                           f"got {mc.pos_interp!r}")
     if not mc.photometric:
         raise SlotMIMError(f"{where}: {cfg.method} needs multicrop.photometric = true (its augmentations)")
 

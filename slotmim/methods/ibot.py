@@ -47,19 +47,20 @@ class IBOTNet(nn.Module):
                              norm_last_layer=h.norm_last_layer)
         # iBOT's `masked_embed`, zero-initialised
         self.mask_token = nn.Parameter(torch.zeros(1, self.backbone.embed_dim)) if mask_token else None
+        self.pos_interp = cfg.multicrop.pos_interp
 
     def forward(self, globals_: torch.Tensor, masks: torch.Tensor, locals_: torch.Tensor | None = None):
         """Student: ([CLS] logits of globals then locals [(G+L)B, K], patch logits of the masked
         globals [GB, N, K']; the loss reads the masked ones, as the reference's)."""
-        tokens = vit_tokens(self.backbone, globals_, masks, self.mask_token)
+        tokens = vit_tokens(self.backbone, globals_, masks, self.mask_token, self.pos_interp)
         cls = [tokens[:, 0]]
         if locals_ is not None:
-            cls.append(vit_tokens(self.backbone, locals_)[:, 0])
+            cls.append(vit_tokens(self.backbone, locals_, pos_interp=self.pos_interp)[:, 0])
         return self.head(torch.cat(cls)), self.head.forward_patches(tokens[:, self.backbone.num_prefix_tokens:])
 
     def teacher_forward(self, globals_: torch.Tensor):
         """Teacher: ([CLS] logits [GB, K], patch logits [GB, N, K'])."""
-        tokens = vit_tokens(self.backbone, globals_)
+        tokens = vit_tokens(self.backbone, globals_, pos_interp=self.pos_interp)
         return self.head(tokens[:, 0]), self.head.forward_patches(tokens[:, self.backbone.num_prefix_tokens:])
 
 
