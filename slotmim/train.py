@@ -30,6 +30,7 @@ from slotmim.checkpoint import (
 from slotmim.config import Config
 from slotmim.data import StreamPlan, make_loader, open_catalog, steps_per_epoch
 from slotmim.errors import SlotMIMError
+from slotmim.losses import present_prototypes
 from slotmim.methods import build_method
 from slotmim.methods.base import Method
 from slotmim.metrics import MetricsLog, RunningMean, StepTimer, memory_gb
@@ -55,7 +56,7 @@ class TrainState:
     num_workers: int = 0
     world_size: int = 1
     slot_keys_max: float = 0.0  # the most keys of one view on one rank since the last log step
-    slot_overflow_steps: int = 0  # steps whose slot loss left keys out (capacity too small), since the last log step
+    slot_overflow_steps: int = 0  # steps redone with a larger slot capacity (their first try was skipped), in all
 
 
 def param_groups(module: nn.Module) -> list[dict[str, Any]]:
@@ -226,7 +227,11 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
     end = min(total_steps, stop_at) if stop_at is not None else total_steps
     record: dict[str, Any] = {}
     model.train()
-    window = StepWindow(model, state, cfg, device, log)
+
+    def redo(batch: dict[str, torch.Tensor], step: int) -> dict[str, Any]:
+        return train_step(model, student, optimizer, scaler, schedules, state, batch, device, cfg, redo_of=step)
+
+    window = StepWindow(model, state, cfg, device, log, redo)
     try:
         while state.step < end:
             epoch, start = divmod(state.step, spe)
@@ -239,6 +244,8 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
             for batch in make_loader(catalog, cfg, rank, world, plan):
                 data_s = timer.lap()
                 note_stream(state, batch)
+                if state.step == 0 and model.slot_lists:  # a fresh run: slot lists sized on its first batch
+                    size_slot_capacity(model, batch, device, cfg)
                 step_record = train_step(model, student, optimizer, scaler, schedules, state, batch, device, cfg)
                 step_record.update(epoch=state.step / spe, data_s=data_s,
                                    corrupt_samples=state.corrupt_total + sum(state.corrupt.values()))
@@ -270,16 +277,34 @@ def step_stats(model: Method) -> tuple[str, ...]:
     return ("loss", *model.metrics, "grad_norm", "skipped")
 
 
+@torch.no_grad()
+def size_slot_capacity(model: Method, batch: dict[str, torch.Tensor], device: torch.device, cfg: Config) -> None:
+    """Size SlotMIM's slot lists for a batch's observed key count (the teacher's present prototypes of
+    each view, the most over the ranks) before its first step: one host read, once per run."""
+    views = model.inputs(batch, device)
+    with autocast_for(cfg, device):
+        _, scores = model.teacher.heads(views.images)
+    present = present_prototypes(scores.float())
+    most = torch.stack([present[:views.batch].sum(), present[views.batch:].sum()]).max().float()
+    model.adapt_slot_capacity(float(distributed.all_reduce_max(most)))
+
+
 class StepWindow:
     """The steps since the last log step: their metrics stay on the device until `flush`.
 
     `flush` reduces them over the ranks (two all-reduces), copies them to the host in one transfer (the
     only host synchronisation of the loop), updates the skipped-step count, K-bar and the slot capacity,
     and writes one record per step. images/s is the window's mean, as the host runs ahead of the device.
+
+    SlotMIM: a step whose present keys did not fit the slot lists was skipped on the device (nothing
+    moved); `flush` grows the capacity for the window's most keys and redoes those steps on their own
+    batches (kept until then) with `redo` (their step's schedules), so no key is ever left out.
     """
 
-    def __init__(self, model: Method, state: TrainState, cfg: Config, device: torch.device, log: MetricsLog | None):
+    def __init__(self, model: Method, state: TrainState, cfg: Config, device: torch.device, log: MetricsLog | None,
+                 redo=None):
         self.model, self.state, self.cfg, self.device, self.log = model, state, cfg, device, log
+        self.redo = redo  # (batch, step) -> the redone step's record, or None: overflowed steps stay skipped
         self.records: list[dict[str, Any]] = []
         self.started = time.perf_counter()
 
@@ -296,22 +321,29 @@ class StepWindow:
         if not self.records:
             return []
         records, self.records = self.records, []
-        stats = distributed.all_reduce_mean(torch.stack([r.pop("stats") for r in records]))
-        most = distributed.all_reduce_max(torch.stack([r.pop("slot_keys_max") for r in records]).max())
-        host = torch.cat([stats.flatten(), most.reshape(1).to(stats.dtype)]).cpu()  # the one device-to-host copy
-        rows, most = host[:-1].view_as(stats).tolist(), float(host[-1])
+        rows, most = self._to_host(records)
         now = time.perf_counter()
         images_per_s = len(records) * self.cfg.train.batch_size / max(now - self.started, 1e-9)
         self.started = now
         state, slot, kbar = self.state, self.model.slot_lists, self.model.kbar_metric
         names = step_stats(self.model)
         state.slot_keys_max = max(state.slot_keys_max, most)
+        redone = [i for i, row in enumerate(rows) if dict(zip(names, row)).get("slot_overflow", 0.0) > 0]
+        if redone and self.redo is not None:  # grow for this window's most keys, then redo those steps
+            self.model.adapt_slot_capacity(most)
+            again = [self.redo(records[i]["batch"], records[i]["step"] - 1) for i in redone]
+            for i, record, row in zip(redone, again, self._to_host(again)[0]):
+                records[i], rows[i] = {**record, "slot_redone": True}, row
+            state.slot_overflow_steps += len(redone)
+            if self.log is not None:
+                self.log.message(f"{len(redone)} step(s) before step {state.step} had more present slots than the "
+                                 f"slot lists held; redone with {self.model.slot_capacity} per image")
         for record, row in zip(records, rows):
+            record.pop("batch", None)
             values = dict(zip(names, row))
             skipped = values.pop("skipped") > 0
+            values.pop("slot_overflow", None)
             state.skipped_steps += int(skipped)
-            overflow = values.pop("slot_overflow", 0.0) > 0
-            state.slot_overflow_steps += int(overflow and not skipped)
             if kbar and not skipped:
                 state.kbar.add(values[kbar])
             if not slot:
@@ -326,13 +358,16 @@ class StepWindow:
             if self.log is not None:
                 self.log.step(record)
         if slot and state.step % self.cfg.train.log_every == 0:  # adapt at log steps only (same on resume)
-            if state.slot_overflow_steps and self.log is not None:
-                self.log.message(f"warning: {state.slot_overflow_steps} step(s) before step {state.step} had more "
-                                 f"present slots than the slot capacity ({self.model.slot_capacity} per image); "
-                                 "their slot loss left some out")
             self.model.adapt_slot_capacity(state.slot_keys_max)
-            state.slot_keys_max, state.slot_overflow_steps = 0.0, 0
+            state.slot_keys_max = 0.0
         return records
+
+    def _to_host(self, records: list[dict[str, Any]]) -> tuple[list[list[float]], float]:
+        """The records' stats (reduced over the ranks) and their most slot keys, in one device-to-host copy."""
+        stats = distributed.all_reduce_mean(torch.stack([r.pop("stats") for r in records]))
+        most = distributed.all_reduce_max(torch.stack([r.pop("slot_keys_max") for r in records]).max())
+        host = torch.cat([stats.flatten(), most.reshape(1).to(stats.dtype)]).cpu()
+        return host[:-1].view_as(stats).tolist(), float(host[-1])
 
 
 def fused_adamw_supported(device: torch.device) -> bool:
@@ -355,16 +390,19 @@ def build_optimizer(model: Method, cfg: Config, device: torch.device):
 
 
 def train_step(model: Method, student: nn.Module, optimizer, scaler, schedules: Schedules, state: TrainState,
-               batch: dict[str, torch.Tensor], device: torch.device, cfg: Config) -> dict[str, Any]:
+               batch: dict[str, torch.Tensor], device: torch.device, cfg: Config,
+               redo_of: int | None = None) -> dict[str, Any]:
     """One optimisation step on one batch from the loader, without waiting for the device.
 
     Returns the step's schedule values (host floats) and its metrics as device tensors ("stats" in
     the order of `step_stats(model)`, "slot_keys_max"); `StepWindow.flush` brings those to the host.
     A step whose loss is not finite on some rank, or whose fp16 gradients overflow, is skipped on every
     rank on the device: the fused AdamW kernel gets the flag as `found_inf`, and the method's
-    `after_step` leaves its EMA teacher and centers as they are (momentum 1, centers kept).
+    `after_step` leaves its EMA teacher and centers as they are (momentum 1, centers kept). So is a
+    SlotMIM step whose present keys overflow the slot lists on some rank; its record keeps the batch, and
+    `StepWindow.flush` redoes it (`redo_of`: the step redone; its schedules, and `state.step` stays).
     """
-    step = state.step
+    step = state.step if redo_of is None else redo_of
     trainable = [p for p in model.student.parameters() if p.requires_grad]
     lr, wd = schedules.lr(step), schedules.weight_decay_at(step)
     for group in optimizer.param_groups:
@@ -380,8 +418,12 @@ def train_step(model: Method, student: nn.Module, optimizer, scaler, schedules: 
     with autocast_for(cfg, device):
         out = model.compute_losses(inputs, step, schedules, student=student)
     loss = out["loss"]
-    # 1.0 where the loss is not finite on some rank: every rank agrees, so a skipped step skips everywhere
-    skip = 1.0 - distributed.all_reduce_min(torch.isfinite(loss.detach()).float())
+    # 1.0 where the loss is not finite, or the slot lists overflowed, on some rank: every rank agrees, so a
+    # skipped step skips everywhere (one all-reduce carries both: 2 = not finite)
+    finite = torch.isfinite(loss.detach()).float()
+    overflow = out.get("slot_overflow", torch.zeros((), device=finite.device)).float()
+    worst = distributed.all_reduce_max(torch.maximum(2.0 * (1.0 - finite), overflow))
+    skip, not_finite = (worst > 0).float(), (worst > 1).float()
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(loss).backward()
     if scaler.is_enabled():
@@ -390,25 +432,32 @@ def train_step(model: Method, student: nn.Module, optimizer, scaler, schedules: 
     if frozen:
         for p in model.frozen_parameters():
             p.grad = None
-    if scaler.is_enabled():  # the scaler's own overflow flag, joined with the loss check, goes to the fused kernel
+    if scaler.is_enabled():  # the scaler's own overflow flag, joined with the skip flag, goes to the fused kernel
         found = scaler._found_inf_per_device(optimizer)
+        own = {d: flag.clone() for d, flag in found.items()}
         for flag in found.values():
             flag.copy_(torch.maximum(flag, skip.to(flag.device)))
         skip = torch.maximum(skip, sum(flag.to(skip.device) for flag in found.values()).clamp(max=1.0)).reshape(())
         _optimizer_step(optimizer, None, lambda: scaler.step(optimizer))
+        for d, flag in found.items():  # the scale backs off for inf gradients or loss, not for a slot-list overflow
+            flag.copy_(torch.maximum(own[d], not_finite.to(flag.device)))
         scaler.update()
     else:
         _optimizer_step(optimizer, skip, optimizer.step)
     model.after_step(out, momentum, skip)  # EMA teacher, centers: device-side, kept on a skipped step
-    state.step += 1
+    if redo_of is None:
+        state.step += 1
     zero = loss.new_zeros((), dtype=torch.float32)
     stats = torch.stack([loss.detach().float(), *(out.get(k, zero).detach().float() for k in model.metrics),
                          grad_norm.to(zero.device).float(), skip.float()])
-    return {
-        "step": state.step, "stats": stats, "slot_keys_max": out.get("slot_keys_max", zero),
+    record = {
+        "step": step + 1, "stats": stats, "slot_keys_max": out.get("slot_keys_max", zero),
         "lr": lr, "weight_decay": wd, "momentum": momentum, "teacher_temp": teacher_temp,
         "prototypes_frozen": frozen,
     }
+    if model.slot_lists:
+        record["batch"] = batch  # for a redo, should the slot lists have overflowed (the host copy is kept)
+    return record
 
 
 def _optimizer_step(optimizer, skip: torch.Tensor | None, step) -> None:

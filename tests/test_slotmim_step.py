@@ -54,21 +54,28 @@ def loader_like_batch(cfg, seed: int) -> dict[str, torch.Tensor]:
 
 
 class Trainer:
-    def __init__(self, cfg, compiled: bool = False):
+    def __init__(self, cfg, compiled: bool = False, slot_capacity: int | None = None):
         torch.manual_seed(0)
         self.cfg = cfg
         self.model = build_method(cfg).train()
+        if slot_capacity is not None:
+            self.model.slot_capacity = slot_capacity
         if compiled:
             self.model.compile_()
         self.optimizer, self.scaler = build_optimizer(self.model, cfg, CPU)
         self.schedules = Schedules.from_config(cfg, 10, 100)
         self.state = TrainState(step=12)  # past the lr warm-up and the prototype freeze
-        self.window = StepWindow(self.model, self.state, cfg, CPU, None)
+        self.window = StepWindow(self.model, self.state, cfg, CPU, None, self.redo)
 
     def step(self, batch) -> None:
         torch.manual_seed(1000 + self.state.step)  # drop-path draws, the same for both trainers
         self.window.add(train_step(self.model, self.model.student, self.optimizer, self.scaler, self.schedules,
                                    self.state, batch, CPU, self.cfg))
+
+    def redo(self, batch, step):
+        torch.manual_seed(1000 + step)  # the first try's draws
+        return train_step(self.model, self.model.student, self.optimizer, self.scaler, self.schedules, self.state,
+                          batch, CPU, self.cfg, redo_of=step)
 
 
 @contextlib.contextmanager
@@ -282,3 +289,32 @@ def test_sinkhorn_targets_in_a_real_step(monkeypatch):
     calls.clear()
     centered = losses("cpu-smoke", torch.zeros(16))[2]
     assert losses("cpu-smoke", center)[2] != centered and calls == []
+
+
+def test_overflowing_slot_lists_skip_the_step_and_the_log_step_redoes_it_with_no_key_left_out():
+    """Slot lists too short for the present keys (1 per image, K-bar is several): each such step is skipped
+    on the device (no host sync), and the log step grows the lists and redoes those steps on their own
+    batches: the result is the run whose lists were long enough from the start."""
+    cfg = tiny_cfg()
+    cfg.model.drop_path_rate = 0.0
+    batches = [loader_like_batch(cfg, seed) for seed in range(3)]
+    short, long = Trainer(cfg, slot_capacity=1), Trainer(cfg, slot_capacity=16)  # 16: every prototype
+    short.step(batches[0])
+    with count_host_syncs() as calls:
+        for batch in batches[1:]:
+            short.step(batch)
+    assert calls == []
+    for batch in batches:
+        long.step(batch)
+    assert short.state.step == long.state.step == 15
+    short_records, long_records = short.window.flush_all(), long.window.flush_all()
+    assert short.state.slot_overflow_steps == 3 and long.state.slot_overflow_steps == 0
+    assert short.state.skipped_steps == long.state.skipped_steps == 0
+    assert 1 < short.model.slot_capacity <= 16
+    for a, b in zip(short_records, long_records):
+        assert a["step"] == b["step"] and a["slot_redone"] and "slot_redone" not in b and "batch" not in a
+        assert a["slot_keys_global"] == a["slot_keys_local"] == b["slot_keys_global"] > 3 * 2 * cfg.train.batch_size
+        assert abs(a["loss"] - b["loss"]) < 1e-5 and abs(a["loss_slot"] - b["loss_slot"]) < 1e-5
+    # the redone steps ran in their order, on the state the skipped ones left: the same weights and teacher
+    for (name, p), q in zip(short.model.state_dict().items(), long.model.state_dict().values()):
+        assert torch.allclose(p, q, atol=2e-6), name

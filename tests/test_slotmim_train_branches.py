@@ -1,5 +1,5 @@
 """The training loop's edge branches, in-process and tiny (ViT at 32 px, one block, 3 steps in well under a
-second): a checkpoint inside the run, the slot-capacity warning, `train.compile`, batch sizes that do not
+second): a checkpoint inside the run, slot lists sized on the first batch, `train.compile`, batch sizes that do not
 split over the ranks, gradient clipping without gradients, CUDA autocast choices, the optimizer-step skip
 rule, and the metrics log on a terminal without tensorboard."""
 
@@ -34,9 +34,10 @@ def _tiny_cfg():
     return cfg
 
 
-def test_checkpoint_inside_the_run_and_slot_capacity_warning(tiny_catalog, tmp_path, monkeypatch, capsys):
+def test_checkpoint_inside_the_run_and_slot_lists_sized_on_the_first_batch(tiny_catalog, tmp_path, monkeypatch,
+                                                                           capsys):
     cfg = _tiny_cfg()
-    cfg.loss.slot_capacity = 1  # fewer than the slots present: the step's slot loss leaves some out
+    cfg.loss.slot_capacity = 1  # the preset's capacity below the slots present at init (K-bar starts above it)
     saved = []
     real_save = train_module._save
     monkeypatch.setattr(train_module, "_save", lambda out, model, opt, scaler, state, *rest: (
@@ -44,11 +45,12 @@ def test_checkpoint_inside_the_run_and_slot_capacity_warning(tiny_catalog, tmp_p
     summary = train(cfg, str(tiny_catalog), tmp_path / "run")
     assert summary["step"] == 3 and saved == [2, 3]  # checkpoint_every=2 inside the run, then the end
     assert read_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["step"] == 3
-    out = capsys.readouterr().out
-    assert ("warning: 1 step(s) before step 1 had more present slots than the slot capacity (1 per image); "
-            "their slot loss left some out") in out
+    assert "redone" not in capsys.readouterr().out  # sized before the first step: nothing overflowed
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in records] == [1, 2, 3] and records[-1]["slot_capacity"] > 1  # capacity grew
+    assert [r["step"] for r in records] == [1, 2, 3] and records[0]["kbar"] > 1
+    assert all(r["slot_capacity"] >= r["slots_per_image"] > 1 and r["skipped_steps"] == 0 for r in records)
+    # no key left out: every present teacher slot of both views served as a key
+    assert all(r["slot_keys_global"] == r["slot_keys_local"] > 0 for r in records)
 
 
 def test_compile_is_applied_when_asked(tiny_catalog, tmp_path, monkeypatch):
