@@ -4,8 +4,9 @@ They join the sections of `slotmim.config` (model, loss, mask, views, optim, tra
 method shares: the backbone (`model.arch/img_size/patch_size/depth/drop_path_rate`), temperatures
 (`loss.student_temp/teacher_temp/warmup_teacher_temp/warmup_teacher_temp_epochs/center_momentum`),
 optimisation (`optim.*`; `optim.freeze_prototypes_epochs` freezes DINO/iBOT's last head layer, their
-`freeze_last_layer`) and the run (`train.*`). The defaults here are the official ViT-B/16 recipes'
-values; the presets restate them with their sources.
+`freeze_last_layer`) and the run (`train.*`). The defaults here are main_dino.py's / main_ibot.py's /
+MAE's, except `multicrop.local_crops` = 10 (iBOT's README ViT-S command; DINO's default is 8); the presets
+restate every value with its source.
 """
 
 from __future__ import annotations
