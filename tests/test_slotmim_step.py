@@ -3,6 +3,7 @@ steps (every host synchronisation is counted), the deferred center equals the im
 `train.compile=true` gives the eager losses."""
 
 import contextlib
+import math
 import random
 
 import pytest
@@ -318,3 +319,76 @@ def test_overflowing_slot_lists_skip_the_step_and_the_log_step_redoes_it_with_no
     # the redone steps ran in their order, on the state the skipped ones left: the same weights and teacher
     for (name, p), q in zip(short.model.state_dict().items(), long.model.state_dict().values()):
         assert torch.allclose(p, q, atol=2e-6), name
+
+
+def _first_linear(model):
+    student = model.student
+    return (student.encoder if model.name == "mae" else student.backbone).blocks[0].mlp.fc1  # a linear
+
+
+def _autocast_cfg(method: str, precision: str):
+    cfg = tiny_cfg() if method == "slotmim" else tiny_method_cfg(method)
+    cfg.train.autocast_cpu, cfg.train.precision = True, precision
+    return cfg
+
+
+def _batch(cfg, seed):
+    return loader_like_batch(cfg, seed) if cfg.method == "slotmim" else multicrop_batch(cfg, seed)
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp16"])
+@pytest.mark.parametrize("method", ["slotmim", "mae", "dino", "ibot"])
+def test_every_method_trains_under_real_cpu_autocast(method, precision):
+    """train.autocast_cpu: the real train_step under torch.autocast("cpu") (the backbone runs in the half
+    dtype; fp16 with its GradScaler): finite fp32 losses close to fp32's on the same weights and batch."""
+    dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}[precision]
+    losses = {}
+    for name in ("fp32", precision):
+        cfg = _autocast_cfg(method, name)
+        trainer = Trainer(cfg)
+        assert trainer.scaler.is_enabled() == (name == "fp16")
+        if name == "fp16":  # the default 2**16 overflows these tiny models' first steps (the scaler then backs off)
+            trainer.scaler = torch.amp.GradScaler("cpu", init_scale=16.0)
+        seen = []
+        _first_linear(trainer.model).register_forward_hook(lambda module, args, out: seen.append(out.dtype))
+        for seed in range(2):
+            trainer.step(_batch(cfg, seed))
+        records = trainer.window.flush_all()
+        assert set(seen) == {dtype if name != "fp32" else torch.float32}
+        assert trainer.state.skipped_steps == 0 and all(math.isfinite(r["loss"]) for r in records)
+        losses[name] = [r["loss"] for r in records]
+    assert losses[precision] == pytest.approx(losses["fp32"], rel=3e-2)
+
+
+def _centers(model) -> list[torch.Tensor]:
+    return [m.center.clone() for m in model.modules() if hasattr(m, "center_momentum") and hasattr(m, "center")]
+
+
+@pytest.mark.parametrize("method", ["slotmim", "dino", "ibot"])
+def test_an_fp16_overflow_under_autocast_moves_neither_the_teacher_nor_the_centers(method):
+    """GradScaler semantics under real fp16 autocast: a scale so large that the gradients overflow skips
+    the step (student, EMA teacher and every center as they were, the scale backs off); the next step,
+    at the backed-off scale, moves them."""
+    cfg = _autocast_cfg(method, "fp16")
+    trainer = Trainer(cfg)
+    trainer.scaler = torch.amp.GradScaler("cpu", init_scale=2.0**127)
+    model = trainer.model
+    with torch.no_grad():
+        for center in (m.center for m in model.modules() if hasattr(m, "center_momentum") and hasattr(m, "center")):
+            center.fill_(0.01)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    trainer.step(_batch(cfg, 0))
+    trainer.window.flush_all()
+    model.apply_pending()
+    assert trainer.state.skipped_steps == 1
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in before.items())  # nothing moved, centers included
+    assert trainer.scaler.get_scale() < 2.0**127
+    trainer.scaler = torch.amp.GradScaler("cpu", init_scale=16.0)  # a scale that fits
+    trainer.step(_batch(cfg, 1))
+    trainer.window.flush_all()
+    model.apply_pending()
+    assert trainer.state.skipped_steps == 1
+    after = model.state_dict()
+    teacher = [k for k in before if k.startswith("teacher.")]
+    assert any(not torch.equal(before[k], after[k]) for k in teacher)
+    assert all(not torch.equal(c, torch.full_like(c, 0.01)) for c in _centers(model))
