@@ -65,8 +65,9 @@ class LossConfig:
     center_momentum: float = 0.9
     sinkhorn_iters: int = 3
     roi_output_size: int | None = None  # None: the patch grid size
-    # slot lists have a fixed length per image (no host sync), starting here and sized at log steps to what
-    # was seen; a step with more present slots leaves some out of its slot loss and is counted (slot_overflow)
+    # slot lists have a fixed length per image (no host sync): this many until a fresh run sizes them on its
+    # first batch, then sized at log steps to what was seen; a step with more present slots than they hold is
+    # skipped and redone with longer lists at the next log step (no key is ever left out)
     slot_capacity: int = 32
 
 
