@@ -333,7 +333,7 @@ class StepWindow:
             self.model.adapt_slot_capacity(most)
             again = [self.redo(records[i]["batch"], records[i]["step"] - 1) for i in redone]
             for i, record, row in zip(redone, again, self._to_host(again)[0]):
-                records[i], rows[i] = {**record, "slot_redone": True}, row
+                records[i], rows[i] = {**records[i], **record, "slot_redone": True}, row  # keeps epoch, data_s
             state.slot_overflow_steps += len(redone)
             if self.log is not None:
                 self.log.message(f"{len(redone)} step(s) before step {state.step} had more present slots than the "

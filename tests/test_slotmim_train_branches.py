@@ -125,3 +125,18 @@ def test_metrics_log_on_a_terminal_without_tensorboard(tmp_path, monkeypatch, ca
     assert json.loads((tmp_path / "metrics.jsonl").read_text()) == {"step": 1, "loss": 2.5, "images_per_s": 10.0,
                                                                     "lr": 1e-3}
     assert "warning: something to read" in capsys.readouterr().out
+
+
+def test_a_run_whose_slot_lists_overflow_redoes_those_steps(tiny_catalog, tmp_path, monkeypatch, capsys):
+    """Without the first-batch sizing, lists of 1 per image overflow at once: the loop's log step redoes the
+    step on its batch with longer lists, logs it as redone, and no key is left out of any logged step."""
+    cfg = _tiny_cfg()
+    cfg.loss.slot_capacity = 1
+    monkeypatch.setattr(train_module, "size_slot_capacity", lambda *args: None)
+    train(cfg, str(tiny_catalog), tmp_path / "run")
+    assert "1 step(s) before step 1 had more present slots than the slot lists held; redone with" in \
+        capsys.readouterr().out
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2, 3] and records[0]["slot_redone"] and "epoch" in records[0]
+    assert all(r["slot_keys_global"] == r["slot_keys_local"] > 0 and r["skipped_steps"] == 0 for r in records)
+    assert read_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["slot_overflow_steps"] == 1
