@@ -250,6 +250,9 @@ def test_bad_method_settings_are_one_line_errors():
     cfg = load_preset("ibot-cpu-smoke")
     with pytest.raises(SlotMIMError, match="same, non-zero length"):
         cfg.update({"ibot": {"pred_ratio": [0.3]}}, "test")
+    cfg = load_preset("dino-cpu-smoke")
+    with pytest.raises(SlotMIMError, match="multicrop.pos_interp must be one of dino, timm, got 'nearest'"):
+        cfg.update({"multicrop": {"pos_interp": "nearest"}}, "test")
 
 
 def test_to_crops_is_crop_major_and_normalised():
