@@ -3,6 +3,7 @@ steps (every host synchronisation is counted), the deferred center equals the im
 `train.compile=true` gives the eager losses."""
 
 import contextlib
+import math
 import random
 
 import pytest
@@ -54,21 +55,28 @@ def loader_like_batch(cfg, seed: int) -> dict[str, torch.Tensor]:
 
 
 class Trainer:
-    def __init__(self, cfg, compiled: bool = False):
+    def __init__(self, cfg, compiled: bool = False, slot_capacity: int | None = None):
         torch.manual_seed(0)
         self.cfg = cfg
         self.model = build_method(cfg).train()
+        if slot_capacity is not None:
+            self.model.slot_capacity = slot_capacity
         if compiled:
             self.model.compile_()
         self.optimizer, self.scaler = build_optimizer(self.model, cfg, CPU)
         self.schedules = Schedules.from_config(cfg, 10, 100)
         self.state = TrainState(step=12)  # past the lr warm-up and the prototype freeze
-        self.window = StepWindow(self.model, self.state, cfg, CPU, None)
+        self.window = StepWindow(self.model, self.state, cfg, CPU, None, self.redo)
 
     def step(self, batch) -> None:
         torch.manual_seed(1000 + self.state.step)  # drop-path draws, the same for both trainers
         self.window.add(train_step(self.model, self.model.student, self.optimizer, self.scaler, self.schedules,
                                    self.state, batch, CPU, self.cfg))
+
+    def redo(self, batch, step):
+        torch.manual_seed(1000 + step)  # the first try's draws
+        return train_step(self.model, self.model.student, self.optimizer, self.scaler, self.schedules, self.state,
+                          batch, CPU, self.cfg, redo_of=step)
 
 
 @contextlib.contextmanager
@@ -282,3 +290,105 @@ def test_sinkhorn_targets_in_a_real_step(monkeypatch):
     calls.clear()
     centered = losses("cpu-smoke", torch.zeros(16))[2]
     assert losses("cpu-smoke", center)[2] != centered and calls == []
+
+
+def test_overflowing_slot_lists_skip_the_step_and_the_log_step_redoes_it_with_no_key_left_out():
+    """Slot lists too short for the present keys (1 per image, K-bar is several): each such step is skipped
+    on the device (no host sync), and the log step grows the lists and redoes those steps on their own
+    batches: the result is the run whose lists were long enough from the start."""
+    cfg = tiny_cfg()
+    cfg.model.drop_path_rate = 0.0
+    batches = [loader_like_batch(cfg, seed) for seed in range(3)]
+    short, long = Trainer(cfg, slot_capacity=1), Trainer(cfg, slot_capacity=16)  # 16: every prototype
+    short.step(batches[0])
+    with count_host_syncs() as calls:
+        for batch in batches[1:]:
+            short.step(batch)
+    assert calls == []
+    for batch in batches:
+        long.step(batch)
+    assert short.state.step == long.state.step == 15
+    short_records, long_records = short.window.flush_all(), long.window.flush_all()
+    assert short.state.slot_overflow_steps == 3 and long.state.slot_overflow_steps == 0
+    assert short.state.skipped_steps == long.state.skipped_steps == 0
+    assert 1 < short.model.slot_capacity <= 16
+    for a, b in zip(short_records, long_records):
+        assert a["step"] == b["step"] and a["slot_redone"] and "slot_redone" not in b and "batch" not in a
+        assert a["slot_keys_global"] == a["slot_keys_local"] == b["slot_keys_global"] > 3 * 2 * cfg.train.batch_size
+        assert abs(a["loss"] - b["loss"]) < 1e-5 and abs(a["loss_slot"] - b["loss_slot"]) < 1e-5
+    # the redone steps ran in their order, on the state the skipped ones left: the same weights and teacher
+    for (name, p), q in zip(short.model.state_dict().items(), long.model.state_dict().values()):
+        assert torch.allclose(p, q, atol=2e-6), name
+
+
+def _first_linear(model):
+    student = model.student
+    return (student.encoder if model.name == "mae" else student.backbone).blocks[0].mlp.fc1  # a linear
+
+
+def _autocast_cfg(method: str, precision: str):
+    cfg = tiny_cfg() if method == "slotmim" else tiny_method_cfg(method)
+    cfg.train.autocast_cpu, cfg.train.precision = True, precision
+    return cfg
+
+
+def _batch(cfg, seed):
+    return loader_like_batch(cfg, seed) if cfg.method == "slotmim" else multicrop_batch(cfg, seed)
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp16"])
+@pytest.mark.parametrize("method", ["slotmim", "mae", "dino", "ibot"])
+def test_every_method_trains_under_real_cpu_autocast(method, precision):
+    """train.autocast_cpu: the real train_step under torch.autocast("cpu") (the backbone runs in the half
+    dtype; fp16 with its GradScaler): finite fp32 losses close to fp32's on the same weights and batch."""
+    dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}[precision]
+    losses = {}
+    for name in ("fp32", precision):
+        cfg = _autocast_cfg(method, name)
+        trainer = Trainer(cfg)
+        assert trainer.scaler.is_enabled() == (name == "fp16")
+        if name == "fp16":  # the default 2**16 overflows these tiny models' first steps (the scaler then backs off)
+            trainer.scaler = torch.amp.GradScaler("cpu", init_scale=16.0)
+        seen = []
+        _first_linear(trainer.model).register_forward_hook(lambda module, args, out: seen.append(out.dtype))
+        for seed in range(2):
+            trainer.step(_batch(cfg, seed))
+        records = trainer.window.flush_all()
+        assert set(seen) == {dtype if name != "fp32" else torch.float32}
+        assert trainer.state.skipped_steps == 0 and all(math.isfinite(r["loss"]) for r in records)
+        losses[name] = [r["loss"] for r in records]
+    assert losses[precision] == pytest.approx(losses["fp32"], rel=3e-2)
+
+
+def _centers(model) -> list[torch.Tensor]:
+    return [m.center.clone() for m in model.modules() if hasattr(m, "center_momentum") and hasattr(m, "center")]
+
+
+@pytest.mark.parametrize("method", ["slotmim", "dino", "ibot"])
+def test_an_fp16_overflow_under_autocast_moves_neither_the_teacher_nor_the_centers(method):
+    """GradScaler semantics under real fp16 autocast: a scale so large that the gradients overflow skips
+    the step (student, EMA teacher and every center as they were, the scale backs off); the next step,
+    at the backed-off scale, moves them."""
+    cfg = _autocast_cfg(method, "fp16")
+    trainer = Trainer(cfg)
+    trainer.scaler = torch.amp.GradScaler("cpu", init_scale=2.0**127)
+    model = trainer.model
+    with torch.no_grad():
+        for center in (m.center for m in model.modules() if hasattr(m, "center_momentum") and hasattr(m, "center")):
+            center.fill_(0.01)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    trainer.step(_batch(cfg, 0))
+    trainer.window.flush_all()
+    model.apply_pending()
+    assert trainer.state.skipped_steps == 1
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in before.items())  # nothing moved, centers included
+    assert trainer.scaler.get_scale() < 2.0**127
+    trainer.scaler = torch.amp.GradScaler("cpu", init_scale=16.0)  # a scale that fits
+    trainer.step(_batch(cfg, 1))
+    trainer.window.flush_all()
+    model.apply_pending()
+    assert trainer.state.skipped_steps == 1
+    after = model.state_dict()
+    teacher = [k for k in before if k.startswith("teacher.")]
+    assert any(not torch.equal(before[k], after[k]) for k in teacher)
+    assert all(not torch.equal(c, torch.full_like(c, 0.01)) for c in _centers(model))
