@@ -155,7 +155,7 @@ def cpu_s(pid: int) -> float:
 
 def tar_extract(shard: Path, keys: list[str], dest: Path, thumbs: bool = False) -> tuple[float, float]:
     """(wall, CPU) seconds of `tar -xf` of the members (and, with thumbs, of thumbnailing the files after)."""
-    from builders.serve.store import make_thumbnail
+    from viewer.store import make_thumbnail
 
     shutil.rmtree(dest, ignore_errors=True)
     dest.mkdir()
@@ -224,7 +224,7 @@ def pages_bench(scratch: Path, repeat: int) -> None:
 
 
 def similar_bench(scratch: Path, spec: str) -> None:
-    from builders.serve.similar import Similarity
+    from viewer.similar import Similarity
 
     out = scratch / "cats"
     subprocess.run([str(BIN / "builders"), "build", "demo", "--data-root", str(scratch / "data"), "--out", str(out),

@@ -1,4 +1,5 @@
-"""The `builders` command line: list, sample-data, build, query, serve, stats, verify."""
+"""The `builders` command line: list, sample-data, build, query, stats, verify (`serve` is added on top by
+`viewer.cli`, the console script's entry point, so the builder never imports the viewer)."""
 
 from __future__ import annotations
 
@@ -241,51 +242,6 @@ def query(
         stream.write("\n")
     if output:
         stream.close()
-
-
-@app.command()
-def serve(
-    out: Optional[Path] = typer.Option(None, help="Output root holding the builds [env SLOTMIM_CATALOGS]"),
-    host: str = typer.Option("127.0.0.1", help="Address to bind (default: this machine only)"),
-    port: int = typer.Option(8765, min=0, max=65535, help="Port (0 picks a free one)"),
-    results: Optional[Path] = typer.Option(None, help="A folder of slotmim-eval results to show (JSONs, PNGs)"),
-    encoder: Optional[list[str]] = typer.Option(
-        None, "--encoder", help="Encoder spec for 'images like this one' (as slotmim-eval takes, e.g. "
-                                "timm:vit_small_patch16_224 or slotmim:RUN); repeat for several"),
-):
-    """A read-only local web app: catalogs and stats, an explorer (facets, charts), an SQL box with thumbnail
-    grids, image pages, pairs, similar images."""
-    from .serve import allowed_hosts_for, listen_socket, missing_extra
-
-    if (msg := missing_extra()) is not None:
-        fail(msg)
-    out = out or default_out()
-    if not out.is_dir():
-        fail(f"--out {out}: not a folder; build a catalog first (builders build demo) or pass --out DIR")
-    if results is not None and not results.is_dir():
-        fail(f"--results {results}: not a folder; pass the folder slotmim-eval wrote results into")
-    import uvicorn
-
-    from .serve.app import create_app
-
-    for spec in encoder or []:
-        if not isinstance(spec, str) or ":" not in spec or spec.startswith(":") or spec.endswith(":"):
-            fail(f"--encoder {spec!r}: expected KIND:REST, e.g. timm:vit_small_patch16_224 or slotmim:runs/x "
-                 "(slotmim-eval encoders lists the kinds)")
-    app_ = create_app(out, results, allowed_hosts=allowed_hosts_for(host, port), encoders=encoder or [],
-                      on_warning=lambda m: console.print(f"[yellow]warning:[/] {escape(m)}", highlight=False,
-                                                         soft_wrap=True))
-    try:
-        sock = listen_socket(host, port)
-    except OSError as exc:
-        fail(f"cannot listen on {host}:{port} ({exc.strerror or exc}); pick another --port")
-    bound = sock.getsockname()[1]
-    shown = f"[{host}]" if ":" in host else host
-    n = len(app_.state.app.store.names)
-    console.print(f"serving {n} catalog{'s' if n != 1 else ''} from {escape(str(out))} at http://{shown}:{bound}/ "
-                  "(Ctrl-C stops)", highlight=False, soft_wrap=True)
-    server = uvicorn.Server(uvicorn.Config(app_, log_level="warning", access_log=False))
-    server.run(sockets=[sock])
 
 
 @app.command()

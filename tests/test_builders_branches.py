@@ -268,7 +268,7 @@ def test_lvis_coco_relpath_from_url_file_name_or_neither():
 
 
 def test_results_fmt_span_and_picture_cap(tmp_path, monkeypatch):
-    from builders.serve import results
+    from viewer import results
 
     assert results._fmt(None) == "–" and results._fmt({"n": 0}) == "–"
     assert results._fmt({"n": 1, "mean": 41.04, "unit": "percent"}) == "41.0"
@@ -286,7 +286,7 @@ def test_results_fmt_span_and_picture_cap(tmp_path, monkeypatch):
 
 
 def test_results_load_without_records_or_without_a_scatter(tmp_path):
-    from builders.serve import results
+    from viewer import results
 
     Image.new("RGB", (2, 2)).save(tmp_path / "only.png")
     got = results.load(tmp_path)
@@ -615,7 +615,7 @@ def store(demo_build, tmp_path_factory):
     """A Store over a copy of the demo build (the tests add files to it)."""
     import shutil
 
-    from builders.serve.store import Store
+    from viewer.store import Store
 
     out = tmp_path_factory.mktemp("serve")
     shutil.copytree(demo_build, out / "demo")
@@ -623,7 +623,7 @@ def store(demo_build, tmp_path_factory):
 
 
 def test_lru_bytes_replacing_a_key_keeps_the_byte_count():
-    from builders.serve.store import LRUBytes
+    from viewer.store import LRUBytes
 
     lru = LRUBytes(10)
     lru.put("a", b"123")
@@ -647,7 +647,7 @@ def test_store_sql_without_limit_location_cap_and_reports(store):
 
 
 def test_store_image_bytes_refuses_bad_ranges_and_non_files(store):
-    from builders.serve.store import BadRow, Location
+    from viewer.store import BadRow, Location
 
     row = store.select(f"SELECT id, shard, \"offset\", size, sha256 FROM {store.view('demo')} LIMIT 1")[0]
     good = Location("demo", row["id"], row["shard"], row["offset"], row["size"], row["sha256"])
@@ -663,7 +663,7 @@ def test_store_image_bytes_refuses_bad_ranges_and_non_files(store):
 def test_store_thumbnail_from_cache_and_from_a_request_already_making_it(store):
     from concurrent.futures import Future
 
-    from builders.serve.store import Location
+    from viewer.store import Location
 
     row = store.select(f"SELECT id, shard, \"offset\", size, sha256 FROM {store.view('demo')} LIMIT 1 OFFSET 5")[0]
     loc = Location("demo", row["id"], row["shard"], row["offset"], row["size"], row["sha256"])
@@ -682,7 +682,7 @@ def test_store_thumbnail_from_cache_and_from_a_request_already_making_it(store):
 def test_app_page_size_results_without_folder_and_hosts(tmp_path, demo_build):
     from starlette.testclient import TestClient
 
-    from builders.serve.app import HostCheck, _cache_headers, create_app
+    from viewer.app import HostCheck, _cache_headers, create_app
 
     c = TestClient(create_app(demo_build.parent))
     page = c.get("/sql", params={"q": "SELECT * FROM range(150) t(id)", "per": "7"})

@@ -248,7 +248,7 @@ def test_serve_shows_duplicate_and_leakage_pairs(world, soup):
 
     from starlette.testclient import TestClient
 
-    from builders.serve.app import create_app
+    from viewer.app import create_app
 
     out, info = soup
     c = TestClient(create_app(out))

@@ -415,7 +415,7 @@ def test_serve_shows_a_video_s_kept_frames_on_a_time_line(ego_builds):
 
     from starlette.testclient import TestClient
 
-    from builders.serve.app import create_app
+    from viewer.app import create_app
 
     out, _ = ego_builds
     rows = pq.read_table(out / "all-w1" / "catalog.parquet").to_pylist()

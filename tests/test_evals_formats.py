@@ -18,7 +18,6 @@ from safetensors.torch import load_file, save_file
 from test_evals_fixtures import random_scenes, write_voc_tree
 from typer.testing import CliRunner
 
-from builders.serve import results as results_page
 from evals.cli import app
 from evals.cli_common import labels
 from evals.convert import convert
@@ -27,6 +26,7 @@ from evals.errors import EvalInputError
 from evals.report import build_report
 from evals.results import make_record, write_result
 from slotmim.checkpoint import load_teacher
+from viewer import results as results_page
 
 torch.set_num_threads(2)
 SIZE = 64

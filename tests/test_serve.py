@@ -23,8 +23,8 @@ from PIL import Image
 from serve_data import HOSTILE, make_results, make_serve_root, write_catalog
 from starlette.testclient import TestClient
 
-from builders.serve.app import create_app
-from builders.serve.store import LRUBytes
+from viewer.app import create_app
+from viewer.store import LRUBytes
 
 
 @pytest.fixture(scope="module")
@@ -189,7 +189,7 @@ def test_cli_errors_are_one_line(tmp_path, demo_build):
         proc = run_cli("serve", "--out", str(out), "--port", str(port), check=False)
     assert proc.returncode == 2 and "cannot listen" in proc.stderr and proc.stderr.count("\n") == 1
     # Without the serve extra: one line naming it (uvicorn hidden from this interpreter).
-    code = "import sys; sys.modules['uvicorn'] = None; from builders.cli import app; app()"
+    code = "import sys; sys.modules['uvicorn'] = None; from viewer.cli import app; app()"
     proc = subprocess.run([sys.executable, "-c", code, "serve", "--out", str(out)], capture_output=True, text=True,
                           check=False, env={**os.environ, "COLUMNS": "200", "PYTHONPATH": str(REPO)}, cwd=tmp_path)
     assert proc.returncode == 2 and "serve extra" in proc.stderr and "slotmim-data[serve]" in proc.stderr

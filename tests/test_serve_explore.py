@@ -20,7 +20,7 @@ from conftest import run_cli
 from serve_data import SYNSETS, make_named_build, make_serve_root, write_catalog
 from starlette.testclient import TestClient
 
-from builders.serve.app import create_app
+from viewer.app import create_app
 
 
 @pytest.fixture(scope="module")

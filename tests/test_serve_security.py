@@ -26,7 +26,7 @@ from conftest import BIN, run_cli
 from PIL import Image
 from serve_data import write_catalog
 
-from builders.serve.store import make_thumbnail
+from viewer.store import make_thumbnail
 
 
 class Server:
@@ -294,7 +294,7 @@ class _CountingSlots:
 def test_thumbnail_decodes_are_capped(demo_build, tmp_path):
     """Item 8: however many requests and prefetches ask at once, at most `decode_slots` images are decoded
     at the same time (16 distinct 2400x2400 PNGs, asked for by 16 threads and a prefetch of all of them)."""
-    from builders.serve.store import Store
+    from viewer.store import Store
 
     out = tmp_path / "cats"
     build = out / "big"

@@ -20,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..records import LayoutError
-from ..sources._cocoformat import iter_top_level
-from ..sources.coco import ANNOTATION_FILES as COCO_FILES
-from ..sources.lvis import ANNOTATION_FILES as LVIS_FILES
-from ..sources.objects365 import ANNOTATIONS as O365_FILES
-from ..sources.objects365 import find_annotation
+from builders.records import LayoutError
+from builders.sources._cocoformat import iter_top_level
+from builders.sources.coco import ANNOTATION_FILES as COCO_FILES
+from builders.sources.lvis import ANNOTATION_FILES as LVIS_FILES
+from builders.sources.objects365 import ANNOTATIONS as O365_FILES
+from builders.sources.objects365 import find_annotation
 
 log = logging.getLogger(__name__)
 

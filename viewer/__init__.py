@@ -8,18 +8,20 @@ leakage pairs side by side, and evaluation results when `--results DIR` is given
 
 Thumbnails are made on request from the stored JPEG bytes (one `pread` at the row's offset in its shard,
 libjpeg DCT-scaled decode, 160 px) and kept in a bounded LRU cache. Modules: `store` (catalogs, rows,
-bytes, thumbnails), `app` (routes and pages), `results` (the results page), `templates/`, `static/`.
+bytes, thumbnails), `app` (routes and pages), `results` (the results page), `explore`, `labels`, `similar`,
+`templates/`, `static/`, and `cli` (the `builders` console script: `builders.cli` with `serve` added). The
+package sits at the top of the stack, above `builders` and `evals`; nothing below imports it.
 """
 
 from __future__ import annotations
+
+from slotmim_data.extras import MissingExtra, require
 
 EXTRA_MODULES = ("starlette", "uvicorn", "jinja2")
 
 
 def missing_extra() -> str | None:
     """The one-line error when the `serve` extra is not installed, else None."""
-    from slotmim_data.extras import MissingExtra, require
-
     for module in EXTRA_MODULES:
         try:
             require(module, "builders serve", extra="serve")

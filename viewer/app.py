@@ -31,8 +31,11 @@ from starlette.responses import HTMLResponse, PlainTextResponse, Response
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
-from ..query import REPORT_TABLES, QueryError, quote_ident, quote_literal
+from builders.query import REPORT_TABLES, QueryError, quote_ident, quote_literal
+from builders.stats import catalog_stats
+
 from . import explore
+from . import results as res
 from .labels import Labels
 from .similar import Similarity
 from .store import MAX_OFFSET, BadRow, NotFound, Store, TooLarge
@@ -153,8 +156,6 @@ class App:
         return self.page("error.html", status=status, message=_text(message))
 
     def stats(self, catalog: str) -> dict:
-        from ..stats import catalog_stats
-
         key = (catalog, self.store.ident(catalog))
         hit = self._stats.get(key)
         if hit is not None:
@@ -558,8 +559,6 @@ class App:
     def results_page(self, request: Request):
         if self.results is None:
             return self.error(404, "no results folder: start builders serve with --results DIR")
-        from . import results as res
-
         data = res.load(self.results)
         self._result_files = data["files"]
         return self.page("results.html", data=data, root=str(self.results))
@@ -568,7 +567,6 @@ class App:
         if self.results is None:
             return self.error(404, "no results folder")
         if self._result_files is None:
-            from . import results as res
             self._result_files = res.pictures(self.results)
         n = request.path_params["n"]
         if not 0 <= n < len(self._result_files):

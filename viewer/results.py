@@ -8,6 +8,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from evals.errors import EvalInputError
+from evals.report import aggregate, pearson_r, scatter_points, tables
+from evals.results import load_all_records
+
 MAX_PICTURES = 500
 
 
@@ -60,10 +64,6 @@ def _scatter_svg(points: list[dict], r: float, x_name: str, y_name: str) -> dict
 
 
 def load(root: Path, objectness_metric: str = "jaccard", success_metric: str = "success_rate") -> dict:
-    from evals.errors import EvalInputError
-    from evals.report import aggregate, pearson_r, scatter_points, tables
-    from evals.results import load_all_records
-
     root = Path(root)
     out = {"records": 0, "tables": [], "scatter": None, "skipped": [], "error": None}
     try:

@@ -28,7 +28,7 @@ from pathlib import Path
 import duckdb
 from PIL import Image
 
-from ..query import UNION_VIEW, Catalogs, QueryError, built_catalogs, check_read_only, open_catalogs, quote_ident
+from builders.query import UNION_VIEW, Catalogs, QueryError, built_catalogs, check_read_only, open_catalogs, quote_ident
 
 log = logging.getLogger(__name__)
 

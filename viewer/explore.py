@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from urllib.parse import urlencode
 
-from ..query import quote_ident
+from builders.query import quote_ident
 
 SIZE_BUCKETS = ("< 256", "256–511", "512–1023", "1024–2047", "≥ 2048", "not recorded")
 OBJECT_BUCKETS = ("0", "1", "2–4", "5–9", "10–19", "20+", "not recorded")
