@@ -1,5 +1,12 @@
 """The builder's import graph, read from the source with `ast`: no import circle, the stages never
-reach back up into the readers (`sources/`), and the README's layout table names every module.
+reach back up into the readers (`sources/`), the packages form a strict stack (`stack_violations`), and the
+README's layout tables name every module.
+
+The package stack (DESIGN.md), bottom to top: the core (`slotmim_data`); `builders` and `slotmim` on it;
+`evals` on them; the viewer (`viewer`, `builders serve`) and the study (`study`) at the top. An import may
+only go down: never up, never sideways (`builders` and `slotmim` do not import each other). Every way a
+module gets loaded counts: module-level, function-level and `TYPE_CHECKING` imports, and string loads through
+`importlib.import_module` / `__import__` (the registries').
 
 The flow is reader -> plan -> content checks -> shard writer -> catalog, with `build.py` as the
 driver. Groups and what each may import (besides the standard library and third-party packages):
@@ -110,16 +117,16 @@ def graph(roots: tuple[str, ...] = ("builders",)) -> dict[str, set[str]]:
     return {module_name(f): imports_of(f, modules, roots) for f in files}
 
 
-ALL_PACKAGES = ("builders", "slotmim", "evals", "slotmim_data")
+ALL_PACKAGES = ("builders", "slotmim", "evals", "slotmim_data", "viewer", "study")  # a missing folder: no files
 
 
 def test_builders_import_graph_has_no_circle():
     assert not circles_in(graph()), f"import circles among builders modules: {circles_in(graph())}"
 
 
-def test_no_import_circle_within_or_across_the_four_packages():
-    """builders, slotmim, evals and slotmim_data together: no circle (evals may import slotmim and
-    builders, all may import slotmim_data; nothing imports back)."""
+def test_no_import_circle_within_or_across_the_packages():
+    """builders, slotmim, evals, slotmim_data, viewer (and study) together: no circle (evals may import
+    slotmim and builders, all may import slotmim_data; nothing imports back)."""
     circles = circles_in(graph(ALL_PACKAGES))
     assert not circles, f"import circles: {circles}"
 
@@ -201,11 +208,12 @@ SECTIONS = {  # package -> the README sentence its module table starts with
     "slotmim": "The training package's modules",
     "evals": "The evaluation package's modules",
     "slotmim_data": "The shared layer's modules",
+    "viewer": "The viewer's modules",
 }
 
 
 def test_readme_names_every_module_of_the_other_packages():
-    """Every file of slotmim/, evals/ and slotmim_data/ is named (as `path/under/package.py`, a
+    """Every file of slotmim/, evals/, slotmim_data/ and viewer/ is named (as `path/under/package.py`, a
     subpackage as `its/folder/`) in the README's section for its package."""
     readme = (REPO / "README.md").read_text()
     missing = []
@@ -222,3 +230,104 @@ def test_readme_names_every_module_of_the_other_packages():
             if f"`{name}`" not in section:
                 missing.append(f"{package}/{name}")
     assert not missing, f"README's module tables do not name: {', '.join(missing)}"
+
+
+STACK = {"slotmim_data": 0, "builders": 1, "slotmim": 1, "evals": 2, "viewer": 3, "study": 3}  # level: may import lower
+LOADERS = {"import_module", "__import__"}  # importlib.import_module(...), import_module(...), __import__(...)
+
+
+def loads_of(path: Path, module: str) -> list[tuple[int, str, str]]:
+    """(line, absolute module name, how) for every load of another module in the file: ``import`` and
+    ``from ... import`` anywhere (how: "module-level", "function-level" or "TYPE_CHECKING") and string loads
+    (how: "importlib"; an f-string counts by its literal head, `f"slotmim.methods.{name}"` -> slotmim.methods.,
+    `f"{__name__}.{x}"` -> this module). Relative imports stay inside their package and are left out."""
+    found: list[tuple[int, str, str]] = []
+
+    def string_load(call: ast.Call) -> str | None:
+        func = call.func
+        name = func.attr if isinstance(func, ast.Attribute) else func.id if isinstance(func, ast.Name) else None
+        if name not in LOADERS or not call.args:
+            return None
+        arg = call.args[0]
+        if isinstance(arg, ast.Constant) and isinstance(arg.value, str) and not arg.value.startswith("."):
+            return arg.value
+        if isinstance(arg, ast.JoinedStr) and arg.values:
+            head = arg.values[0]
+            if isinstance(head, ast.Constant) and "." in head.value:  # the package is spelled out
+                return head.value
+            if isinstance(head, ast.FormattedValue) and getattr(head.value, "id", None) == "__name__":
+                return module
+        return None
+
+    def walk(node: ast.AST, how: str) -> None:
+        if isinstance(node, ast.Import):
+            found.extend((node.lineno, alias.name, how) for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            found.append((node.lineno, node.module, how))
+        elif isinstance(node, ast.Call) and (target := string_load(node)) is not None:
+            found.append((node.lineno, target, "importlib"))
+        inner = "function-level" if how == "module-level" and isinstance(
+            node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)) else how
+        for child in ast.iter_child_nodes(node):
+            guarded = isinstance(node, ast.If) and _is_type_checking(node) and child in node.body
+            walk(child, "TYPE_CHECKING" if guarded else inner)
+
+    walk(ast.parse(path.read_text(), filename=str(path)), "module-level")
+    return found
+
+
+def stack_violations(root: Path) -> list[str]:
+    """Every load under ``root``'s stack packages (those of STACK that exist there) that goes up the stack or
+    sideways, as "path:line: PKG imports MODULE (how; up|sideways)"."""
+    bad = []
+    for package, level in STACK.items():
+        for f in sorted((root / package).rglob("*.py")):
+            parts = list(f.relative_to(root).with_suffix("").parts)
+            module = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+            for line, target, how in loads_of(f, module):
+                top = target.split(".")[0]
+                if top in STACK and top != package and STACK[top] >= level:
+                    way = "up" if STACK[top] > level else "sideways"
+                    bad.append(f"{f.relative_to(root).as_posix()}:{line}: {package} imports {target.rstrip('.')} "
+                               f"({how}; {way})")
+    return bad
+
+
+def test_the_packages_form_a_strict_stack():
+    bad = stack_violations(REPO)
+    assert not bad, "imports that go up or sideways in the package stack (see this file's docstring):\n" + \
+        "\n".join(bad)
+
+
+def test_the_stack_checker_sees_every_kind_of_load(tmp_path):
+    """The checker on a throwaway tree: an upward function-level import, an upward `importlib` load (plain and
+    f-string), a sideways `TYPE_CHECKING` import and a sideways module-level one are each reported; the
+    allowed downward imports, relative imports and this-package loads are not."""
+    files = {
+        "slotmim_data/__init__.py": "import os\n",
+        "slotmim_data/core.py": "def late():\n    from evals.report import tables  # up\n    return tables\n",
+        "builders/__init__.py": "from slotmim_data import core\nfrom . import plan\n",
+        "builders/plan.py": "import importlib\n\n\ndef reader(name):\n"
+                            "    return importlib.import_module(f'{__name__}.{name}')\n",
+        "builders/load.py": "import importlib\nREG = importlib.import_module('viewer.app')  # up\n",
+        "slotmim/__init__.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                               "    from builders.plan import Plan  # sideways\nelse:\n    Plan = None\n",
+        "slotmim/methods.py": "from importlib import import_module\n\n\ndef method(name):\n"
+                              "    return import_module(f'evals.methods.{name}')  # up\n",
+        "slotmim/data.py": "import builders.plan  # sideways\n",
+        "evals/__init__.py": "import builders\nfrom slotmim import methods\nfrom slotmim_data.core import late\n",
+        "viewer/__init__.py": "import evals\nfrom builders import plan\n\n\ndef f():\n    import slotmim_data\n",
+    }
+    for rel, text in files.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    assert stack_violations(tmp_path) == [
+        "slotmim_data/core.py:2: slotmim_data imports evals.report (function-level; up)",
+        "builders/load.py:2: builders imports viewer.app (importlib; up)",
+        "slotmim/__init__.py:3: slotmim imports builders.plan (TYPE_CHECKING; sideways)",
+        "slotmim/data.py:1: slotmim imports builders.plan (module-level; sideways)",
+        "slotmim/methods.py:5: slotmim imports evals.methods (importlib; up)",
+    ]
+    (tmp_path / "study").mkdir()  # the top of the stack, beside the viewer: the viewer may not import it
+    (tmp_path / "study" / "__init__.py").write_text("import viewer\nimport evals\n")
+    assert stack_violations(tmp_path)[-1] == "study/__init__.py:1: study imports viewer (module-level; sideways)"
