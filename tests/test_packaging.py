@@ -63,3 +63,24 @@ def test_installed_versions_meet_the_floors():
     for name, (floor, why) in FLOORS.items():
         installed = _version(re.match(r"[0-9.]+", version(name)).group(0).rstrip("."))
         assert installed >= _version(floor), f"installed {name} {version(name)} is older than {floor} ({why})"
+
+
+def test_the_builders_script_adds_serve_on_top_and_the_viewer_ships_its_files():
+    """`builders` is viewer.cli:main: the builder's command line with `serve` after `query` (the builder's own
+    app stays without it: it may not import the viewer), and package data names every template and static file."""
+    import importlib
+
+    import builders.cli
+    import viewer.cli
+
+    module, func = PROJECT["scripts"]["builders"].split(":")
+    assert (module, func) == ("viewer.cli", "main") and callable(getattr(importlib.import_module(module), func))
+    names = [c.name or c.callback.__name__ for c in viewer.cli.app.registered_commands]
+    assert names == ["list", "sample-data", "build", "query", "serve", "stats", "verify"]
+    assert "serve" not in [c.name or c.callback.__name__ for c in builders.cli.app.registered_commands]
+    setup = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert "viewer*" in setup["packages"]["find"]["include"]
+    globs = setup["package-data"]["viewer"]
+    shipped = [f for f in (REPO / "viewer").rglob("*")
+               if f.is_file() and f.suffix not in (".py", ".pyc") and "__pycache__" not in f.parts]
+    assert shipped and all(any(f.relative_to(REPO / "viewer").match(g) for g in globs) for f in shipped)
