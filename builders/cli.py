@@ -7,7 +7,7 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import typer
 from rich.console import Console
@@ -28,8 +28,8 @@ from rich.text import Text
 from slotmim_data.catalogs import catalogs_root, data_root, inside
 from slotmim_data.cli import App
 
-app = App(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="Build, query and check pre-training datasets (Parquet catalogs + webdataset shards).")
+app = App(no_args_is_help=True,
+          help="Build, query and check pre-training datasets (Parquet catalogs + webdataset shards).")
 console = Console(stderr=True)
 out_console = Console()
 
@@ -114,6 +114,9 @@ def list_cmd(data_root: Path = typer.Option(None, help="Raw-data root [env SLOTM
         s.add_column(col)
     for name in source_names():
         src = get_source(name)
+        if not src.needs_raw_data:  # the simulators render their frames: nothing to look for under the root
+            s.add_row(name, src.kind, src.layout, "[cyan]not needed[/] (simulated)")
+            continue
         present = (data_root / src.dirname).is_dir()
         s.add_row(name, src.kind, src.layout, "[green]yes[/]" if present else "[dim]no[/]")
     out_console.print(s)
@@ -149,12 +152,14 @@ def build(
     check_leakage: bool = typer.Option(True, help="Hash the plan against the evaluation sets under the data root "
                                                   "(COCO val2017, VOC 2012 val, ImageNet val) and report overlaps"),
     decontaminate: bool = typer.Option(False, help="Drop images that equal an evaluation image (exact hash)"),
-    near_dups: Optional[str] = typer.Option(None, help="Perceptual-hash near duplicates: off, report or remove "
+    near_dups: Optional[Literal["off", "report", "remove"]] = typer.Option(
+        None, help="Perceptual-hash near duplicates: off, report or remove "
                                                        "[default: the recipe's [dedup] table, else off]"),
     near_dup_distance: Optional[int] = typer.Option(
         None, min=0, max=16, help="Near-duplicate threshold in bits of the 64-bit pHash [default 3]"),
-    engine: str = typer.Option("local", help="Where shard tasks run: local (worker processes) or ray (a Ray "
-                                             "cluster; data root and --out on a file system every node sees)"),
+    engine: Literal["local", "serial", "processes", "ray"] = typer.Option(
+        "local", help="Where shard tasks run: local (= processes: worker processes), serial (in this process) "
+                      "or ray (a Ray cluster; data root and --out on a file system every node sees)"),
     ray_address: Optional[str] = typer.Option(None, help="--engine ray: the cluster's address (e.g. auto, "
                                                          "ray://head:10001) [env RAY_ADDRESS, else a local Ray]"),
 ):
@@ -195,7 +200,8 @@ def query(
     sql: str = typer.Argument(..., help="SQL; every built catalog is a view (inet-241k -> inet_241k), "
                                         "plus `catalogs`, the union of all with a `catalog` column"),
     out: Optional[Path] = typer.Option(None, help="Output root holding the builds [env SLOTMIM_CATALOGS]"),
-    format: str = typer.Option("table", "--format", "-f", help="table, csv, json or parquet"),
+    format: Literal["table", "csv", "json", "parquet"] = typer.Option("table", "--format", "-f",
+                                                                       help="Output format"),
     output: Optional[Path] = typer.Option(None, "--output", "-o", help="Write the result here (needed for parquet)"),
     max_rows: int = typer.Option(100, help="Rows shown in table format"),
 ):

@@ -8,7 +8,7 @@ exit status 2.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import typer
 
@@ -40,9 +40,7 @@ from evals.manipulation.cli import robot_objectness_command
 from slotmim_data.cli import App
 
 app = App(
-    add_completion=False,
     no_args_is_help=True,
-    pretty_exceptions_enable=False,
     help="Evaluate frozen encoders: VOC objectness (Jaccard, K̄), weighted k-NN, manipulation, pictures, reports.",
 )
 
@@ -173,12 +171,13 @@ def knn_command(
     test: Path = typer.Option(..., help="labelled test catalog"),
     train_where: Optional[str] = typer.Option(None, help="SQL filter for the train catalog"),
     test_where: Optional[str] = typer.Option(None, help="SQL filter for the test catalog"),
-    limit_train: Optional[int] = typer.Option(None),
-    limit_test: Optional[int] = typer.Option(None),
+    limit_train: Optional[int] = typer.Option(None, help="only the first N selected train images [default: all]"),
+    limit_test: Optional[int] = typer.Option(None, help="only the first N selected test images [default: all]"),
     k: int = typer.Option(20, help="neighbours"),
     temperature: float = typer.Option(0.07, help="vote weight exp(similarity / T)"),
-    pool: str = typer.Option("mean", help="mean (the reference's: global mean of the patch tokens, then the final "
-                             "norm) or cls (the normed CLS token, DINO's k-NN)"),
+    pool: Literal["mean", "cls"] = typer.Option(
+        "mean", help="mean (the reference's: global mean of the patch tokens, then the final norm) or cls "
+                     "(the normed CLS token, DINO's k-NN)"),
     img_size: ImgSizeOpt = 224,
     batch_size: BatchSizeOpt = 64,
     workers: WorkersOpt = 0,
@@ -195,8 +194,6 @@ def knn_command(
     from evals.knn import evaluate_knn
     from evals.results import make_record, write_result
 
-    if pool not in ("cls", "mean"):
-        raise EvalInputError(f"--pool {pool!r}: expected cls or mean")
     train_rows = read_catalog(train, require_labels=True, where=train_where, limit=limit_train)
     test_rows = read_catalog(test, require_labels=True, where=test_where, limit=limit_test)
     enc = _load(encoder, img_size, device, threads)

@@ -14,7 +14,7 @@ import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 from rich.console import Console
@@ -40,7 +40,8 @@ ImgSizeOpt = Annotated[int, typer.Option(help="encoder input size; images are re
 BatchSizeOpt = Annotated[int, typer.Option(help="images per encoder batch")]
 WorkersOpt = Annotated[int, typer.Option(help="DataLoader worker processes for JPEG/PNG decoding")]
 LimitOpt = Annotated[Optional[int], typer.Option(help="only the first N selected images")]
-MapsOpt = Annotated[str, typer.Option(help="auto (prototypes for SlotMIM, else attention), attention or prototypes")]
+MapsOpt = Annotated[Literal["auto", "attention", "prototypes"], typer.Option(
+    help="auto (prototypes for SlotMIM, else attention), attention or prototypes")]
 FractionOpt = Annotated[Optional[float], typer.Option(
     help="mass kept per map [default: 0.9 heads, 0.99 prototypes]")]
 

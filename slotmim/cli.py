@@ -30,6 +30,7 @@ except ImportError:
 
 from slotmim.config import Config, list_presets, load_preset, parse_override
 from slotmim.errors import SlotMIMError
+from slotmim_data.cli import App
 from slotmim_data.errors import UserError
 from slotmim_data.log import setup_logging
 
@@ -52,11 +53,7 @@ def _presets_text() -> str:
     return "\n".join(f"  {name:<{width}}  {desc}" for name, desc in list_presets().items())
 
 
-app = typer.Typer(
-    add_completion=False,
-    pretty_exceptions_enable=False,
-    rich_markup_mode=None,
-    context_settings={"help_option_names": ["-h", "--help"]},
+app = App(
     help="SlotMIM pre-training of a timm ViT from a catalog (Parquet + webdataset shards).\n\n"
          "Without a subcommand it trains: slotmim-train --catalog demo --preset cpu-smoke --out runs/smoke",
 )

@@ -121,6 +121,9 @@ class TrainConfig:
     checkpoint_every: int = 1000  # steps
     log_every: int = 20  # steps: metrics come to the host (and the text log prints) every log_every steps
     compile: bool = False  # torch.compile the student's and the teacher's forward
+    # Intra-op threads of each training process. 0 = auto: OMP_NUM_THREADS when set, else the process's
+    # share of the cores (cores / local ranks) minus one per loader worker, at least 1 (no oversubscription).
+    threads: int = 0
 
 
 SECTIONS = {
@@ -226,6 +229,7 @@ RANGES: dict[str, tuple] = {
     "train.epochs": ABOVE_0, "train.max_steps": AT_LEAST_1, "train.batch_size": AT_LEAST_1,
     "train.seed": (0, 2**31 - 1, False, False), "train.num_workers": AT_LEAST_0, "train.shuffle_buffer": AT_LEAST_1,
     "train.open_shards": AT_LEAST_0,  # 0 = auto
+    "train.threads": AT_LEAST_0,  # 0 = auto
     "train.checkpoint_every": AT_LEAST_1, "train.log_every": AT_LEAST_1,
     **METHOD_RANGES,  # multicrop, head, ibot, mae (slotmim.method_config)
 }
@@ -322,6 +326,14 @@ def list_presets() -> dict[str, str]:
 
 
 def _preset_file(name: str) -> Path:
+    """A preset's file: a name under slotmim/presets/, or a path to your own ``.toml`` (its ``base`` may name
+    a shipped preset or another ``.toml`` path)."""
+    if name.endswith(".toml"):
+        path = Path(name).expanduser()
+        if not path.is_file():
+            raise ConfigError(f"preset file {path} does not exist; pass a preset name (slotmim-train presets) "
+                              "or the path of a .toml file")
+        return path
     path = PRESET_DIR / f"{name}.toml"
     if not path.is_file():
         known = sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
@@ -336,7 +348,7 @@ def load_preset(name: str) -> Config:
     for path, data in load_chain(name, _preset_file):
         description = str(data.pop("description", description))
         cfg.update(data, f"preset {path.stem} ({path})")
-    cfg.preset = name
+    cfg.preset = Path(name).stem if name.endswith(".toml") else name
     cfg.description = description
     return cfg
 

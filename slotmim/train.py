@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import os
 import random
 import time
 from dataclasses import dataclass
@@ -41,7 +42,41 @@ logger = logging.getLogger(__name__)
 # Values that may change between a run and its --resume without changing what is computed
 # (num_workers does change the data order; the loader then warns and restarts the epoch's stream).
 RESUMABLE_CHANGES = {"train.epochs", "train.max_steps", "train.checkpoint_every", "train.log_every",
-                     "train.num_workers", "train.compile"}
+                     "train.num_workers", "train.compile", "train.threads"}
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS tells it, else the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
+
+
+def choose_threads(setting: int, num_workers: int, local_ranks: int, cores: int,
+                   omp_env: str | None) -> tuple[int, str]:
+    """Intra-op threads for one training process, and why: `train.threads` when set, else OMP_NUM_THREADS
+    when set, else this process's share of the cores less one per loader worker (each worker runs one
+    thread), at least 1, so that threads + workers over all local ranks do not exceed the cores."""
+    if setting > 0:
+        return setting, "train.threads"
+    if omp_env is not None and omp_env.strip().isdigit() and int(omp_env) > 0:
+        return int(omp_env), "OMP_NUM_THREADS"
+    share = max(1, cores // max(1, local_ranks))
+    return max(1, share - num_workers), "auto"
+
+
+def apply_threads(cfg: Config) -> str:
+    """Set torch's intra-op threads for this process; return the sentence the log's first line carries."""
+    ranks = int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1)
+    cores = available_cores()
+    threads, why = choose_threads(cfg.train.threads, cfg.train.num_workers, ranks, cores,
+                                  os.environ.get("OMP_NUM_THREADS"))
+    torch.set_num_threads(threads)
+    workers = cfg.train.num_workers
+    per = f" per rank x {ranks} local ranks" if ranks > 1 else ""
+    return (f"{threads} intra-op thread{'s' if threads != 1 else ''} + {workers} loader worker"
+            f"{'s' if workers != 1 else ''}{per} on {cores} core{'s' if cores != 1 else ''} ({why})")
 
 
 @dataclass
@@ -174,6 +209,7 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
     else:
         pretrain_dataset = catalog.recipe
 
+    threads = apply_threads(cfg)  # before the model exists, so every op runs with it
     spe = steps_per_epoch(catalog, cfg.train.batch_size)
     total_steps = cfg.train.max_steps or max(1, round(cfg.train.epochs * spe))
     schedules = Schedules.from_config(cfg, spe, total_steps)
@@ -215,7 +251,8 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
         (out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
     log = MetricsLog(out_dir, rank == 0, total_steps, state.step, cfg.train.log_every)
     log.message(f"{cfg.preset or 'config'}: {catalog.num_rows} images in {len(catalog.shards)} shards, "
-                f"{spe} steps/epoch, {total_steps} steps, batch {cfg.train.batch_size} on {world} x {device.type}")
+                f"{spe} steps/epoch, {total_steps} steps, batch {cfg.train.batch_size} on {world} x {device.type}, "
+                f"{threads}")
     end = min(total_steps, stop_at) if stop_at is not None else total_steps
     record: dict[str, Any] = {}
     model.train()

@@ -6,6 +6,12 @@ import sys
 from typing import Any
 
 import typer
+from typer.core import TyperGroup
+
+try:  # recent typer carries its own copy of click
+    from typer._click.exceptions import ClickException
+except ImportError:  # older typer runs on click itself
+    from click.exceptions import ClickException
 
 from slotmim_data.errors import UserError
 from slotmim_data.log import setup_logging
@@ -33,8 +39,62 @@ def print_error(message: str) -> None:
         print(f"error: {text}", file=sys.stderr)
 
 
+class OneLineUsageError(ClickException):
+    """A usage error (unknown option, a value outside its choices or range, a missing argument) as one
+    ``error: ...`` line naming the help command, instead of click's usage + hint + error block."""
+
+    def __init__(self, original: ClickException) -> None:
+        text = original.format_message().replace("Value error, ", "")
+        ctx = getattr(original, "ctx", None)
+        if ctx is not None:
+            text = f"{text.rstrip('.')} (see `{ctx.command_path} -h`)"
+        super().__init__(text)
+        self.exit_code = original.exit_code
+
+    def show(self, file: Any = None) -> None:
+        print_error(self.format_message())
+
+
+class OneLineGroup(TyperGroup):
+    """Typer's group, with its (and its subcommands') usage errors turned into :class:`OneLineUsageError`."""
+
+    def make_context(self, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return super().make_context(*args, **kwargs)
+        except OneLineUsageError:
+            raise
+        except ClickException as exc:
+            raise OneLineUsageError(exc) from exc
+
+    def invoke(self, ctx: Any) -> Any:
+        try:
+            return super().invoke(ctx)
+        except OneLineUsageError:
+            raise
+        except ClickException as exc:
+            raise OneLineUsageError(exc) from exc
+
+
+# The conventions of the three commands (builders, slotmim-train, slotmim-eval): -h and --help, typer's shell
+# completion (--install-completion), and plain help text: typer's rich mode would read "[dedup]" or
+# "[default: 1000]" in a help string as markup and drop it, and would print a <bool> placeholder after flags.
+CONVENTIONS: dict[str, Any] = {
+    "add_completion": True,
+    "pretty_exceptions_enable": False,
+    "rich_markup_mode": None,
+    "context_settings": {"help_option_names": ["-h", "--help"]},
+    "cls": OneLineGroup,
+}
+
+
 class App(typer.Typer):
-    """``typer.Typer`` that sets up logging and turns any :class:`UserError` into one line and exit code 2."""
+    """``typer.Typer`` with the shared :data:`CONVENTIONS` (a sub-app passes ``add_completion=False``) that
+    sets up logging and turns any :class:`UserError` into one line and exit code 2."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        for key, value in CONVENTIONS.items():
+            kwargs.setdefault(key, value)
+        super().__init__(**kwargs)
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         setup_logging()

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 import typer
@@ -33,11 +33,12 @@ from evals.cli_common import (
     split_list,
 )
 from evals.errors import EvalInputError
+from slotmim_data.cli import App
 
 log = logging.getLogger(__name__)
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
-                  help="Behaviour cloning with attentive probing on simulated robot tasks (docs/manipulation.md).")
+app = App(add_completion=False,
+          help="Behaviour cloning with attentive probing on simulated robot tasks (docs/manipulation.md).")
 
 
 @app.callback(invoke_without_command=True)
@@ -47,11 +48,11 @@ def manipulation_command(
     encoder: Optional[str] = typer.Option(None, "--encoder", "-e",
                                           help="encoder spec (see `slotmim-eval encoders`) [default: the preset's]"),
     preset: str = typer.Option("paper", help="paper | cpu-smoke | a preset .toml (evals/presets/manipulation-*.toml)"),
-    suite: Optional[str] = typer.Option(None, help="metaworld | kitchen | all: the suites evaluated "
+    suite: Optional[Literal["metaworld", "kitchen", "all"]] = typer.Option(None, help="the suites evaluated "
                                         "[default: the preset's, all]"),
     catalog: Optional[list[Path]] = typer.Option(
-        None, help="demo catalog folder(s), repeatable [default: each suite's demos_catalogs entry of the preset "
-        "under $SLOTMIM_CATALOGS or ./catalogs, built on first use]"),
+        None, metavar="DIR", help="demo catalog folder(s), repeatable [default: each suite's demos_catalogs entry "
+        "of the preset under $SLOTMIM_CATALOGS or ./catalogs, built on first use]"),
     tasks: Optional[str] = typer.Option(None, help="comma-separated task subset, e.g. hammer-v3,door-open-v3"),
     demos_per_task: Optional[int] = typer.Option(None, min=1),
     steps: Optional[int] = typer.Option(None, min=1, help="behaviour-cloning steps per run"),
@@ -62,9 +63,9 @@ def manipulation_command(
     seeds: Optional[str] = typer.Option(None, help="comma-separated policy seeds, e.g. 0,1,2"),
     success_rule: Optional[str] = typer.Option(None, help="hu (the task's hu2023pre rule) | any | final | "
                                                "more_than_N (headline number; all are stored)"),
-    pool_head: Optional[str] = typer.Option(None, help="map (Voltron's MAP block) | mha (one query, "
+    pool_head: Optional[Literal["map", "mha"]] = typer.Option(None, help="map (Voltron's MAP block) | mha (one query, "
                                             "nn.MultiheadAttention)"),
-    mlp: Optional[str] = typer.Option(None, help="hu (LayerNorm, tanh, orthogonal init) | plain"),
+    mlp: Optional[Literal["hu", "plain"]] = typer.Option(None, help="hu (LayerNorm, tanh, orthogonal init) | plain"),
     img_size: Optional[int] = typer.Option(None, min=16, help="encoder input size (frames are resized to it)"),
     workers: int = typer.Option(0, min=0, help="rollout worker processes [0: one per core]"),
     envs_per_worker: int = typer.Option(0, min=0, help="environments per worker [0: enough for one wave]"),
@@ -195,7 +196,7 @@ def robot_objectness_command(
 @app.command("experts")
 @friendly
 def experts_command(
-    suite: str = typer.Option("all", help="metaworld | kitchen | all"),
+    suite: Literal["metaworld", "kitchen", "all"] = typer.Option("all", help="the suites whose experts run"),
     tasks: Optional[str] = typer.Option(None, help="comma-separated task subset [default: every task of the suites]"),
     episodes: int = typer.Option(50, min=1, help="evaluation episodes per task"),
     eval_seed: int = typer.Option(0, help="seed of the evaluation-episode stream (the presets' eval_seed)"),
