@@ -72,11 +72,14 @@ class Reporter:
 
 # ------------------------------------------------------------------------------------------ readers
 
-def resolve_data_root(recipe: Recipe, data_root: Path) -> Path:
+def resolve_data_root(recipe: Recipe, data_root: Path, rep: Reporter | None = None) -> Path:
     root = Path(data_root) / recipe.data_subdir if recipe.data_subdir else Path(data_root)
     if recipe.name == "demo" and not root.exists():
-        from .sample_data import write_sample_tree
-        write_sample_tree(root)
+        from .sample_data import SAMPLE_IMAGES, write_sample_tree
+        rep = rep or Reporter()
+        rep.phase(f"writing the sample raw tree to {root}", total=SAMPLE_IMAGES)
+        write_sample_tree(root, on_image=rep.advance)
+        rep.done()
     if not root.is_dir() and not _simulated_only(recipe):
         raise BuildError(f"data root {root} does not exist; pass --data-root DIR or set SLOTMIM_DATA "
                          "(see datasets/README.md for the layouts)")
@@ -143,7 +146,7 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
         raise BuildError(f"--engine {opts.engine!r}: expected local or ray")
     if opts.ray_address and opts.engine != "ray":
         raise BuildError(f"--ray-address {opts.ray_address} needs --engine ray")
-    root = resolve_data_root(recipe, opts.data_root)
+    root = resolve_data_root(recipe, opts.data_root, rep)
 
     # Plan: enumerate + sample + same-file merge + --size cut.
     rep.phase("listing records")

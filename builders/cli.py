@@ -27,10 +27,11 @@ from rich.text import Text
 
 from slotmim_data.catalogs import catalogs_root, data_root, inside
 from slotmim_data.cli import App
+from slotmim_data.log import ProgressLines
 
 app = App(no_args_is_help=True,
           help="Build, query and check pre-training datasets (Parquet catalogs + webdataset shards).")
-console = Console(stderr=True)
+console = Console(stderr=True, soft_wrap=True)  # messages stay whole lines in a log file or a pipe
 out_console = Console()
 
 
@@ -84,6 +85,41 @@ class RichReporter:
         self.progress.console.print(text)
 
 
+class PlainReporter:
+    """The build's progress as plain lines (stderr is not a terminal): one line every
+    $SLOTMIM_PROGRESS_EVERY seconds (10) per phase with count, rate and ETA, and a final line per phase."""
+
+    def __init__(self):
+        self.current: ProgressLines | None = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.done()
+
+    def phase(self, name, total=None):
+        self.done()
+        self.current = ProgressLines(name, total)
+
+    def advance(self, n):
+        if self.current is not None and n:
+            self.current.advance(n)
+
+    def done(self):
+        if self.current is not None:
+            self.current.finish()
+            self.current = None
+
+    def message(self, text):
+        print(text, file=sys.stderr, flush=True)
+
+
+def reporter() -> RichReporter | PlainReporter:
+    """Rich bars at a terminal; plain lines (nothing cut to a width) in a log file, a pipe or CI."""
+    return RichReporter() if console.is_terminal else PlainReporter()
+
+
 def build_dir_for(name: str, out: Path) -> Path:
     path = Path(name)
     if (path / "build.json").is_file():
@@ -125,10 +161,12 @@ def list_cmd(data_root: Path = typer.Option(None, help="Raw-data root [env SLOTM
 @app.command("sample-data")
 def sample_data_cmd(directory: Path = typer.Argument(..., help="Folder to create (must be new or empty)")):
     """Write the embedded sample raw tree (ImageNet, COCO and VOC layouts), generated procedurally."""
-    from .sample_data import write_sample_tree
+    from .sample_data import SAMPLE_IMAGES, write_sample_tree
     try:
-        with console.status(f"writing the sample tree to {directory}"):
-            counts = write_sample_tree(directory)
+        with reporter() as rep:
+            rep.phase(f"writing the sample tree to {directory}", total=SAMPLE_IMAGES)
+            counts = write_sample_tree(directory, on_image=rep.advance)
+            rep.done()
     except FileExistsError as exc:
         fail(str(exc))
     console.print(f"wrote {sum(counts.values())} images to {directory}: "
@@ -177,7 +215,7 @@ def build(
                         check_leakage=check_leakage, decontaminate=decontaminate, near_duplicates=near_dups,
                         near_max_distance=near_dup_distance, engine=engine, ray_address=ray_address)
     try:
-        with RichReporter() as rep:
+        with reporter() as rep:
             info = run_build(opts, rep)
     except BuildError as exc:
         fail(str(exc))
@@ -377,7 +415,7 @@ def verify(
         total, shards = int(info["images"]), len(info["shards"])
     except (OSError, ValueError, KeyError, TypeError):
         total, shards = None, 0  # verify() reports what is wrong with it
-    with RichReporter() as rep:
+    with reporter() as rep:
         rep.phase(f"verifying {shards} shards", total=total)
         problems = run_verify(d, rep.advance)
         rep.done()

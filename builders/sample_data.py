@@ -22,6 +22,7 @@ import json
 import math
 import os
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,6 +39,7 @@ SHAPES = ("ellipse", "rectangle", "triangle", "star", "hexagon", "cross", "diamo
 IMAGENET_WNIDS = ("n01440764", "n01530575", "n01843383", "n02085620", "n02123045", "n02504458",
                   "n03085013", "n03417042", "n03954731", "n04254680")
 SAMPLE_SEED = 20250611
+SAMPLE_IMAGES = len(IMAGENET_WNIDS) * (20 + 5) + (100 + 30 + 60) + 60  # write_imagenet + write_coco + write_voc
 
 
 def class_colour(class_index: int) -> np.ndarray:
@@ -175,7 +177,12 @@ def _polygon_annotation(obj: SceneObject, ann_id: int, image_id: int) -> dict:
             "area": float(obj.mask.sum()), "bbox": [x0, y0, x1 - x0, y1 - y0], "iscrowd": 0}
 
 
-def write_imagenet(root: Path, rng: np.random.Generator, train_per_class: int = 20, val_per_class: int = 5) -> int:
+def _tick(n: int) -> None:
+    """The default per-image progress hook: nothing."""
+
+
+def write_imagenet(root: Path, rng: np.random.Generator, train_per_class: int = 20, val_per_class: int = 5,
+                   on_image: Callable[[int], None] = _tick) -> int:
     n = 0
     val_counter = 1
     for ci, wnid in enumerate(IMAGENET_WNIDS):
@@ -203,10 +210,12 @@ def write_imagenet(root: Path, rng: np.random.Generator, train_per_class: int = 
                 else:
                     path.write_bytes(_jpeg(arr))
                 n += 1
+                on_image(1)
     return n
 
 
-def write_coco(root: Path, rng: np.random.Generator, counts: dict[str, int] | None = None) -> int:
+def write_coco(root: Path, rng: np.random.Generator, counts: dict[str, int] | None = None,
+               on_image: Callable[[int], None] = _tick) -> int:
     counts = counts or {"train2017": 100, "val2017": 30, "unlabeled2017": 60}
     categories = [{"id": i + 1, "name": c, "supercategory": "sample"} for i, c in enumerate(VOC_CLASSES)]
     (root / "coco" / "annotations").mkdir(parents=True, exist_ok=True)
@@ -234,6 +243,7 @@ def write_coco(root: Path, rng: np.random.Generator, counts: dict[str, int] | No
                 if obj.mask.any():
                     annotations.append(_polygon_annotation(obj, len(annotations) + 1 + image_id * 100, image_id))
             n += 1
+            on_image(1)
         if split != "unlabeled2017":
             doc = {"info": {"description": "slotmim-data procedural COCO-format sample", "version": "1.0",
                             "year": 2017}, "licenses": [{"id": 1, "name": "CC0", "url": ""}],
@@ -242,7 +252,8 @@ def write_coco(root: Path, rng: np.random.Generator, counts: dict[str, int] | No
     return n
 
 
-def write_voc(root: Path, rng: np.random.Generator, count: int = 60, val_count: int = 40) -> int:
+def write_voc(root: Path, rng: np.random.Generator, count: int = 60, val_count: int = 40,
+              on_image: Callable[[int], None] = _tick) -> int:
     base = root / "voc" / "VOCdevkit" / "VOC2012"
     for sub in ("JPEGImages", "SegmentationClass", "SegmentationObject", "ImageSets/Segmentation"):
         (base / sub).mkdir(parents=True, exist_ok=True)
@@ -256,6 +267,7 @@ def write_voc(root: Path, rng: np.random.Generator, count: int = 60, val_count: 
         _palette_png(cls_map, base / "SegmentationClass" / f"{name}.png")
         _palette_png(inst_map, base / "SegmentationObject" / f"{name}.png")
         names.append(name)
+        on_image(1)
     seg = base / "ImageSets" / "Segmentation"
     (seg / "val.txt").write_text("\n".join(names[:val_count]) + "\n")
     (seg / "train.txt").write_text("\n".join(names[val_count:]) + "\n")
@@ -263,8 +275,9 @@ def write_voc(root: Path, rng: np.random.Generator, count: int = 60, val_count: 
     return count
 
 
-def write_sample_tree(root: Path, seed: int = SAMPLE_SEED) -> dict[str, int]:
-    """Write the whole sample tree under `root` (atomically: built in a temporary folder, then renamed)."""
+def write_sample_tree(root: Path, seed: int = SAMPLE_SEED, on_image: Callable[[int], None] = _tick) -> dict[str, int]:
+    """Write the whole sample tree under `root` (atomically: built in a temporary folder, then renamed);
+    `on_image(1)` after each of its SAMPLE_IMAGES images (progress)."""
     root = Path(root)
     if root.exists() and any(root.iterdir()):
         raise FileExistsError(f"{root} exists and is not empty; choose an empty or new folder")
@@ -273,9 +286,9 @@ def write_sample_tree(root: Path, seed: int = SAMPLE_SEED) -> dict[str, int]:
     tmp.mkdir(parents=True)
     try:
         counts = {
-            "imagenet": write_imagenet(tmp, np.random.default_rng([seed, 1])),
-            "coco": write_coco(tmp, np.random.default_rng([seed, 2])),
-            "voc": write_voc(tmp, np.random.default_rng([seed, 3])),
+            "imagenet": write_imagenet(tmp, np.random.default_rng([seed, 1]), on_image=on_image),
+            "coco": write_coco(tmp, np.random.default_rng([seed, 2]), on_image=on_image),
+            "voc": write_voc(tmp, np.random.default_rng([seed, 3]), on_image=on_image),
         }
         (tmp / "SAMPLE.json").write_text(json.dumps({"generator": "builders.sample_data", "seed": seed,
                                                      "images": counts}, indent=1))

@@ -21,6 +21,7 @@ from rich.console import Console
 
 from evals.errors import EvalInputError
 from slotmim_data.errors import UserError
+from slotmim_data.log import ProgressLines
 
 console = Console(stderr=True)
 
@@ -136,16 +137,20 @@ def split_list(text: Optional[str], cast=str) -> Optional[list]:
 
 
 class Progress:
-    """Small rich progress bar on stderr (silent when stderr is not a terminal)."""
+    """Progress of a command's phases on stderr, with an ETA: a rich bar per phase at a terminal; plain lines
+    (:class:`slotmim_data.log.ProgressLines`: one every $SLOTMIM_PROGRESS_EVERY seconds, 10 by default, and a
+    final one per phase) when stderr is not a terminal."""
 
-    def __init__(self, enabled: Optional[bool] = None) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+    def __init__(self, terminal: Optional[bool] = None) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
         from rich.progress import Progress as RichProgress
 
-        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.terminal = sys.stderr.isatty() if terminal is None else terminal
         self.bar = RichProgress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                TimeElapsedColumn(), console=console, transient=True, disable=not self.enabled)
+                                TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console,
+                                transient=True, disable=not self.terminal)
         self.tasks: dict[str, int] = {}
+        self.lines: dict[str, ProgressLines] = {}
 
     def __enter__(self) -> "Progress":
         self.bar.start()
@@ -153,9 +158,19 @@ class Progress:
 
     def __exit__(self, *exc) -> None:
         self.bar.stop()
+        for line in self.lines.values():
+            line.finish()
 
-    def callback(self, name: str) -> Callable[[int, int], None]:
+    def callback(self, name: str, unit: str = "img") -> Callable[[int, int], None]:
+        """``update(done, total)`` for the phase ``name``."""
+
         def update(done: int, total: int) -> None:
+            if not self.terminal:
+                line = self.lines.setdefault(name, ProgressLines(name, total, unit=unit))
+                line.update(done, total)
+                if total and done >= total:
+                    line.finish()
+                return
             if name not in self.tasks:
                 self.tasks[name] = self.bar.add_task(name, total=total)
             self.bar.update(self.tasks[name], completed=done)

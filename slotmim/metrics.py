@@ -12,6 +12,8 @@ from typing import Any
 
 import torch
 
+from slotmim_data.log import clock
+
 
 def memory_gb(device: torch.device) -> float:
     if device.type == "cuda":
@@ -45,6 +47,7 @@ class MetricsLog:
         self.enabled = enabled
         self.log_every = log_every
         self.total_steps = total_steps
+        self.start_step, self.started = start_step, time.perf_counter()  # the ETA of plain lines
         self._tb = None
         self._file = None
         self._progress = None
@@ -82,7 +85,11 @@ class MetricsLog:
         if self._progress is not None:
             self._progress.update(self._task, completed=step, info=info)
         elif step % self.log_every == 0 or step == self.total_steps:
-            print(f"step {step}/{self.total_steps}  {info}  lr {record['lr']:.2e}", flush=True)
+            elapsed = time.perf_counter() - self.started
+            done = step - self.start_step
+            eta = clock(elapsed / done * (self.total_steps - step)) if done > 0 else "-"
+            print(f"step {step}/{self.total_steps}  {info}  lr {record['lr']:.2e}  elapsed {clock(elapsed)}  "
+                  f"ETA {eta}", flush=True)
 
     def message(self, text: str) -> None:
         if not self.enabled:

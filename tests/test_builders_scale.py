@@ -77,5 +77,6 @@ def test_engine_options_are_checked_before_anything_is_written(sample_root, tmp_
     assert bad.returncode == 2 and "--ray-address auto needs --engine ray" in bad.stderr
     bad = run_cli("build", "demo", "--data-root", str(sample_root), "--out", str(out), "--engine", "spark",
                   check=False)
-    assert bad.returncode == 2 and "--engine 'spark': expected local or ray" in bad.stderr
+    assert bad.returncode == 2 and len(bad.stderr.splitlines()) == 1
+    assert "Invalid value for '--engine': 'spark' is not one of 'local', 'serial', 'processes', 'ray'" in bad.stderr
     assert not out.exists()

@@ -151,7 +151,8 @@ def test_knn_cli_pool_and_unseen_labels(toy, tmp_path):
     runner = CliRunner()
     result = runner.invoke(app, ["knn", "-e", "timm:vit_tiny_patch16_224", "--train", str(toy), "--test", str(toy),
                                  "--pool", "max", "--out", str(tmp_path / "x.json")])
-    assert result.exit_code == 2 and result.output.strip() == "error: --pool 'max': expected cls or mean"
+    assert result.exit_code == 2 and len(result.output.strip().splitlines()) == 1  # CliRunner's program is "root"
+    assert result.output.startswith("error: Invalid value for '--pool': 'max' is not one of 'mean', 'cls' (see `")
     for flag, value, message in (
             ("--k", "0", "error: --k must be a positive integer, got 0"),
             ("--temperature", "0", "error: --temperature must be a finite number above 0, got 0.0")):

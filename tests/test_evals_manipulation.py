@@ -285,7 +285,7 @@ def test_suite_option_and_experts_command(tmp_path):
     from slotmim_data.robots import SUITES, available_suites
 
     bad = CliRunner().invoke(app, ["manipulation", "--preset", "cpu-smoke", "--suite", "lab", "--out", str(tmp_path)])
-    assert bad.exit_code == 2 and "suite 'lab'" in bad.output
+    assert bad.exit_code == 2 and "'--suite': 'lab' is not one of 'metaworld', 'kitchen', 'all'" in bad.output
     for name in SUITES:
         if name not in available_suites():  # a suite not installed (or not a suite yet): one line, exit 2
             result = CliRunner().invoke(app, ["manipulation", "--preset", "cpu-smoke", "--suite", name,

@@ -239,8 +239,11 @@ def result_path(out_dir: Path, encoder_slug: str, task: str, seed: int) -> Path:
 def evaluate_manipulation(encoder: Encoder, demo_sets: dict[str, DemoSet], config: ManipulationConfig,
                           out_dir: Path, encoder_slug: str, *, method: str, pretrain_dataset: str,
                           cache_dir: Optional[Path] = None, workers: int = 0, envs_per_worker: int = 0,
-                          progress: Optional[Callable[[str], Callable[[int, int], None]]] = None) -> dict:
-    """Every (task, seed) of ``config``; writes one result JSON each. Returns the summary (mean over tasks)."""
+                          progress: Optional[Callable[..., Callable[[int, int], None]]] = None) -> dict:
+    """Every (task, seed) of ``config``; writes one result JSON each. Returns the summary (mean over tasks).
+
+    ``progress(name, unit)`` gives an ``update(done, total)`` per phase: each task's tokens, and the
+    (task, seed) runs, whose ETA is the command's."""
     from evals.results import write_result
 
     config.validate()
@@ -248,10 +251,14 @@ def evaluate_manipulation(encoder: Encoder, demo_sets: dict[str, DemoSet], confi
     per_seed: dict[int, dict[str, float]] = {s: {} for s in config.seeds}
     files, experts, timings = [], {}, {}
     total_start = time.perf_counter()
+    runs_total, runs_done = len(demo_sets) * len(config.seeds), 0
+    runs_progress = progress("behaviour-cloning runs (task x seed)", "run") if progress else None
+    if runs_progress is not None:
+        runs_progress(0, runs_total)
     for task, demos in demo_sets.items():
         t0 = time.perf_counter()
         tokens, cache_info = demo_tokens(encoder, demos, cache_dir, amp=config.amp,
-                                         progress=progress(f"tokens {task}") if progress else None)
+                                         progress=progress(f"tokens {task}", "frame") if progress else None)
         tokens = tokens.to(device)
         features_s = time.perf_counter() - t0
         num_workers = min(workers or default_workers(), config.eval_episodes)
@@ -281,6 +288,9 @@ def evaluate_manipulation(encoder: Encoder, demo_sets: dict[str, DemoSet], confi
                              "rollout_workers": pool.num_workers, "envs_per_worker": pool.envs_per_worker,
                              "pool_start_s": round(pool_start_s, 2), "num_frames": run.num_frames})
                 files.append(str(path))
+                runs_done += 1
+                if runs_progress is not None:
+                    runs_progress(runs_done, runs_total)
                 log.info(f"{task} seed {seed}: best {run.best_success_rate:.1f}% at step {run.best_step} "
                     f"({rule.name}), last {run.last_success_rate:.1f}% -> {path}")
             timings[task] = {"features_s": round(features_s, 2), **{k: round(v, 2) for k, v in pool.stats.items()}}
