@@ -86,6 +86,15 @@ def resolve_data_root(recipe: Recipe, data_root: Path, rep: Reporter | None = No
     return root
 
 
+def _dedup_params(cfg: content.DedupConfig) -> dict:
+    """The [dedup] settings in the plan digest; `exact_within_source` only when set, so that the digest of
+    a build made before the option existed (and of any build that leaves it off) stays the same."""
+    params = asdict(cfg)
+    if not cfg.exact_within_source:
+        params.pop("exact_within_source")
+    return params
+
+
 def _simulated_only(recipe: Recipe) -> bool:
     """Recipes whose sources generate their data (e.g. metaworld renders) build without a data root."""
     try:
@@ -199,8 +208,10 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
     plan.seal({"recipe": recipe.name, "recipe_file": Path(recipe.path).name, "seed": opts.seed,
                "size": opts.size, "max_side": opts.max_side, "quality": opts.quality,
                "decode_check": opts.decode_check, "shard_size_mb": shard_size_mb, "data_root": str(root.resolve()),
-               "builders_version": __version__, "dedup": asdict(dedup_cfg),
-               "check_leakage": opts.check_leakage, "decontaminate": opts.decontaminate})
+               "builders_version": __version__, "dedup": _dedup_params(dedup_cfg),
+               "check_leakage": opts.check_leakage, "decontaminate": opts.decontaminate,
+               # shards whose JSON members carry every key (nulls too): shards of older builds are not reused
+               "sidecar": "all-keys"})
 
     if out_dir != final_dir and _plan_digest(final_dir) == plan.digest:
         shutil.rmtree(out_dir, ignore_errors=True)  # the finished build is this very plan: refresh it in place

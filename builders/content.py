@@ -19,10 +19,13 @@ sources, and evaluation leakage. Each reported per source in build.json
   exactly on at least one block). Pairs go to `near_duplicates.parquet`; only "remove" drops the
   later-ranked image of each cross-source pair.
 
-Within one source nothing is removed (ImageNet's own duplicates belong to ImageNet); exact pairs inside
-a source are counted. Between two records of different sources the one with the lower sampling rank is
-kept. Because that decision depends only on lower-ranked records, and `--size N` keeps the N lowest
-ranks, a smaller build stays a subset of a larger one after dedup.
+Within one source nothing is removed by default (ImageNet's own duplicates belong to ImageNet); exact pairs
+inside a source are counted (`same_source_pairs_kept`). `[dedup] exact_within_source = true` removes them
+too: the later-ranked copy of a byte-identical (or, with `exact = "pixels"`, pixel-identical) pair inside one
+source goes to duplicates.parquet like a cross-source copy (`same_source_removed` in build.json).
+Between two records of different sources the one with the lower sampling rank is kept. Because that
+decision depends only on lower-ranked records, and `--size N` keeps the N lowest ranks, a smaller build
+stays a subset of a larger one after dedup.
 
 **Evaluation leakage.** The evaluation sets looked for under the data root (those present are checked):
 
@@ -60,7 +63,7 @@ from .sampling import gc_paused
 
 EXACT_KINDS = ("bytes", "pixels", "off")
 NEAR_MODES = ("off", "report", "remove")
-CONFIG_KEYS = ("same_file", "exact", "near_duplicates", "near_max_distance")
+CONFIG_KEYS = ("same_file", "exact", "exact_within_source", "near_duplicates", "near_max_distance")
 LEAKAGE_HASH_NAME = "sha256 of the original file bytes"
 
 
@@ -72,6 +75,7 @@ class DedupError(ValueError):
 class DedupConfig:
     same_file: bool = True
     exact: str = "off"
+    exact_within_source: bool = False  # also remove exact copies inside one source (default: count them)
     near_duplicates: str = "off"
     near_max_distance: int = 3
 
@@ -82,6 +86,7 @@ class DedupConfig:
         if unknown:
             raise DedupError(f"[dedup] has unknown key {unknown[0]!r}; known: {', '.join(CONFIG_KEYS)}")
         cfg = cls(same_file=bool(table.get("same_file", True)), exact=table.get("exact", "off"),
+                  exact_within_source=bool(table.get("exact_within_source", False)),
                   near_duplicates=near or table.get("near_duplicates", "off"),
                   near_max_distance=int(near_max_distance if near_max_distance is not None
                                         else table.get("near_max_distance", 3)))
@@ -89,6 +94,8 @@ class DedupConfig:
             raise DedupError(f"[dedup] exact = {cfg.exact!r}; expected one of {', '.join(EXACT_KINDS)}")
         if cfg.near_duplicates not in NEAR_MODES:
             raise DedupError(f"near duplicates {cfg.near_duplicates!r}; expected one of {', '.join(NEAR_MODES)}")
+        if cfg.exact_within_source and cfg.exact == "off":
+            raise DedupError('[dedup] exact_within_source = true needs exact = "bytes" or "pixels"')
         if not 0 <= cfg.near_max_distance <= 16:
             raise DedupError(f"near-duplicate distance {cfg.near_max_distance}; expected 0..16 bits of 64")
         return cfg
@@ -96,8 +103,9 @@ class DedupConfig:
 
 # ------------------------------------------------------------------------------------ exact and near
 
-def exact_duplicates(records: list[Record], keys) -> tuple[list[dict], int]:
-    """Cross-source removals (later rank removed) and the number of same-source exact pairs."""
+def exact_duplicates(records: list[Record], keys, within_source: bool = False) -> tuple[list[dict], int]:
+    """Removals (the later rank of each copy; inside one source only with `within_source`) and the number of
+    same-source exact pairs (removed or kept)."""
     first: dict[bytes, Record] = {}
     removed, within = [], 0
     for rec in records:  # rank order
@@ -109,6 +117,8 @@ def exact_duplicates(records: list[Record], keys) -> tuple[list[dict], int]:
             continue
         if kept.source == rec.source:
             within += 1
+            if within_source:
+                removed.append(duplicate_row(rec, kept, "exact"))
         else:
             removed.append(duplicate_row(rec, kept, "exact"))
     return removed, within
@@ -301,8 +311,12 @@ def check(plan: Plan, cfg: DedupConfig, *, out_dir: Path, eval_cache: Path | Non
 
     if cfg.exact != "off":
         exact, within = exact_duplicates(plan.records, hashing.column(
-            hashes, "sha256" if cfg.exact == "bytes" else "pixels_sha256"))
-        info["dedup"]["exact"].update(removed=len(exact), same_source_pairs_kept=within)
+            hashes, "sha256" if cfg.exact == "bytes" else "pixels_sha256"), cfg.exact_within_source)
+        if cfg.exact_within_source:
+            info["dedup"]["exact"].update(removed=len(exact), within_source=True, same_source_removed=within,
+                                          same_source_pairs_kept=0)
+        else:
+            info["dedup"]["exact"].update(removed=len(exact), same_source_pairs_kept=within)
         plan.drop(exact)
 
     leak_rows: list[dict] = []

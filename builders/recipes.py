@@ -113,7 +113,7 @@ def _relative_subdir(value: Any) -> str:
 
 
 COMPONENT_SPEC = {"source": str, "splits": [str], "count": _positive_count, "options": dict}
-DEDUP_SPEC = {"same_file": bool, "exact": _one_of("off", "bytes", "pixels"),
+DEDUP_SPEC = {"same_file": bool, "exact": _one_of("off", "bytes", "pixels"), "exact_within_source": bool,
               "near_duplicates": _one_of("off", "report", "remove"), "near_max_distance": int}
 DEFAULTS_SPEC = {"shard_size_mb": _shard_size}  # the build options a recipe may default (flags override)
 RECIPE_SPEC = {"name": _safe_name, "description": str, "type": str, "provenance": str,

@@ -309,9 +309,10 @@ def run_shard(task: ShardTask) -> ShardResult:
                 row.update(orig_width=stored.orig_width, orig_height=stored.orig_height,
                            width=stored.width, height=stored.height,
                            sha256=hashlib.sha256(stored.data).hexdigest())
-                sidecar = {k: v for k, v in row.items() if v is not None and k != "meta"}
-                if rec.meta:
-                    sidecar["meta"] = rec.meta
+                # Every key in every sample, null where a source has no value: readers that infer one schema
+                # from the first samples (Hugging Face `datasets`) then keep num_objects and meta for all rows.
+                sidecar = {k: v for k, v in row.items() if k != "meta"}
+                sidecar["meta"] = rec.meta or None
                 side = json.dumps(sidecar, sort_keys=True).encode()
                 row.update(shard=task.name, key=key, size=len(stored.data))
                 if spool is not None:
