@@ -90,7 +90,8 @@ class ProgressLines:
         self.done_count = done
         if total is not None:
             self.total = total
-        if self.now() - self.last >= self.every:
+        reached = bool(self.total) and done >= self.total  # the final line follows: no "100%" line before it
+        if not reached and self.now() - self.last >= self.every:
             self._emit(final=False)
 
     def advance(self, n: int) -> None:
