@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import difflib
 import pathlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -419,7 +420,7 @@ def load_encoder(
     if not isinstance(spec, str) or ":" not in spec:
         raise EvalInputError(
             f"bad encoder spec {spec!r}; expected one of {', '.join(k + ':...' for k in ENCODER_KINDS)} "
-            "(e.g. timm:vit_small_patch16_224 or slotmim:runs/x/checkpoint.pth)"
+            "(e.g. timm:vit_small_patch16_224 or slotmim:runs/x/checkpoints/last.pt)"
         )
     if isinstance(img_size, bool) or not isinstance(img_size, int) or img_size < 1:
         raise EvalInputError(f"img_size must be a positive number of pixels, got {img_size!r}")
@@ -444,8 +445,11 @@ def _create_timm(arch: str, img_size: int, seed: int, spec: str) -> nn.Module:
     import timm
 
     if not timm.is_model(arch):
-        close = timm.list_models(f"*{arch.split('_')[0]}*")[:5]
-        hint = f" (similar: {', '.join(close)})" if close else ""
+        # The closest names of the same family (vit_nosuch -> vit_*, not convit_*), else of all of timm.
+        names = timm.list_models()
+        family = [n for n in names if n.startswith(arch.split("_")[0] + "_")] or names
+        close = difflib.get_close_matches(arch, family, n=5, cutoff=0.0 if family is not names else 0.6)
+        hint = f" (did you mean {', '.join(close)}?)" if close else ""
         raise EvalInputError(f"bad encoder spec {spec!r}: timm has no architecture {arch!r}{hint}")
     kwargs = {"pretrained": False, "num_classes": 0}
     # Random init must be reproducible: fork the global RNG so callers' streams are untouched.
