@@ -286,3 +286,34 @@ def test_exact_within_source_needs_an_exact_hash(sample_root, tmp_path):
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
     assert 'exact_within_source = true needs exact = "bytes" or "pixels"' in proc.stderr
     assert not (tmp_path / "o" / "inet-copies").exists()
+
+
+def test_training_log_first_line_states_the_threads(tiny_catalog, tmp_path):
+    """A real 2-step run without OMP_NUM_THREADS: the auto choice (cores less one per loader worker) is in
+    the log's first line and is what torch ran with; the user's OMP_NUM_THREADS is kept and named."""
+    from test_slotmim_fixtures import TINY
+
+    from slotmim.train import available_cores
+
+    env = {"OMP_NUM_THREADS": None, "MKL_NUM_THREADS": "1"}
+    args = ["--catalog", str(tiny_catalog), *TINY, "--max-steps", "2", "--batch-size", "8",
+            "--set", "train.num_workers=1"]
+    proc = run_cli(*args, "--out", str(tmp_path / "auto"), tool="slotmim-train", env=env)
+    cores = available_cores()
+    threads = max(1, cores - 1)
+    first = proc.stdout.splitlines()[0]
+    assert first.endswith(f", {threads} intra-op thread{'s' if threads > 1 else ''} + 1 loader worker on {cores} "
+                          f"core{'s' if cores > 1 else ''} (auto)"), first
+    assert re.search(r"^step 2/2 .* elapsed \d:\d\d:\d\d  ETA \d:\d\d:\d\d$", proc.stdout, re.M), proc.stdout
+    proc = run_cli(*args, "--out", str(tmp_path / "omp"), tool="slotmim-train", env={"OMP_NUM_THREADS": "1"})
+    assert proc.stdout.splitlines()[0].endswith(" 1 intra-op thread + 1 loader worker on "
+                                                f"{cores} core{'s' if cores > 1 else ''} (OMP_NUM_THREADS)")
+
+
+def test_unknown_timm_architecture_suggests_its_own_family(demo_build):
+    proc = run_cli("kbar", "-e", "timm:vit_smal_patch16_224", "--catalog", str(demo_build), tool="slotmim-eval",
+                   check=False)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert "(did you mean vit_small_patch16_224, " in proc.stderr
+    proc = run_cli("kbar", "-e", "timm:vit_nosuch", "--catalog", str(demo_build), tool="slotmim-eval", check=False)
+    assert proc.returncode == 2 and "(did you mean vit_" in proc.stderr and "convit" not in proc.stderr
