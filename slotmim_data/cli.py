@@ -12,6 +12,13 @@ try:  # recent typer carries its own copy of click
     from typer._click.exceptions import ClickException
 except ImportError:  # older typer runs on click itself
     from click.exceptions import ClickException
+try:  # click >= 8.2: a group called without arguments raises this to print its help
+    from typer._click.exceptions import NoArgsIsHelpError
+except ImportError:
+    try:
+        from click.exceptions import NoArgsIsHelpError
+    except ImportError:  # older click prints the help itself
+        NoArgsIsHelpError = ()  # type: ignore[assignment,misc]  # matches no exception
 
 from slotmim_data.errors import UserError
 from slotmim_data.log import setup_logging
@@ -61,7 +68,7 @@ class OneLineGroup(TyperGroup):
     def make_context(self, *args: Any, **kwargs: Any) -> Any:
         try:
             return super().make_context(*args, **kwargs)
-        except OneLineUsageError:
+        except (OneLineUsageError, NoArgsIsHelpError):  # the latter prints the help, as it should
             raise
         except ClickException as exc:
             raise OneLineUsageError(exc) from exc
@@ -69,7 +76,7 @@ class OneLineGroup(TyperGroup):
     def invoke(self, ctx: Any) -> Any:
         try:
             return super().invoke(ctx)
-        except OneLineUsageError:
+        except (OneLineUsageError, NoArgsIsHelpError):  # the latter prints the help, as it should
             raise
         except ClickException as exc:
             raise OneLineUsageError(exc) from exc

@@ -317,3 +317,10 @@ def test_unknown_timm_architecture_suggests_its_own_family(demo_build):
     assert "(did you mean vit_small_patch16_224, " in proc.stderr
     proc = run_cli("kbar", "-e", "timm:vit_nosuch", "--catalog", str(demo_build), tool="slotmim-eval", check=False)
     assert proc.returncode == 2 and "(did you mean vit_" in proc.stderr and "convit" not in proc.stderr
+
+
+@pytest.mark.parametrize("tool", ["builders", "slotmim-eval"])
+def test_no_arguments_prints_the_help_not_an_error(tool):
+    proc = run_cli(tool=tool, check=False)
+    assert proc.stderr.startswith(f"Usage: {tool} [OPTIONS] COMMAND") and "Commands:" in proc.stderr
+    assert "error:" not in proc.stderr
