@@ -304,10 +304,11 @@ def report_command(
     results: list[Path] = typer.Argument(
         None, help="result JSON files or folders searched recursively [default: runs/]"),
     out: Path = typer.Option(Path("runs/report"), help="folder for report.md, CSV tables and the scatter PNG"),
-    objectness_metric: str = typer.Option(
-        "jaccard_void_bug", help="x axis of the scatter: jaccard_void_bug (the reference formula, the paper's "
-        "Fig. 1b), jaccard (void-correct, ours), instance_jaccard"),
-    success_metric: str = typer.Option("success_rate", help="manipulation metric on the y axis"),
+    objectness_metric: Literal["jaccard_void_bug", "jaccard", "instance_jaccard", "instance_jaccard_void_bug"] = (
+        typer.Option("jaccard_void_bug", help="x axis of the scatter: jaccard_void_bug (the reference formula, the "
+                     "paper's Fig. 1b), jaccard (void-correct, ours), or their per-instance forms")),
+    success_metric: Literal["success_rate", "success_rate_last"] = typer.Option(
+        "success_rate", help="manipulation metric on the y axis (the best evaluation of each run, or the last)"),
 ) -> None:
     """Collect result JSONs into per-dataset tables (Markdown + CSV) and the objectness-vs-success scatter."""
     from evals.report import build_report
