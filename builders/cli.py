@@ -95,8 +95,9 @@ class PlainReporter:
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.done()
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:  # no "done" line for a phase an error or Ctrl-C cut short
+            self.done()
 
     def phase(self, name, total=None):
         self.done()

@@ -156,10 +156,11 @@ class Progress:
         self.bar.start()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type, *exc) -> None:
         self.bar.stop()
         for line in self.lines.values():
-            line.finish()
+            if exc_type is None:  # no "done" line for a phase an error cut short
+                line.finish()
 
     def callback(self, name: str, unit: str = "img") -> Callable[[int, int], None]:
         """``update(done, total)`` for the phase ``name``."""
