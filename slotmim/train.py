@@ -175,9 +175,11 @@ def train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool = False, st
           allow_other_catalog: bool = False) -> dict[str, Any]:
     """Train (or continue) a run in `out_dir`; returns a summary of the last step."""
     device = distributed.setup()
+    threads_before = torch.get_num_threads()  # train() sets its own (apply_threads); a caller gets theirs back
     try:
         return _train(cfg, catalog_arg, Path(out_dir), resume, stop_at, device, allow_other_catalog)
     finally:
+        torch.set_num_threads(threads_before)
         distributed.teardown()
 
 
