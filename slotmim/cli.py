@@ -1,6 +1,6 @@
 """`slotmim-train`: train from a catalog, export a teacher, list presets (typer, like `builders` and `slotmim-eval`).
 
-    slotmim-train --catalog PATH|RECIPE [--preset NAME] [--out DIR] [--epochs N | --max-steps N]
+    slotmim-train --catalog PATH|RECIPE [--preset NAME|PATH.toml] [--out DIR] [--epochs N | --max-steps N]
                   [--batch-size B] [--resume] [--stop-at STEP] [--set SECTION.KEY=VALUE ...]
     slotmim-train export CKPT OUT.safetensors
     slotmim-train presets
@@ -81,7 +81,9 @@ def train_command(
         None, "--catalog",
         help="catalog.parquet, its folder, or a recipe name under $SLOTMIM_CATALOGS (default ./catalogs)"),
     preset: Optional[str] = typer.Option(
-        None, "--preset", help="training preset (default: the paper's ViT-B/16 setting for the catalog's size)"),
+        None, "--preset", metavar="NAME|PATH.toml",
+        help="training preset: a name listed below or your own .toml (its base may name one of them) "
+             "(default: the paper's ViT-B/16 setting for the catalog's size)"),
     out: Optional[Path] = typer.Option(
         None, "--out",
         help="run folder for checkpoints, metrics.jsonl, tensorboard/ (default runs/<preset>-<catalog>)"),
