@@ -72,15 +72,27 @@ class Reporter:
 
 # ------------------------------------------------------------------------------------------ readers
 
-def resolve_data_root(recipe: Recipe, data_root: Path) -> Path:
+def resolve_data_root(recipe: Recipe, data_root: Path, rep: Reporter | None = None) -> Path:
     root = Path(data_root) / recipe.data_subdir if recipe.data_subdir else Path(data_root)
     if recipe.name == "demo" and not root.exists():
-        from .sample_data import write_sample_tree
-        write_sample_tree(root)
+        from .sample_data import SAMPLE_IMAGES, write_sample_tree
+        rep = rep or Reporter()
+        rep.phase(f"writing the sample raw tree to {root}", total=SAMPLE_IMAGES)
+        write_sample_tree(root, on_image=rep.advance)
+        rep.done()
     if not root.is_dir() and not _simulated_only(recipe):
         raise BuildError(f"data root {root} does not exist; pass --data-root DIR or set SLOTMIM_DATA "
                          "(see datasets/README.md for the layouts)")
     return root
+
+
+def _dedup_params(cfg: content.DedupConfig) -> dict:
+    """The [dedup] settings in the plan digest; `exact_within_source` only when set, so that the digest of
+    a build made before the option existed (and of any build that leaves it off) stays the same."""
+    params = asdict(cfg)
+    if not cfg.exact_within_source:
+        params.pop("exact_within_source")
+    return params
 
 
 def _simulated_only(recipe: Recipe) -> bool:
@@ -143,7 +155,7 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
         raise BuildError(f"--engine {opts.engine!r}: expected local or ray")
     if opts.ray_address and opts.engine != "ray":
         raise BuildError(f"--ray-address {opts.ray_address} needs --engine ray")
-    root = resolve_data_root(recipe, opts.data_root)
+    root = resolve_data_root(recipe, opts.data_root, rep)
 
     # Plan: enumerate + sample + same-file merge + --size cut.
     rep.phase("listing records")
@@ -196,8 +208,10 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
     plan.seal({"recipe": recipe.name, "recipe_file": Path(recipe.path).name, "seed": opts.seed,
                "size": opts.size, "max_side": opts.max_side, "quality": opts.quality,
                "decode_check": opts.decode_check, "shard_size_mb": shard_size_mb, "data_root": str(root.resolve()),
-               "builders_version": __version__, "dedup": asdict(dedup_cfg),
-               "check_leakage": opts.check_leakage, "decontaminate": opts.decontaminate})
+               "builders_version": __version__, "dedup": _dedup_params(dedup_cfg),
+               "check_leakage": opts.check_leakage, "decontaminate": opts.decontaminate,
+               # shards whose JSON members carry every key (nulls too): shards of older builds are not reused
+               "sidecar": "all-keys"})
 
     if out_dir != final_dir and _plan_digest(final_dir) == plan.digest:
         shutil.rmtree(out_dir, ignore_errors=True)  # the finished build is this very plan: refresh it in place

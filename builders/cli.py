@@ -8,7 +8,7 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import typer
 from rich.console import Console
@@ -28,10 +28,11 @@ from rich.text import Text
 
 from slotmim_data.catalogs import catalogs_root, data_root, inside
 from slotmim_data.cli import App
+from slotmim_data.log import ProgressLines
 
-app = App(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="Build, query and check pre-training datasets (Parquet catalogs + webdataset shards).")
-console = Console(stderr=True)
+app = App(no_args_is_help=True,
+          help="Build, query and check pre-training datasets (Parquet catalogs + webdataset shards).")
+console = Console(stderr=True, soft_wrap=True)  # messages stay whole lines in a log file or a pipe
 out_console = Console()
 
 
@@ -85,6 +86,42 @@ class RichReporter:
         self.progress.console.print(text)
 
 
+class PlainReporter:
+    """The build's progress as plain lines (stderr is not a terminal): one line every
+    $SLOTMIM_PROGRESS_EVERY seconds (10) per phase with count, rate and ETA, and a final line per phase."""
+
+    def __init__(self):
+        self.current: ProgressLines | None = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:  # no "done" line for a phase an error or Ctrl-C cut short
+            self.done()
+
+    def phase(self, name, total=None):
+        self.done()
+        self.current = ProgressLines(name, total)
+
+    def advance(self, n):
+        if self.current is not None and n:
+            self.current.advance(n)
+
+    def done(self):
+        if self.current is not None:
+            self.current.finish()
+            self.current = None
+
+    def message(self, text):
+        print(text, file=sys.stderr, flush=True)
+
+
+def reporter() -> RichReporter | PlainReporter:
+    """Rich bars at a terminal; plain lines (nothing cut to a width) in a log file, a pipe or CI."""
+    return RichReporter() if console.is_terminal else PlainReporter()
+
+
 def build_dir_for(name: str, out: Path) -> Path:
     path = Path(name)
     if (path / "build.json").is_file():
@@ -115,6 +152,9 @@ def list_cmd(data_root: Path = typer.Option(None, help="Raw-data root [env SLOTM
         s.add_column(col)
     for name in source_names():
         src = get_source(name)
+        if not src.needs_raw_data:  # the simulators render their frames: nothing to look for under the root
+            s.add_row(name, src.kind, src.layout, "[cyan]not needed[/] (simulated)")
+            continue
         present = (data_root / src.dirname).is_dir()
         s.add_row(name, src.kind, src.layout, "[green]yes[/]" if present else "[dim]no[/]")
     out_console.print(s)
@@ -123,10 +163,12 @@ def list_cmd(data_root: Path = typer.Option(None, help="Raw-data root [env SLOTM
 @app.command("sample-data")
 def sample_data_cmd(directory: Path = typer.Argument(..., help="Folder to create (must be new or empty)")):
     """Write the embedded sample raw tree (ImageNet, COCO and VOC layouts), generated procedurally."""
-    from .sample_data import write_sample_tree
+    from .sample_data import SAMPLE_IMAGES, write_sample_tree
     try:
-        with console.status(f"writing the sample tree to {directory}"):
-            counts = write_sample_tree(directory)
+        with reporter() as rep:
+            rep.phase(f"writing the sample tree to {directory}", total=SAMPLE_IMAGES)
+            counts = write_sample_tree(directory, on_image=rep.advance)
+            rep.done()
     except FileExistsError as exc:
         fail(str(exc))
     console.print(f"wrote {sum(counts.values())} images to {directory}: "
@@ -150,12 +192,14 @@ def build(
     check_leakage: bool = typer.Option(True, help="Hash the plan against the evaluation sets under the data root "
                                                   "(COCO val2017, VOC 2012 val, ImageNet val) and report overlaps"),
     decontaminate: bool = typer.Option(False, help="Drop images that equal an evaluation image (exact hash)"),
-    near_dups: Optional[str] = typer.Option(None, help="Perceptual-hash near duplicates: off, report or remove "
+    near_dups: Optional[Literal["off", "report", "remove"]] = typer.Option(
+        None, help="Perceptual-hash near duplicates: off, report or remove "
                                                        "[default: the recipe's [dedup] table, else off]"),
     near_dup_distance: Optional[int] = typer.Option(
         None, min=0, max=16, help="Near-duplicate threshold in bits of the 64-bit pHash [default 3]"),
-    engine: str = typer.Option("local", help="Where shard tasks run: local (worker processes) or ray (a Ray "
-                                             "cluster; data root and --out on a file system every node sees)"),
+    engine: Literal["local", "serial", "processes", "ray"] = typer.Option(
+        "local", help="Where shard tasks run: local (= processes: worker processes), serial (in this process) "
+                      "or ray (a Ray cluster; data root and --out on a file system every node sees)"),
     ray_address: Optional[str] = typer.Option(None, help="--engine ray: the cluster's address (e.g. auto, "
                                                          "ray://head:10001) [env RAY_ADDRESS, else a local Ray]"),
 ):
@@ -173,7 +217,7 @@ def build(
                         check_leakage=check_leakage, decontaminate=decontaminate, near_duplicates=near_dups,
                         near_max_distance=near_dup_distance, engine=engine, ray_address=ray_address)
     try:
-        with RichReporter() as rep:
+        with reporter() as rep:
             info = run_build(opts, rep)
     except BuildError as exc:
         fail(str(exc))
@@ -196,7 +240,8 @@ def query(
     sql: str = typer.Argument(..., help="SQL; every built catalog is a view (inet-241k -> inet_241k), "
                                         "plus `catalogs`, the union of all with a `catalog` column"),
     out: Optional[Path] = typer.Option(None, help="Output root holding the builds [env SLOTMIM_CATALOGS]"),
-    format: str = typer.Option("table", "--format", "-f", help="table, csv, json or parquet"),
+    format: Literal["table", "csv", "json", "parquet"] = typer.Option("table", "--format", "-f",
+                                                                       help="Output format"),
     output: Optional[Path] = typer.Option(None, "--output", "-o", help="Write the result here (needed for parquet)"),
     max_rows: int = typer.Option(100, help="Rows shown in table format"),
 ):
@@ -335,7 +380,7 @@ def verify(
         total, shards = int(info["images"]), len(info["shards"])
     except (OSError, ValueError, KeyError, TypeError):
         total, shards = None, 0  # verify() reports what is wrong with it
-    with RichReporter() as rep:
+    with reporter() as rep:
         rep.phase(f"verifying {shards} shards", total=total)
         problems = run_verify(d, rep.advance)
         rep.done()

@@ -14,13 +14,14 @@ import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 from rich.console import Console
 
 from evals.errors import EvalInputError
 from slotmim_data.errors import UserError
+from slotmim_data.log import ProgressLines
 
 console = Console(stderr=True)
 
@@ -40,7 +41,8 @@ ImgSizeOpt = Annotated[int, typer.Option(help="encoder input size; images are re
 BatchSizeOpt = Annotated[int, typer.Option(help="images per encoder batch")]
 WorkersOpt = Annotated[int, typer.Option(help="DataLoader worker processes for JPEG/PNG decoding")]
 LimitOpt = Annotated[Optional[int], typer.Option(help="only the first N selected images")]
-MapsOpt = Annotated[str, typer.Option(help="auto (prototypes for SlotMIM, else attention), attention or prototypes")]
+MapsOpt = Annotated[Literal["auto", "attention", "prototypes"], typer.Option(
+    help="auto (prototypes for SlotMIM, else attention), attention or prototypes")]
 FractionOpt = Annotated[Optional[float], typer.Option(
     help="mass kept per map [default: 0.9 heads, 0.99 prototypes]")]
 
@@ -135,26 +137,41 @@ def split_list(text: Optional[str], cast=str) -> Optional[list]:
 
 
 class Progress:
-    """Small rich progress bar on stderr (silent when stderr is not a terminal)."""
+    """Progress of a command's phases on stderr, with an ETA: a rich bar per phase at a terminal; plain lines
+    (:class:`slotmim_data.log.ProgressLines`: one every $SLOTMIM_PROGRESS_EVERY seconds, 10 by default, and a
+    final one per phase) when stderr is not a terminal."""
 
-    def __init__(self, enabled: Optional[bool] = None) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+    def __init__(self, terminal: Optional[bool] = None) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
         from rich.progress import Progress as RichProgress
 
-        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.terminal = sys.stderr.isatty() if terminal is None else terminal
         self.bar = RichProgress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                TimeElapsedColumn(), console=console, transient=True, disable=not self.enabled)
+                                TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console,
+                                transient=True, disable=not self.terminal)
         self.tasks: dict[str, int] = {}
+        self.lines: dict[str, ProgressLines] = {}
 
     def __enter__(self) -> "Progress":
         self.bar.start()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type, *exc) -> None:
         self.bar.stop()
+        for line in self.lines.values():
+            if exc_type is None:  # no "done" line for a phase an error cut short
+                line.finish()
 
-    def callback(self, name: str) -> Callable[[int, int], None]:
+    def callback(self, name: str, unit: str = "img") -> Callable[[int, int], None]:
+        """``update(done, total)`` for the phase ``name``."""
+
         def update(done: int, total: int) -> None:
+            if not self.terminal:
+                line = self.lines.setdefault(name, ProgressLines(name, total, unit=unit))
+                line.update(done, total)
+                if total and done >= total:
+                    line.finish()
+                return
             if name not in self.tasks:
                 self.tasks[name] = self.bar.add_task(name, total=total)
             self.bar.update(self.tasks[name], completed=done)

@@ -1,6 +1,6 @@
 """`slotmim-train`: train from a catalog, export a teacher, list presets (typer, like `builders` and `slotmim-eval`).
 
-    slotmim-train --catalog PATH|RECIPE [--preset NAME] [--out DIR] [--epochs N | --max-steps N]
+    slotmim-train --catalog PATH|RECIPE [--preset NAME|PATH.toml] [--out DIR] [--epochs N | --max-steps N]
                   [--batch-size B] [--resume] [--stop-at STEP] [--set SECTION.KEY=VALUE ...]
     slotmim-train export CKPT OUT        (a timm model folder; OUT.safetensors: the older file pair)
     slotmim-train presets
@@ -30,6 +30,7 @@ except ImportError:
 
 from slotmim.config import Config, list_presets, load_preset, parse_override
 from slotmim.errors import SlotMIMError
+from slotmim_data.cli import App
 from slotmim_data.errors import UserError
 from slotmim_data.log import setup_logging
 
@@ -52,11 +53,7 @@ def _presets_text() -> str:
     return "\n".join(f"  {name:<{width}}  {desc}" for name, desc in list_presets().items())
 
 
-app = typer.Typer(
-    add_completion=False,
-    pretty_exceptions_enable=False,
-    rich_markup_mode=None,
-    context_settings={"help_option_names": ["-h", "--help"]},
+app = App(
     help="SlotMIM pre-training of a timm ViT from a catalog (Parquet + webdataset shards).\n\n"
          "Without a subcommand it trains: slotmim-train --catalog demo --preset cpu-smoke --out runs/smoke",
 )
@@ -84,7 +81,9 @@ def train_command(
         None, "--catalog",
         help="catalog.parquet, its folder, or a recipe name under $SLOTMIM_CATALOGS (default ./catalogs)"),
     preset: Optional[str] = typer.Option(
-        None, "--preset", help="training preset (default: the paper's ViT-B/16 setting for the catalog's size)"),
+        None, "--preset", metavar="NAME|PATH.toml",
+        help="training preset: a name listed below or your own .toml (its base may name one of them) "
+             "(default: the paper's ViT-B/16 setting for the catalog's size)"),
     out: Optional[Path] = typer.Option(
         None, "--out",
         help="run folder for checkpoints, metrics.jsonl, tensorboard/ (default runs/<preset>-<catalog>)"),
