@@ -8,7 +8,8 @@ The connection reads the catalogs and nothing else, by two mechanisms together:
   and SHOW parse as SELECT), and EXPLAIN only of a SELECT and without ANALYZE (EXPLAIN ANALYZE executes
   its statement, so `EXPLAIN ANALYZE COPY ... TO` would write);
 - DuckDB's sandbox, set after the views exist: `allowed_paths` is the catalog files, external access is
-  off (no other file, no URL, no glob), extensions are neither installed nor loaded on demand, and the
+  off (no other file, no URL, no glob), `allowed_directories` is empty (spilling to disk is off: DuckDB
+  would otherwise allow its temp folder, `<cwd>/.tmp/`), extensions are neither installed nor loaded on demand, and the
   configuration is locked so no statement can undo any of it.
 
 Folder names are user data: they reach SQL only as properly quoted identifiers and literals. A folder
@@ -88,8 +89,10 @@ def _warn(cats: Catalogs, message: str) -> None:
 
 def open_catalogs(out: Path, extra: dict[str, Path] | None = None, on_warning=None) -> Catalogs:
     """Creates the views over every build under `out` (plus `extra`), then locks the connection down."""
+    # No spilling: DuckDB adds its temp_directory (default `.tmp` under the process's cwd) to the folders a
+    # locked connection may read, which would open every file there to queries.
     con = duckdb.connect(":memory:", config={"autoinstall_known_extensions": False,
-                                             "autoload_known_extensions": False})
+                                             "autoload_known_extensions": False, "temp_directory": ""})
     cats = Catalogs(con, on_warning=on_warning)
     taken = {UNION_VIEW: "the union of all catalogs"}
     union_parts: list[str] = []

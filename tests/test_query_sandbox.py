@@ -137,3 +137,26 @@ def test_bad_folders_are_skipped(demo_build, tmp_path, home):
     assert any("broken" in w and "does not read" in w for w in warnings)
     ok = _query("SELECT count(*) AS n FROM a_b", out, home, tmp_path, "--format", "json")
     assert ok.returncode == 0 and json.loads(ok.stdout) == [{"n": 360}]
+
+
+def test_sandbox_allows_no_folder_not_even_duckdbs_temp(demo_build, tmp_path, home):
+    """Issue 26 item 1: DuckDB allows its temp_directory (default `<cwd>/.tmp/`) to a locked connection;
+    spilling is off, so `allowed_directories` is empty and `allowed_paths` is the catalog files only."""
+    out = tmp_path / "cats"
+    _copy_build(demo_build, out / "demo")
+    cwd = tmp_path / "work"
+    (cwd / ".tmp").mkdir(parents=True)
+    (cwd / ".tmp" / "s.txt").write_text("SECRET\n")
+    for sql in ("SELECT content FROM read_text('.tmp/s.txt')", f"SELECT content FROM read_text('{cwd}/.tmp/s.txt')",
+                "SELECT * FROM glob('.tmp/*')"):
+        proc = _query(sql, out, home, cwd, "--format", "csv")
+        assert "SECRET" not in proc.stdout and "s.txt" not in proc.stdout
+        _refused(proc, "disabled by configuration")
+    proc = _query("SELECT name, value FROM duckdb_settings() WHERE name IN "
+                  "('allowed_directories', 'allowed_paths', 'temp_directory') ORDER BY name", out, home, cwd,
+                  "--format", "json")
+    assert proc.returncode == 0, proc.stderr
+    settings = {r["name"]: r["value"] for r in json.loads(proc.stdout)}
+    assert settings["allowed_directories"] == "[]", settings
+    assert settings["allowed_paths"] == f"[{out / 'demo' / 'catalog.parquet'}]", settings
+    assert settings["temp_directory"] == ""
