@@ -199,19 +199,30 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
                "builders_version": __version__, "dedup": asdict(dedup_cfg),
                "check_leakage": opts.check_leakage, "decontaminate": opts.decontaminate})
 
+    stats: dict = {}
+    inputs = [runner.inputs_digest(root, shard, stats) for shard in plan.shards]
+    # The finished build is this very plan: a rerun whose every shard is still complete (same input files)
+    # changes no shard and refreshes its catalog and build.json in place, one atomic rename each. Any shard to
+    # redo (an input file changed) is written in the staging folder, the unchanged shards linked into it,
+    # and the whole is swapped in at the end: the live build is never partly rewritten.
+    adopt_from = None
     if out_dir != final_dir and _plan_digest(final_dir) == plan.digest:
-        shutil.rmtree(out_dir, ignore_errors=True)  # the finished build is this very plan: refresh it in place
-        out_dir = final_dir
+        if all(_completed(final_dir, i, inputs[i]) for i in range(len(plan.shards))):
+            shutil.rmtree(out_dir, ignore_errors=True)
+            out_dir = final_dir
+        else:
+            adopt_from = final_dir
 
     # Shards: skip those an earlier run finished from the same input files, write the rest.
     shard_dir, parts_dir = prepare_out_dir(out_dir, plan, rep)
     tasks, results = [], []
     readers = {name: src.fresh() for name, src in plan.readers.items()}
-    stats: dict = {}
     for index, (shard, first_key) in enumerate(zip(plan.shards, plan.first_keys())):
         name = shard_name(index)
-        done = runner.completed_shard(parts_dir, shard_dir, index, name,
-                                      inputs=runner.inputs_digest(root, shard, stats))
+        done = runner.completed_shard(parts_dir, shard_dir, index, name, inputs=inputs[index])
+        if not done and adopt_from is not None and _completed(adopt_from, index, inputs[index]):
+            _link_shard(adopt_from, out_dir, index)
+            done = runner.completed_shard(parts_dir, shard_dir, index, name, inputs=inputs[index])
         if done:
             results.append(done)
         else:
@@ -280,6 +291,28 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
 
 
 # ----------------------------------------------------------------------------- the build folder
+
+def _completed(build_dir: Path, index: int, inputs: str) -> runner.ShardResult | None:
+    return runner.completed_shard(build_dir / STATE_DIR / "parts", build_dir / "shards", index, shard_name(index),
+                                  inputs=inputs)
+
+
+def _link_shard(src_dir: Path, dst_dir: Path, index: int) -> None:
+    """Shard `index` of the finished build `src_dir` (its tar and catalog parts) into the staging folder `dst_dir`
+    as hard links: finished shard files are only ever replaced by a rename, never written in place, so sharing
+    them is safe. A copy where links are not possible. The tar goes last: it is what makes the shard count."""
+    files = [(runner.part_path(src_dir / STATE_DIR / "parts", index, kind),
+              runner.part_path(dst_dir / STATE_DIR / "parts", index, kind)) for kind in ("rejects", "")]
+    files.append((src_dir / "shards" / shard_name(index), dst_dir / "shards" / shard_name(index)))
+    for src, dst in files:
+        tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
+
 
 def staging_dir(final_dir: Path) -> Path:
     return final_dir.with_name(f".{final_dir.name}.staging")

@@ -1,6 +1,7 @@
 """Hostile bytes through the image stage: trailing data, patched truncations, foreign formats named .JPEG,
-and a few thousand seeded mutations of seven formats. The stage must answer every input with a stored
-image or a Reject: never an exception, never a hang."""
+and a few thousand seeded mutations of seven formats; and byte-flipped H.264 MP4s through the Ego4D
+decoder and prober. Each stage must answer every input with a stored image or a Reject: never an
+exception, never a hang."""
 
 from __future__ import annotations
 
@@ -12,9 +13,11 @@ import time
 import numpy as np
 import pytest
 from PIL import Image
+from synthetic_video import VideoSpec, write_video
 
 from builders import images
 from builders.sources import Reject
+from builders.sources.ego4d.decode import extract_frames, probe
 
 
 def _scene(w: int = 96, h: int = 64) -> Image.Image:
@@ -131,3 +134,47 @@ def test_seeded_mutations_never_raise_or_hang():
     print(f"fuzz: {sum(SEEDS.values())} mutants, {counts}, slowest {slowest[0]:.3f} s CPU ({slowest[1]})")
     assert slowest[0] < 1.0, f"mutant {slowest[1]} took {slowest[0]:.2f} s of CPU in the image stage"
     assert counts["stored"] > 0 and counts["rejected"] > 0
+
+
+def test_byte_flipped_mp4s_are_frames_or_rejects():
+    """Issue 26 item 4: 200 flipped bits anywhere (or 40 in the moov box) of a real H.264 MP4 used to give PyAV
+    streams without a codec context, or seeks failing with EPERM: AttributeError / av errors out of the reader."""
+    import tempfile
+    from fractions import Fraction
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        good = Path(tmp) / "good.mp4"
+        write_video(good, VideoSpec("good", num_frames=90, fps=30))
+        data = good.read_bytes()
+        moov = data.find(b"moov")
+        assert moov > 0
+        counts = {"frames": 0, "rejects": 0, "probe_rejects": 0}
+        slowest = (0.0, 0)
+        for seed in range(160):
+            rng = random.Random(f"mp4-{seed}")
+            buf = bytearray(data)
+            lo, flips = (moov, 40) if seed % 2 else (0, 200)
+            hi = moov + int.from_bytes(data[moov - 4:moov], "big") if seed % 2 else len(buf)
+            for _ in range(flips):
+                i = rng.randrange(lo, hi)
+                buf[i] ^= 1 << rng.randrange(8)
+            path = Path(tmp) / f"m{seed}.mp4"
+            path.write_bytes(bytes(buf))
+            start = time.process_time()
+            info = probe(path)  # raises -> test fails
+            taken = list(extract_frames(path, [Fraction(0), Fraction(1), Fraction(2)]))
+            slowest = max(slowest, (time.process_time() - start, seed))
+            assert len(taken) == 3
+            counts["probe_rejects"] += isinstance(info, Reject)
+            for t in taken:
+                if t.reject is None:
+                    assert t.image.size == (160, 120)
+                    counts["frames"] += 1
+                else:
+                    assert t.reject.reason and t.reject.detail
+                    counts["rejects"] += 1
+            path.unlink()
+    print(f"mp4 fuzz: 160 mutants, {counts}, slowest {slowest[0]:.3f} s CPU (seed {slowest[1]})")
+    assert counts["frames"] and counts["rejects"] and counts["probe_rejects"]
+    assert slowest[0] < 5.0

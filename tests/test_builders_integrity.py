@@ -128,3 +128,55 @@ def test_disk_full_and_read_only_are_one_line(sample_root, tmp_path, monkeypatch
         build(BuildOptions(recipe="demo", data_root=sample_root, out=tmp_path, workers=1, check_leakage=False))
     assert "\n" not in str(info.value) and ".tar" in str(info.value)
     assert not (tmp_path / "demo" / "build.json").exists()
+
+
+def _tree_digest(folder: Path) -> dict:
+    import hashlib
+
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("sig", [signal.SIGSTOP, signal.SIGKILL])
+def test_rerun_after_an_input_changed_never_rewrites_the_live_build(sample_root, tmp_path, sig):
+    """Issue 26 item 2: same parameters, changed input files: the shards to redo are written in the staging
+    folder and swapped in as a whole; frozen or killed in the window, the live build is the old one, intact."""
+    import shutil
+
+    from PIL import Image
+
+    data = tmp_path / "data"
+    shutil.copytree(sample_root, data)
+    out = tmp_path / "out"
+    subprocess.run(_cmd(data, out), check=True, capture_output=True)
+    live = out / "demo"
+    rows = pq.read_table(live / "catalog.parquet").to_pylist()
+    shards = sorted({r["shard"] for r in rows})
+    assert len(shards) >= 3
+    changed = [next(r for r in rows if r["shard"] == s) for s in (shards[0], shards[-1])]
+    for i, row in enumerate(changed):  # same names, other pictures: the first and the last shard are redone
+        Image.new("RGB", (200, 150), (250, 10 + i, 10)).save(data / "sample" / row["source_path"], "JPEG")
+    before = _tree_digest(live)
+    first_ino = (live / "shards" / shards[0]).stat().st_ino
+    proc = subprocess.Popen(_cmd(data, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+
+    def rewritten():  # a new tar of the first shard exists, wherever the rerun writes it
+        return any(p.stat().st_ino != first_ino for p in out.glob(f"*demo*/shards/{shards[0]}"))
+
+    assert _wait_for(rewritten), "the rerun redoes the changed shard"
+    os.killpg(proc.pid, sig)  # in the window: the first shard is rewritten, the last one not yet
+    if sig == signal.SIGSTOP:
+        assert proc.poll() is None, "the rerun had not finished yet"
+    assert _tree_digest(live) == before, "the live build was partly rewritten"
+    assert _count(out) == 360
+    assert run_cli("verify", "demo", "--out", str(out), check=False).returncode == 0
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert _tree_digest(live) == before
+    rerun = run_cli(*_cmd(data, out)[1:])
+    assert "resuming" in rerun.stderr
+    new = {r["id"]: r for r in pq.read_table(live / "catalog.parquet").to_pylist()}
+    assert all(new[r["id"]]["width"] == 200 for r in changed)
+    assert not (out / ".demo.staging").exists() and not list(out.glob(".demo.old-*"))
+    run_cli("verify", "demo", "--out", str(out))

@@ -553,3 +553,35 @@ def test_a_frame_table_that_disagrees_with_the_demuxer_falls_back_to_demuxing(eg
         assert r.reject is None and frame_index_of(r.image, 0) == r.frame_index
         assert r.frame_index == expected_frame(spec, r.target_s)
     assert dict(stats.table_origin) == {"demux": 1}
+
+
+def test_a_video_without_a_decodable_codec_and_absurd_durations_are_bounded_rejects(tmp_path):
+    """Issue 26 items 4 and 13: an MP4 whose sample description names no known codec (PyAV gives a stream
+    whose codec_context is None) is an `unreadable video` reject on both paths, listed in ego4d.json or probed;
+    a duration_sec of 1e9 for a 22 s video is not believed (the file is probed)."""
+    specs = [VideoSpec("good", num_frames=300), VideoSpec("nocodec", num_frames=300),
+             VideoSpec("nocodec-probed", num_frames=300, in_metadata=False),
+             VideoSpec("huge", num_frames=660, meta_duration_s=1e9)]
+    root = write_ego4d_tree(tmp_path / "data", specs)
+    folder = root / "ego4d" / "v1" / "full_scale"
+    for uid in ("nocodec", "nocodec-probed"):
+        path = folder / f"{uid}.mp4"
+        data = path.read_bytes()
+        assert data.count(b"avc1") >= 1
+        path.write_bytes(data.replace(b"avc1", b"zzzz"))
+    expected = {"good": 2, "nocodec": 2, "nocodec-probed": 1, "huge": len(candidate_times_ms(22.0, 5000))}
+    total = sum(expected.values())
+    out = tmp_path / "out"
+    proc = run_cli("build", "ego-241k", "--size", str(total), "--data-root", str(root), "--out", str(out),
+                   "--workers", "1", check=False)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    rows, rejects = read_build(out / "ego-241k")
+    assert len(rows) + len(rejects) == total
+    per_video: dict[str, int] = {}
+    for rid in [*rows, *rejects]:
+        per_video[rid.split("/")[1]] = per_video.get(rid.split("/")[1], 0) + 1
+    assert per_video == expected
+    bad = {rid: r for rid, r in rejects.items() if rid.split("/")[1].startswith("nocodec")}
+    assert len(bad) == 3 and all(r["reason"] == "unreadable video" and "no codec" in r["detail"]
+                                 for r in bad.values()), bad
+    assert not set(rejects) - set(bad)  # every frame of the good and the huge video is stored

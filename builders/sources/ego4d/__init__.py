@@ -6,7 +6,8 @@ duration, id `ego4d/<video_uid>/<t in ms>`. Sampling ranks these ids like any ot
 chosen frames are ever decoded. This package: the reader (here), the frame table (`frames.py`, from
 FFmpeg's index plus the `ctts` box, `mp4.py`) and the seek/decode state machine (`decode.py`; the frame
 taken for t is the first frame whose presentation time is >= t). A video on disk but missing from the
-metadata (or listed with no usable duration) is probed with PyAV, which reads its header only. Ego4D
+metadata (or listed with no usable duration, or one over MAX_DURATION_S, a day) is probed with PyAV,
+which reads its header only. Ego4D
 is ~3,670 h of mostly 30 fps video, so the full candidate set is ~2.6M frames.
 
 ego4d.json (Ego4D v1/v2 schema, the fields read here):
@@ -37,18 +38,27 @@ VERSIONS = ("v2", "v1")  # preference order when a video is in both
 METADATA_NAMES = ("ego4d.json", "v2/ego4d.json", "v1/ego4d.json")
 VIDEO_EXTS = (".mp4",)
 DEFAULT_INTERVAL_S = 5  # paper Table 1 caption: "Ego4D frames are extracted at 0.2 fps"
+# The longest duration believed, from ego4d.json or a file's header: a day of video (Ego4D's videos are
+# minutes to a few hours). A metadata duration beyond it is not trusted (the file is probed instead); a
+# probed one is cut to it. Without the bound, `duration_sec: 1e7` for a 22 s video plans 2M candidates.
+MAX_DURATION_S = 24 * 3600
 
 
 def _duration_of(entry: dict) -> float | None:
     """Seconds of video from one metadata entry, or None when it gives no usable number."""
     meta = entry.get("video_metadata") or {}
     for value in (entry.get("duration_sec"), meta.get("mp4_duration_sec"), meta.get("video_duration_sec")):
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0:
+        if _plausible(value):
             return float(value)
     num_frames, fps = meta.get("num_frames"), meta.get("fps")
-    if isinstance(num_frames, (int, float)) and isinstance(fps, (int, float)) and num_frames > 0 and fps > 0:
+    if _plausible(num_frames) and _plausible(fps) and _plausible(num_frames / fps):
         return float(num_frames) / float(fps)
     return None
+
+
+def _plausible(value: object) -> bool:
+    return (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            and 0 < value <= MAX_DURATION_S)
 
 
 def candidate_times_ms(duration_s: float | None, interval_ms: int) -> range:
@@ -186,6 +196,10 @@ class Ego4D(Source):
                 # An unreadable file keeps one candidate (t = 0), so a build that samples it records
                 # why it could not be used instead of silently skipping it.
                 duration = None if isinstance(info, Reject) else info.duration_s
+                if duration is not None and not math.isfinite(duration):
+                    duration = None
+                if duration is not None:
+                    duration = min(duration, MAX_DURATION_S)
             for t_ms in candidate_times_ms(duration, interval_ms):
                 yield Record(id=f"ego4d/{uid}/{t_ms}", source=self.name, source_split="full_scale",
                              source_path=source_path, video_uid=uid)

@@ -348,6 +348,9 @@ def extract_frames(path: Path, targets_s: Sequence[Fraction], *, stats: ExtractS
         if stream is None:
             yield from all_rejected("no video stream", str(path))
             return
+        if stream.codec_context is None:  # a damaged sample description: FFmpeg knows no decoder for it
+            yield from all_rejected("unreadable video", f"{path}: the video stream names no codec FFmpeg can decode")
+            return
         stream.codec_context.thread_count = threads
         t0 = time.perf_counter()
         try:
@@ -378,6 +381,10 @@ def extract_frames(path: Path, targets_s: Sequence[Fraction], *, stats: ExtractS
             else:
                 try:
                     got = decoder.frame(j, drain)
+                except _av_errors() as exc:  # a seek the damaged index cannot do: the rest is out of reach
+                    detail = f"{path}: {type(exc).__name__} at frame {j}: {str(exc)[:200]}"
+                    yield from (TakenFrame(t, reject=Reject("unreadable video", detail)) for t in targets[i:])
+                    return
                 except TableMismatch:
                     # Never seen on real files; if it happens, the demuxer's own view wins.
                     stats.table_mismatches += 1
@@ -422,6 +429,8 @@ def probe(path: Path) -> VideoInfo | Reject:
             stream = video_stream(container)
             if stream is None:
                 return Reject("no video stream", str(path))
+            if stream.codec_context is None:  # no width, height or decoder: nothing to read frames with
+                return Reject("unreadable video", f"{path}: the video stream names no codec FFmpeg can decode")
             duration = None
             if stream.duration is not None and stream.time_base is not None:
                 duration = float(stream.duration * stream.time_base)
