@@ -67,16 +67,16 @@ def _is_dir(entry: os.DirEntry) -> bool:
 class _Skipped:
     """Counts names left out of a listing, reported once per listing."""
 
-    def __init__(self, folder: Path):
-        self.folder, self.names = folder, []
+    def __init__(self, folder: Path, what: str = "file"):
+        self.folder, self.what, self.names = folder, what, []
 
     def add(self, name: str) -> None:
         self.names.append(name)
 
     def report(self) -> None:
         if self.names:
-            log.warning("skipped %d file name(s) under %s that are not UTF-8 (first: %r); rename them to keep them",
-                        len(self.names), self.folder, self.names[0])
+            log.warning("skipped %d %s name(s) under %s that are not UTF-8 (first: %r); rename them to keep them",
+                        len(self.names), self.what, self.folder, self.names[0])
 
 
 def image_names(folder: Path) -> list[str]:
@@ -92,6 +92,23 @@ def image_names(folder: Path) -> list[str]:
         else:
             skipped.add(e.name)
     skipped.report()
+    return sorted(names)
+
+
+def class_folders(folder: Path, warn: bool = True) -> list[str]:
+    """Sorted names of the folders directly inside `folder` (class folders). A name that is not UTF-8 cannot
+    become a label or an id: it is skipped with one warning, like such file names."""
+    skipped = _Skipped(folder, "folder")
+    names = []
+    for e in os.scandir(folder):
+        if not _is_dir(e):
+            continue
+        if _utf8(e.name):
+            names.append(e.name)
+        else:
+            skipped.add(e.name)
+    if warn:
+        skipped.report()
     return sorted(names)
 
 

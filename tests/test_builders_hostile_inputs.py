@@ -175,3 +175,29 @@ def test_names_and_sizes_are_checked_before_anything_is_written(sample_root, tmp
     proc = run_cli("build", "demo", "--data-root", str(sample_root), "--out", str(out), *args, check=False)
     assert proc.returncode == 2 and message in " ".join(proc.stderr.split()) and "Traceback" not in proc.stderr
     assert not out.exists() and (victim / "mine.txt").read_text() == "keep"
+
+
+def test_a_class_folder_whose_name_is_not_utf8_is_skipped_with_a_warning(tmp_path):
+    """Issue 26 item 5: a class folder named in latin-1 became a label that Parquet cannot hold: the build
+    died in schemas.py after writing a shard (a tar and no build.json). It is skipped, and said so."""
+    root = tmp_path / "data"
+    img = jpeg(np.full((40, 60, 3), 90, np.uint8))
+    for k, wnid in enumerate(("n01440764", os.fsdecode(b"n0\xe9bad"), "n01443537")):
+        cls = root / "imagenet" / "train" / wnid
+        cls.mkdir(parents=True)
+        for i in range(3):
+            (cls / f"c{k}_{i}.JPEG").write_bytes(img)  # UTF-8 file names: only the folder's name is not
+    recipe = root / "zoo.toml"
+    recipe.write_text('name = "zoo"\n[[components]]\nsource = "imagenet"\nsplits = ["train"]\n')
+    out = tmp_path / "out"
+    proc = subprocess.run([str(BIN / "builders"), "build", str(recipe), "--data-root", str(root), "--out", str(out),
+                           "--workers", "1"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    err = " ".join(proc.stderr.split())
+    assert "skipped 1 folder name(s)" in err and "not UTF-8" in err, proc.stderr
+    import pyarrow.parquet as pq
+
+    kept = pq.read_table(out / "zoo" / "catalog.parquet").to_pylist()
+    assert sorted({r["label"] for r in kept}) == ["n01440764", "n01443537"] and len(kept) == 6
+    assert sorted({r["label_index"] for r in kept}) == [0, 1]
+    assert run_cli("verify", "zoo", "--out", str(out)).returncode == 0

@@ -11,7 +11,7 @@ import os
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from ..listing import _is_dir, image_names, listing_path, read_listing
+from ..listing import class_folders, image_names, listing_path, read_listing
 from . import register
 from .base import LayoutError, Record, Source
 
@@ -43,7 +43,7 @@ class ImageNet(Source):
         # Class index = position in sorted train wnids (the torchvision ImageFolder convention), so
         # train and val agree even if val lacks a class.
         base = root / "train" if (root / "train").is_dir() else root / "val"
-        return sorted(e.name for e in os.scandir(base) if e.is_dir())
+        return class_folders(base, warn=False)  # the walk of each split warns
 
     def _files(self, root: Path, split: str, listed: list[str] | None) -> Iterator[tuple[str, str, str]]:
         """(wnid, file stem, "<wnid>/<file name>") of a split, sorted."""
@@ -55,7 +55,7 @@ class ImageNet(Source):
                     yield wnids.setdefault(wnid, wnid), fname[:fname.rfind(".")], rel  # one str per class
             return
         split_dir = root / split
-        for wnid in sorted(e.name for e in os.scandir(split_dir) if _is_dir(e)):
+        for wnid in class_folders(split_dir):
             stems: set[str] = set()
             for fname in image_names(split_dir / wnid):
                 stem = fname.rsplit(".", 1)[0]
