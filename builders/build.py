@@ -24,7 +24,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from slotmim_data.atomic import fsync_dir, write_atomic
+from slotmim_data.atomic import fsync_dir, write_atomic, write_error
 from slotmim_data.catalogs import BadName, inside
 
 from . import __version__, content, runner, schemas
@@ -162,7 +162,7 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
 
     # From here on the build writes: one build per folder at a time (the lock is the OS's, so it goes with
     # any death of this process), and a finished build is replaced only by a finished build.
-    with folder_lock(final_dir), _writing_errors():
+    with folder_lock(final_dir), _writing_errors(final_dir):
         return _build_locked(opts, recipe, plan, root, final_dir, workers, shard_size_mb, dedup_cfg, rep, timings, t0)
 
 
@@ -377,26 +377,19 @@ def folder_lock(final_dir: Path):
         os.close(fd)  # releases the lock
 
 
-def _mount_point(path: Path) -> Path:
-    path = Path(os.path.abspath(path))
-    while not os.path.ismount(path) and path.parent != path:
-        path = path.parent
-    return path
-
-
 @contextlib.contextmanager
-def _writing_errors():
-    """A full disk or a read-only output folder is one line, not a traceback; finished shards are kept."""
+def _writing_errors(target: Path):
+    """A full disk, a file-size limit or a read-only output folder is one line naming what was written (the
+    build folder `target` when the error names no file), not a traceback; finished shards are kept."""
     try:
         yield
     except OSError as exc:
-        where = exc.filename or "the output folder"
-        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise BuildError(f"no space left on {_mount_point(Path(str(where)))} writing {where}; free space "
-                             "and rerun: finished shards are kept") from None
+        message = write_error(exc, target)
+        if message is None:
+            raise
         if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
-            raise BuildError(f"cannot write {where} ({exc.strerror}); pass a writable --out") from None
-        raise
+            raise BuildError(f"{message}; pass a writable --out") from None
+        raise BuildError(f"{message}; free space (or raise the limit) and rerun: finished shards are kept") from None
 
 
 def source_index_dir(out: Path, source: str, root: Path) -> Path:

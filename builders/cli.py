@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
-import os
 import sys
 from pathlib import Path
 from typing import Optional
@@ -25,6 +25,7 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
+from slotmim_data.atomic import atomic_path, write_error
 from slotmim_data.catalogs import catalogs_root, data_root, inside
 from slotmim_data.cli import App
 
@@ -198,49 +199,85 @@ def query(
     format: str = typer.Option("table", "--format", "-f", help="table, csv, json or parquet"),
     output: Optional[Path] = typer.Option(None, "--output", "-o", help="Write the result here (needed for parquet)"),
     max_rows: int = typer.Option(100, help="Rows shown in table format"),
+    timeout: float = typer.Option(60.0, min=0,  # = query.DEFAULT_TIMEOUT_S (a test checks)
+                                  help="Stop the query after this many seconds, 0 for no limit "
+                                       "(the viewer's SQL box stops at 60 s too)"),
 ):
-    """Run a read-only DuckDB query over the built catalogs."""
-    from .query import QueryError, run
+    """Run a read-only DuckDB query over the built catalogs (Ctrl-C stops it)."""
+    from .query import QueryError, python_rows, run
 
     if format not in ("table", "csv", "json", "parquet"):
         fail(f"--format {format!r}: expected table, csv, json or parquet")
     if format == "parquet" and output is None:
         fail("--format parquet needs --output FILE.parquet")
+    if output is not None:
+        _check_output_file(output)
     out = out or default_out()
     try:
-        tbl = run(sql, out, on_warning=lambda m: console.print(f"[yellow]warning:[/] {escape(m)}", highlight=False,
-                                                                soft_wrap=True))
+        tbl = run(sql, out, timeout_s=timeout or None,
+                  on_warning=lambda m: console.print(f"[yellow]warning:[/] {escape(m)}", highlight=False,
+                                                     soft_wrap=True))
     except QueryError as exc:
         fail(str(exc))
+    except KeyboardInterrupt:
+        fail("interrupted: the query was stopped", code=130)
+    try:
+        _write_result(tbl, format, output, max_rows, python_rows)
+    except KeyboardInterrupt:
+        fail("interrupted: nothing was written" if output else "interrupted", code=130)
+    except OSError as exc:
+        message = write_error(exc, output or "standard output")
+        if message is None and output is not None:
+            message = f"cannot write {output} ({exc.strerror or exc})"
+        if message is None:
+            raise
+        fail(f"{message}; nothing was written" if output else message)
+
+
+def _check_output_file(output: Path) -> None:
+    """`-o FILE`: its folder must exist, and FILE must not be a folder (refused before the query runs)."""
+    if output.is_dir():
+        fail(f"--output {output} is a folder; give a file name inside it (e.g. {output / 'result.csv'})")
+    parent = output.parent
+    if not parent.is_dir():
+        fail(f"--output {output}: the folder {parent} does not exist; create it or pick another path")
+    if output.exists() and not output.is_file():
+        fail(f"--output {output} exists and is not a regular file; pick another path")
+
+
+def _write_result(tbl, format: str, output: Path | None, max_rows: int, python_rows) -> None:
+    """The result on stdout, or written to `output` atomically (a temporary renamed once complete: a full disk or
+    Ctrl-C leaves the old file or none, never a truncated one)."""
     if format == "parquet":
         import pyarrow.parquet as pq
 
-        tmp = output.with_name(f".{output.name}.tmp")
-        pq.write_table(tbl, tmp)
-        os.replace(tmp, output)
+        with atomic_path(output) as tmp:
+            pq.write_table(tbl, tmp)
         console.print(f"wrote {output}")
         return
-    if format == "table":
-        t = Table(*tbl.column_names)
-        for row in tbl.slice(0, max_rows).to_pylist():
-            t.add_row(*(Text("" if v is None else str(v)) for v in row.values()))  # values are data, not markup
-        target = Console(file=open(output, "w")) if output else out_console
-        target.print(t)
-        if tbl.num_rows > max_rows:
-            console.print(f"({tbl.num_rows:,} rows, {max_rows} shown; --max-rows or --format csv for all)")
-        return
-    stream = open(output, "w", newline="") if output else sys.stdout
-    if format == "csv":
-        import csv
-        w = csv.writer(stream)
-        w.writerow(tbl.column_names)
-        for row in tbl.to_pylist():
-            w.writerow(["" if v is None else v for v in row.values()])
-    else:
-        json.dump(tbl.to_pylist(), stream, default=str, indent=1)
-        stream.write("\n")
-    if output:
-        stream.close()
+    with contextlib.ExitStack() as stack:
+        if output is not None:
+            tmp = stack.enter_context(atomic_path(output))
+            stream = stack.enter_context(open(tmp, "w", newline="", encoding="utf-8"))
+        else:
+            stream = sys.stdout
+        if format == "table":
+            t = Table(*tbl.column_names)
+            for row in python_rows(tbl.slice(0, max_rows)):
+                t.add_row(*(Text("" if v is None else str(v)) for v in row.values()))  # values are data, not markup
+            (Console(file=stream) if output else out_console).print(t)
+        elif format == "csv":
+            import csv
+            w = csv.writer(stream)
+            w.writerow(tbl.column_names)
+            for row in python_rows(tbl):
+                w.writerow(["" if v is None else v for v in row.values()])
+        else:
+            json.dump(python_rows(tbl), stream, default=str, indent=1)
+            stream.write("\n")
+        stream.flush()
+    if format == "table" and tbl.num_rows > max_rows:
+        console.print(f"({tbl.num_rows:,} rows, {max_rows} shown; --max-rows or --format csv for all)")
 
 
 @app.command()

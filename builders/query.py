@@ -20,16 +20,20 @@ name that is reserved) is skipped with a one-line warning; the other catalogs st
 from __future__ import annotations
 
 import logging
+import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import duckdb
+import pyarrow as pa
 
 from .recipes import view_name
 
 log = logging.getLogger(__name__)
 
 UNION_VIEW = "catalogs"
+DEFAULT_TIMEOUT_S = 60.0  # `builders query --timeout` and the viewer's SQL box: a runaway query is stopped
 
 
 class QueryError(Exception):
@@ -197,28 +201,91 @@ def check_read_only(sql: str) -> list[str]:
     return [st.query for st in statements]
 
 
-def execute(cats: Catalogs | duckdb.DuckDBPyConnection, sql: str, out: Path | None = None):
+def execute(cats: Catalogs | duckdb.DuckDBPyConnection, sql: str, out: Path | None = None,
+            timeout_s: float | None = None):
     """Checks `sql`, runs it on the sandboxed connection and returns the last statement's result as a
-    pyarrow Table. Every refusal or SQL error is a one-line QueryError."""
+    pyarrow Table. Every refusal or SQL error is a one-line QueryError; so is a query stopped after
+    `timeout_s` seconds (None or 0: no limit).
+
+    The statements run in a worker thread while this one waits: a Python signal handler runs only between
+    bytecodes of the main thread, never while it is inside DuckDB, so Ctrl-C would otherwise wait for the
+    query to end. On KeyboardInterrupt (in the main thread) the query is interrupted (DuckDB's
+    `interrupt()`) and the KeyboardInterrupt goes on up."""
     queries = check_read_only(sql)
     con = cats.cursor() if isinstance(cats, Catalogs) else cats
+    done: dict = {}
+    finished = threading.Event()  # waited on, not Thread.join: a join that Ctrl-C interrupts marks the thread done
+
+    def work():
+        try:
+            for q in queries:  # at least one, each a SELECT or EXPLAIN SELECT: each gives a relation
+                rel = con.sql(q)
+            tbl = rel.arrow()
+            done["table"] = tbl.read_all() if hasattr(tbl, "read_all") else tbl
+        except BaseException as exc:  # noqa: BLE001 - handed to the waiting thread, which raises it
+            done["error"] = exc
+        finally:
+            finished.set()
+
+    deadline = time.monotonic() + timeout_s if timeout_s else None
+    timed_out = False
+    worker = threading.Thread(target=work, name="builders-query", daemon=True)
+    worker.start()
     try:
-        for q in queries:  # at least one, each a SELECT or EXPLAIN SELECT: each gives a relation
-            rel = con.sql(q)
-        tbl = rel.arrow()
-        return tbl.read_all() if hasattr(tbl, "read_all") else tbl
-    except duckdb.Error as exc:
-        msg = str(exc).splitlines()[0]
-        hint = ""
-        if "does not exist" in msg and isinstance(cats, Catalogs):
-            names = ", ".join(cats.views.values()) or "none"
-            hint = f" (views{f' under {out}' if out else ''}: {names}, plus {UNION_VIEW!r})"
-        elif "disabled by configuration" in msg or "Permission Error" in msg:
-            hint = " (queries read the catalogs' views only: no other files, URLs or extensions)"
-        raise QueryError(msg + hint) from None
+        while not finished.wait(0.1):
+            if deadline is not None and time.monotonic() >= deadline and not timed_out:
+                timed_out = True
+                con.interrupt()
+    except KeyboardInterrupt:
+        con.interrupt()
+        while not finished.wait(0.1):  # the interrupted query ends at its next check, within milliseconds
+            pass
+        worker.join()  # its DuckDB objects are released before the process may exit
+        raise
+    worker.join()
+    if "table" in done and not timed_out:
+        return done["table"]
+    exc = done.get("error")
+    if timed_out:
+        raise QueryError(f"the query ran longer than {timeout_s:g} s and was stopped; narrow it (WHERE, LIMIT) "
+                         "or allow more time (--timeout SECONDS, 0 for none)")
+    if isinstance(exc, duckdb.Error):
+        raise QueryError(_error_line(exc, cats, out)) from None
+    raise exc
 
 
-def run(sql: str, out: Path, on_warning=None):
+def _error_line(exc: duckdb.Error, cats, out: Path | None) -> str:
+    msg = str(exc).splitlines()[0]
+    hint = ""
+    if "does not exist" in msg and isinstance(cats, Catalogs):
+        names = ", ".join(cats.views.values()) or "none"
+        hint = f" (views{f' under {out}' if out else ''}: {names}, plus {UNION_VIEW!r})"
+    elif "disabled by configuration" in msg or "Permission Error" in msg:
+        hint = " (queries read the catalogs' views only: no other files, URLs or extensions)"
+    return msg + hint
+
+
+def python_values(column: pa.ChunkedArray | pa.Array) -> list:
+    """The values of one result column as Python objects. Values Python cannot hold (DuckDB's infinite dates
+    and timestamps, years past 9999, ...) make pyarrow's conversion raise: such a column is rendered as
+    DuckDB's own text for each value instead (our fixed SQL, on a private connection that reads only this
+    in-memory column)."""
+    try:
+        return column.to_pylist()
+    except (OverflowError, ValueError, TypeError, NotImplementedError, pa.ArrowException):
+        with duckdb.connect(":memory:", config={"enable_external_access": False}) as con:
+            rel = con.from_arrow(pa.table({"v": column}))
+            return [row[0] for row in rel.project("CAST(v AS VARCHAR)").fetchall()]
+
+
+def python_rows(tbl: pa.Table) -> list[dict]:
+    """The rows of a result as dicts of Python values (see `python_values`)."""
+    columns = [python_values(tbl.column(i)) for i in range(tbl.num_columns)]
+    names = tbl.column_names
+    return [dict(zip(names, values)) for values in zip(*columns)] if columns else [{} for _ in range(tbl.num_rows)]
+
+
+def run(sql: str, out: Path, on_warning=None, timeout_s: float | None = DEFAULT_TIMEOUT_S):
     """`builders query`: the result of `sql` over the builds under `out`, as a pyarrow Table."""
     check_read_only(sql)  # refuse before touching any catalog
-    return execute(open_catalogs(out, on_warning=on_warning), sql, out)
+    return execute(open_catalogs(out, on_warning=on_warning), sql, out, timeout_s=timeout_s)

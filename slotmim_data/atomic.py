@@ -81,6 +81,32 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int | None =
     return write_atomic(path, text + "\n")
 
 
+def mount_point(path: str | os.PathLike) -> Path:
+    """The mount point holding ``path`` (which need not exist yet: its nearest existing ancestor's)."""
+    path = Path(os.path.abspath(path))
+    while not os.path.ismount(path) and path.parent != path:
+        path = path.parent
+    return path
+
+
+WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM)
+
+
+def write_error(exc: OSError, target: str | os.PathLike) -> str | None:
+    """One line for an OSError met while writing ``target`` (the file or folder being written: named, with its
+    mount, when the error carries no file name): a full disk, a quota, a file-size limit, a read-only or
+    forbidden place. None for any other error (a bug keeps its traceback)."""
+    where = exc.filename or target
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"no space left on {mount_point(where)} writing {where}"
+    if exc.errno == errno.EFBIG:
+        return (f"{where} grew past the largest file allowed (the file-size limit, `ulimit -f`, or the file "
+                "system's); raise the limit or write elsewhere")
+    if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        return f"cannot write {where} ({exc.strerror})"
+    return None
+
+
 def pid_alive(pid: int) -> bool:
     if pid <= 0:
         return False

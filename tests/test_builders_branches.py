@@ -829,10 +829,10 @@ def test_writing_errors_keep_other_os_errors():
     from builders.build import BuildError, _writing_errors
 
     with pytest.raises(BuildError, match=r"cannot write /x/y \(Read-only file system\)"):
-        with _writing_errors():
+        with _writing_errors(Path("/x")):
             raise OSError(errno.EROFS, "Read-only file system", "/x/y")
     with pytest.raises(FileNotFoundError):
-        with _writing_errors():
+        with _writing_errors(Path("/x")):
             raise FileNotFoundError(errno.ENOENT, "No such file or directory", "/x/y")
 
 

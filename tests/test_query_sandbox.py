@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 
 import pytest
@@ -160,3 +161,90 @@ def test_sandbox_allows_no_folder_not_even_duckdbs_temp(demo_build, tmp_path, ho
     assert settings["allowed_directories"] == "[]", settings
     assert settings["allowed_paths"] == f"[{out / 'demo' / 'catalog.parquet'}]", settings
     assert settings["temp_directory"] == ""
+
+
+SLOW = "SELECT count(*) AS n FROM range(100000000) a, range(100000) b WHERE a.range + b.range = -1"
+
+
+def test_ctrl_c_stops_a_running_query(tmp_path, home):
+    """Issue 26 item 9: SIGINT at its default disposition (restored in the child: a shell's `&` jobs and some
+    runners start with it ignored) stops a query inside DuckDB at once: one line, exit 130."""
+    import signal
+    import subprocess
+    import time
+
+    from conftest import BIN
+
+    def restore_sigint():
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    proc = subprocess.Popen([str(BIN / "builders"), "query", SLOW, "--out", str(tmp_path), "--timeout", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=restore_sigint,
+                            env={**os.environ, "HOME": str(home), "COLUMNS": "200"})
+    time.sleep(3.0)  # start-up, then well inside the query
+    assert proc.poll() is None, proc.communicate()
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    stopped_after = time.monotonic() - sent
+    assert proc.returncode == 130, (out, err)
+    assert stopped_after < 5, f"the query ran {stopped_after:.1f} s after SIGINT"
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "interrupted" in lines[0] and out == ""
+
+
+def test_timeout_stops_a_query_and_matches_the_page(tmp_path, home):
+    from builders import query
+
+    proc = _query(SLOW, tmp_path, home, tmp_path, "--timeout", "1.5")
+    _refused(proc, "ran longer than 1.5 s", "--timeout")
+    assert query.DEFAULT_TIMEOUT_S == 60.0  # the CLI's default (a literal there: the CLI starts without duckdb)
+    help_text = run_cli("query", "--help").stdout
+    assert "60" in help_text and "--timeout" in help_text
+
+
+@pytest.mark.parametrize("sql, shown", [
+    ("SELECT 'infinity'::DATE AS d", "infinity"), ("SELECT make_date(10000, 1, 1) AS d", "10000-01-01"),
+    ("SELECT 'infinity'::TIMESTAMP AS d", "infinity"), ("SELECT count(*) AS n FROM test_all_types()", "3"),
+])
+def test_values_python_cannot_hold_are_shown_as_duckdb_text(tmp_path, home, sql, shown):
+    """Issue 26 item 11: pyarrow cannot make Python values of DuckDB's infinite dates or year 10000: the
+    column is shown as DuckDB's text instead of a traceback, in every text format."""
+    for fmt in ("table", "csv", "json"):
+        proc = _query(sql, tmp_path, home, tmp_path, "--format", fmt)
+        assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+        assert shown in proc.stdout, (fmt, proc.stdout)
+    proc = _query("SELECT * FROM test_all_types()", tmp_path, home, tmp_path, "--format", "json")
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(proc.stdout)
+    assert len(rows) == 3 and sum(isinstance(r["date"], str) for r in rows) == 2  # min and max date, as text
+    assert rows[0]["int"] == -2147483648  # the columns Python can hold keep their types
+
+
+def test_output_file_errors_are_one_line_and_writes_are_atomic(tmp_path, home):
+    """Issue 26 item 11: -o into a missing folder or onto a folder is one line before the query runs; a result
+    that cannot be written completely (EFBIG under `ulimit -f`) leaves the old file as it was."""
+    import resource
+    import subprocess
+
+    from conftest import BIN
+
+    _refused(_query("SELECT 1", tmp_path, home, tmp_path, "-o", str(tmp_path / "nope" / "r.csv"), "-f", "csv"),
+             "does not exist")
+    _refused(_query("SELECT 1", tmp_path, home, tmp_path, "-o", str(tmp_path), "-f", "csv"), "is a folder")
+    target = tmp_path / "r.json"
+    target.write_text("[]\n")
+
+    def small_files():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, 64 * 1024))
+
+    for fmt in ("json", "csv", "table", "parquet"):
+        sql = "SELECT range AS x, 'row ' || range AS y FROM range(200000)"
+        proc = subprocess.run([str(BIN / "builders"), "query", sql, "--out", str(tmp_path), "-f", fmt,
+                               "-o", str(target), "--max-rows", "100000"], capture_output=True, text=True,
+                              preexec_fn=small_files, env={**os.environ, "HOME": str(home)})
+        _refused(proc, str(target), "largest file allowed")
+        assert target.read_text() == "[]\n", fmt
+        assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == [], "a temporary was left"
+    ok = _query("SELECT 42 AS x", tmp_path, home, tmp_path, "-o", str(target), "-f", "json")
+    assert ok.returncode == 0 and json.loads(target.read_text()) == [{"x": 42}]
