@@ -55,6 +55,7 @@ from safetensors.torch import load_file, save_file
 
 from slotmim.config import Config
 from slotmim.errors import SlotMIMError
+from slotmim.methods import build_method, check_fits
 from slotmim.model import SlotMIMTeacher, build_teacher, timm_kwargs
 from slotmim_data.atomic import atomic_path
 from slotmim_data.atomic import sweep_stale_temps as sweep_temps
@@ -249,6 +250,7 @@ def _teacher_from_checkpoint(ckpt: dict[str, Any], where: str = "checkpoint") ->
     if cfg.method != "slotmim":
         raise NoPrototypesError(f"{where} was trained with {cfg.method}, which has no SlotMIM prototypes; "
                                 "load its backbone with slotmim.checkpoint.load_backbone or `slotmim-train export` it")
+    check_fits(cfg, f"{where} config", 0.5)  # the teacher: about half of student + teacher
     teacher = build_teacher(cfg)
     prefix = "teacher."
     state = {k[len(prefix):]: v for k, v in ckpt["model"].items() if k.startswith(prefix)}
@@ -330,6 +332,7 @@ def load_teacher(path: str | Path, map_location: str | torch.device = "cpu") -> 
                                "write it again with `slotmim-train export`")
         cfg = Config.from_dict(config, f"{sidecar} config")
         pretrain_dataset = _safetensors_metadata(path, "exported backbone").get("pretrain_dataset") or None
+        check_fits(cfg, f"{sidecar} config", 0.5)  # the teacher: about half of student + teacher
         teacher = build_teacher(cfg)
         _load_strict(teacher.backbone, _safetensors_tensors(path, "exported backbone", str(map_location)), path)
         heads = _safetensors_tensors(sidecar, "heads file", str(map_location))
@@ -354,10 +357,8 @@ def load_teacher(path: str | Path, map_location: str | torch.device = "cpu") -> 
 
 def method_from_checkpoint(ckpt: dict[str, Any], where: str = "checkpoint"):
     """(config, the trained method module in eval mode) of a training checkpoint, for any method."""
-    from slotmim.methods import build_method  # the methods import this package's model code
-
     cfg = Config.from_dict(ckpt["config"], f"{where} config")
-    method = build_method(cfg)
+    method = build_method(cfg, f"{where} config")
     try:
         method.load_state_dict(ckpt["model"])
     except RuntimeError as exc:

@@ -207,15 +207,21 @@ AT_LEAST_0 = (0, None, False, False)
 ABOVE_0 = (0, None, True, False)
 UNIT = (0, 1, False, False)  # probabilities, momenta
 UNIT_OPEN_TOP = (0, 1, False, True)
+# Sizes have an upper end too: far past any published model (ViT-22B has 48 blocks; DINOv2 heads 131,072
+# outputs), so a typo such as depth=100000 is one line here, not 23 GB of allocations and the OOM killer.
+# Within these, `slotmim.methods.check_fits` compares the parameter memory with what the machine has.
+MAX_DIM = 262_144
+DIM = (1, MAX_DIM, False, False)
+LAYERS = (1, 64, False, False)
 RANGES: dict[str, tuple] = {
-    "model.img_size": AT_LEAST_1, "model.patch_size": AT_LEAST_1, "model.depth": AT_LEAST_1,
-    "model.drop_path_rate": UNIT_OPEN_TOP, "model.projector_hidden_dim": AT_LEAST_1,
-    "model.projector_layers": AT_LEAST_1, "model.out_dim": AT_LEAST_1, "model.predictor_hidden_dim": AT_LEAST_1,
-    "model.num_prototypes": AT_LEAST_1,
+    "model.img_size": (1, 4096, False, False), "model.patch_size": (1, 512, False, False), "model.depth": LAYERS,
+    "model.drop_path_rate": UNIT_OPEN_TOP, "model.projector_hidden_dim": DIM,
+    "model.projector_layers": (1, 16, False, False), "model.out_dim": DIM, "model.predictor_hidden_dim": DIM,
+    "model.num_prototypes": DIM,
     "loss.within_weight": AT_LEAST_0, "loss.cross_weight": AT_LEAST_0, "loss.slot_weight": AT_LEAST_0,
     "loss.student_temp": ABOVE_0, "loss.teacher_temp": ABOVE_0, "loss.warmup_teacher_temp": ABOVE_0,
-    "loss.slot_temp": ABOVE_0, "loss.center_momentum": UNIT, "loss.sinkhorn_iters": AT_LEAST_1,
-    "loss.roi_output_size": AT_LEAST_1, "loss.slot_capacity": AT_LEAST_1,
+    "loss.slot_temp": ABOVE_0, "loss.center_momentum": UNIT, "loss.sinkhorn_iters": (1, 1000, False, False),
+    "loss.roi_output_size": (1, 1024, False, False), "loss.slot_capacity": DIM,
     "mask.min_patches": AT_LEAST_1, "mask.aspect_min": (0, 1, True, False),
     "views.crop_scale": (0, 1, True, False), "views.crop_ratio": ABOVE_0, "views.min_overlap": UNIT_OPEN_TOP,
     "views.flip_p": UNIT, "views.jitter": AT_LEAST_0, "views.jitter_p": UNIT, "views.grayscale_p": UNIT,
@@ -223,9 +229,10 @@ RANGES: dict[str, tuple] = {
     "optim.base_lr": ABOVE_0, "optim.min_lr": AT_LEAST_0, "optim.warmup_epochs": AT_LEAST_0,
     "optim.weight_decay": AT_LEAST_0, "optim.weight_decay_end": AT_LEAST_0, "optim.betas": UNIT_OPEN_TOP,
     "optim.clip_grad": AT_LEAST_0, "optim.freeze_prototypes_epochs": AT_LEAST_0, "optim.teacher_momentum": UNIT,
-    "train.epochs": ABOVE_0, "train.max_steps": AT_LEAST_1, "train.batch_size": AT_LEAST_1,
-    "train.seed": (0, 2**31 - 1, False, False), "train.num_workers": AT_LEAST_0, "train.shuffle_buffer": AT_LEAST_1,
-    "train.open_shards": AT_LEAST_0,  # 0 = auto
+    "train.epochs": ABOVE_0, "train.max_steps": AT_LEAST_1, "train.batch_size": (1, 2**20, False, False),
+    "train.seed": (0, 2**31 - 1, False, False), "train.num_workers": (0, 256, False, False),
+    "train.shuffle_buffer": (1, 1_000_000, False, False),
+    "train.open_shards": (0, 4096, False, False),  # 0 = auto
     "train.checkpoint_every": AT_LEAST_1, "train.log_every": AT_LEAST_1,
     **METHOD_RANGES,  # multicrop, head, ibot, mae (slotmim.method_config)
 }

@@ -81,17 +81,19 @@ METHOD_SECTIONS = {"multicrop": MultiCropConfig, "head": HeadConfig, "ibot": IBO
 # a tuple field's entries each obey the rule. Non-finite numbers never pass.
 _AT_LEAST_1, _AT_LEAST_0, _ABOVE_0 = (1, None, False, False), (0, None, False, False), (0, None, True, False)
 _UNIT, _UNIT_OPEN_TOP, _SCALE = (0, 1, False, False), (0, 1, False, True), (0, 1, True, False)
+_DIM, _LAYERS = (1, 262_144, False, False), (1, 64, False, False)  # as slotmim.config's MAX_DIM and depth
 METHOD_RANGES: dict[str, tuple] = {
-    "multicrop.global_crops": _AT_LEAST_1, "multicrop.local_crops": _AT_LEAST_0, "multicrop.local_size": _AT_LEAST_1,
+    "multicrop.global_crops": (1, 16, False, False), "multicrop.local_crops": (0, 64, False, False),
+    "multicrop.local_size": (1, 4096, False, False),
     "multicrop.global_scale": _SCALE, "multicrop.local_scale": _SCALE, "multicrop.crop_ratio": _ABOVE_0,
     "multicrop.flip_p": _UNIT, "multicrop.jitter": _AT_LEAST_0, "multicrop.jitter_p": _UNIT,
     "multicrop.grayscale_p": _UNIT, "multicrop.blur_p": _UNIT, "multicrop.solarize_p": _UNIT,
-    "head.out_dim": _AT_LEAST_1, "head.hidden_dim": _AT_LEAST_1, "head.bottleneck_dim": _AT_LEAST_1,
-    "head.layers": _AT_LEAST_1, "head.patch_out_dim": _AT_LEAST_1,
+    "head.out_dim": _DIM, "head.hidden_dim": _DIM, "head.bottleneck_dim": _DIM,
+    "head.layers": (1, 16, False, False), "head.patch_out_dim": _DIM,
     "ibot.lambda1": _AT_LEAST_0, "ibot.lambda2": _AT_LEAST_0, "ibot.teacher_patch_temp": _ABOVE_0,
     "ibot.warmup_teacher_patch_temp": _ABOVE_0, "ibot.center_momentum_patch": _UNIT,
     "ibot.pred_ratio": _UNIT_OPEN_TOP, "ibot.pred_ratio_var": _UNIT_OPEN_TOP, "ibot.pred_aspect_min": _SCALE,
-    "mae.mask_ratio": (0, 1, True, True), "mae.decoder_dim": _AT_LEAST_1, "mae.decoder_depth": _AT_LEAST_1,
-    "mae.decoder_heads": _AT_LEAST_1,
+    "mae.mask_ratio": (0, 1, True, True), "mae.decoder_dim": _DIM, "mae.decoder_depth": _LAYERS,
+    "mae.decoder_heads": (1, 1024, False, False),
 }
 METHOD_PAIRS = ("multicrop.global_scale", "multicrop.local_scale", "multicrop.crop_ratio")  # (min, max)

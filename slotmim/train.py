@@ -179,7 +179,10 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
     schedules = Schedules.from_config(cfg, spe, total_steps)
 
     torch.manual_seed(cfg.train.seed)  # identical init on every rank
-    model = build_method(cfg).to(device)  # cfg.method: slotmim, mae, dino or ibot
+    # cfg.method: slotmim, mae, dino or ibot. Built on the CPU first: parameters, gradients and Adam's two
+    # moments must fit there (a factor of 2.5 over student + teacher), then on the device.
+    model = build_method(cfg, "--preset/--set", memory_factor=2.5,
+                         device=device if device.type == "cuda" else "cpu").to(device)
     student: nn.Module = model.student
     if world > 1:
         student = DistributedDataParallel(model.student, device_ids=[device.index] if device.type == "cuda" else None)

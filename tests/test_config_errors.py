@@ -128,7 +128,7 @@ def test_load_chain_base_must_be_a_name(tmp_path):
     ({"mask": {"ratio_min": 0.6, "ratio_max": 0.5}}, "cfg: need 0 <= mask.ratio_min <= mask.ratio_max < 1"),
     ({"views": {"flip_p": 1.5}}, "cfg: views.flip_p must be a finite number in [0, 1], got 1.5"),
     ({"model": {"drop_path_rate": 1.0}}, "cfg: model.drop_path_rate must be a finite number in [0, 1), got 1.0"),
-    ({"model": {"depth": 0}}, "cfg: model.depth must be a finite number at least 1, got 0"),
+    ({"model": {"depth": 0}}, "cfg: model.depth must be a finite number in [1, 64], got 0"),
     ({"loss": {"slot_temp": 0}}, "cfg: loss.slot_temp must be a finite number above 0, got 0.0"),
     ({"loss": {"use_slot": 1}}, "cfg: [loss]: use_slot must be true or false, got 1"),
 ])

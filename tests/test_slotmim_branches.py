@@ -48,7 +48,7 @@ def _method_cfg(method: str, **sections):
      "cfg: mae.decoder_dim 30 is not a multiple of mae.decoder_heads 4"),
     ("mae", {"mae": {"mask_ratio": 1.0}}, "cfg: mae.mask_ratio must be a finite number in (0, 1), got 1.0"),
     ("dino", {"multicrop": {"local_crops": -1}},
-     "cfg: multicrop.local_crops must be a finite number at least 0, got -1"),
+     "cfg: multicrop.local_crops must be a finite number in [0, 64], got -1"),
     ("ibot", {"ibot": {"pred_ratio": [0.6], "pred_ratio_var": [0.5]}},
      "cfg: each ibot.pred_ratio r needs 0 <= var <= r and r + var < 1"),
 ])

@@ -194,11 +194,11 @@ def test_shard_paths_stay_inside_the_catalog(tiny_catalog, tiny_run, tmp_path, k
     (["--epochs", "nan"], "train.epochs must be a finite number above 0, got nan"),
     (["--batch-size", "0"], "train.batch_size must be positive"),
     (["--stop-at", "0"], "--stop-at must be a step of 1 or more"),
-    (["--set", "model.img_size=0"], "model.img_size must be a finite number at least 1, got 0"),
+    (["--set", "model.img_size=0"], "model.img_size must be a finite number in [1, 4096], got 0"),
     (["--set", "model.img_size=60"], "model.img_size 60 is not a multiple of the patch size 8"),
     (["--set", "model.arch=nosuch"], "model.arch 'nosuch' is not a timm architecture"),
     (["--set", "model.arch=resnet18"], "model.arch 'resnet18' does not build"),
-    (["--set", "train.num_workers=-1"], "train.num_workers must be a finite number at least 0, got -1"),
+    (["--set", "train.num_workers=-1"], "train.num_workers must be a finite number in [0, 256], got -1"),
     (["--set", "loss.slot_temp=nan"], "loss.slot_temp must be a finite number above 0"),
     (["--set", "views.crop_scale=[0.9, 0.2]"], "views.crop_scale is a (min, max) pair"),
 ])
@@ -242,3 +242,71 @@ def test_a_rebuilt_or_moved_catalog_is_the_same_catalog(tiny_catalog, tmp_path):
         resumed_pretrain_dataset({**ckpt, "catalog_digest": "d0"}, catalog, tmp_path, allow_other=False)
     same_path = {"catalog": str(moved / "catalog.parquet"), "pretrain_dataset": "tiny"}
     assert resumed_pretrain_dataset(same_path, catalog, tmp_path, allow_other=False) == "tiny"
+
+
+# ------------------------------------------------------------------ issue 26 item 10: model sizes are capped
+
+AS_LIMIT = 10 * 2**30  # every model-size case runs under `ulimit -v`: a missed refusal fails to allocate,
+                       # it never takes the machine's memory
+
+
+def _limited_cli(tool, *args):
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (AS_LIMIT, AS_LIMIT))
+
+    env = {**SUBPROCESS_ENV, "COLUMNS": "200"}
+    return subprocess.run([str(BIN / tool), *map(str, args)], capture_output=True, text=True, env=env, timeout=180,
+                          preexec_fn=limit)
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("model.depth=100000", "model.depth must be a finite number in [1, 64], got 100000"),
+    ("model.num_prototypes=1000000000", "model.num_prototypes must be a finite number in [1, 262144]"),
+    ("train.num_workers=100000", "train.num_workers must be a finite number in [0, 256], got 100000"),
+    ("model.projector_hidden_dim=100000000", "model.projector_hidden_dim must be a finite number in [1, 262144]"),
+    ("head.out_dim=100000000", "head.out_dim must be a finite number in [1, 262144]"),
+    # inside every range, but 1.3B parameters x (student + teacher) x 2.5 for training: far past 10 GiB
+    ("model.arch=vit_huge_patch14_224", "needs about"),
+])
+def test_model_sizes_are_refused_before_anything_is_allocated(tiny_catalog, tmp_path, setting, message):
+    out = tmp_path / "run"
+    extra = ["--set", "model.depth=64", "--set", "model.patch_size=8"] if "vit_huge" in setting else []
+    proc = _limited_cli("slotmim-train", "--catalog", tiny_catalog, *TINY, "--batch-size", "8", "--max-steps", "1",
+                        "--set", setting, *extra, "--out", out)
+    line = _one_line_exit_2(proc, message)
+    if "needs about" in message:
+        assert "address-space limit (ulimit -v)" in line and "GiB" in line, line
+    assert not out.exists()
+
+
+def test_sizes_in_checkpoint_and_heads_configs_are_checked(tiny_catalog, tiny_run, tmp_path):
+    """The same bounds where a config comes from a file: a weights-only checkpoint's config and an export's
+    heads config (they used to reach the allocator: tracebacks)."""
+    import json
+
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    ckpt = torch.load(tiny_run / "checkpoints" / "last.pt", weights_only=True)
+    for name, edit, message in [("protos.pt", {"num_prototypes": 10**9}, "model.num_prototypes must be"),
+                                ("wide.pt", {"projector_hidden_dim": 262144, "arch": "vit_huge_patch14_224",
+                                             "depth": 64}, "needs about")]:
+        bad = {**ckpt, "config": {**ckpt["config"], "model": {**ckpt["config"]["model"], **edit}}}
+        torch.save(bad, tmp_path / name)
+        _one_line_exit_2(_limited_cli("slotmim-train", "export", tmp_path / name, tmp_path / "o.safetensors"),
+                         str(tmp_path / name), message)
+        assert not (tmp_path / "o.safetensors").exists()
+    export = tmp_path / "teacher.safetensors"
+    assert _cli("slotmim-train", "export", tiny_run / "checkpoints" / "last.pt", export).returncode == 0
+    heads = tmp_path / "teacher.heads.safetensors"
+    with safe_open(str(heads), framework="pt") as f:
+        tensors, meta = {k: f.get_tensor(k) for k in f.keys()}, f.metadata()
+    config = json.loads(meta["config"])
+    config["model"]["num_prototypes"] = 10**9
+    save_file(tensors, str(heads), metadata={**meta, "config": json.dumps(config)})
+    proc = _limited_cli("slotmim-eval", "kbar", "-e", f"slotmim:{export}", "--catalog", tiny_catalog,
+                        "--img-size", "64", "--out", tmp_path / "k.json")
+    _one_line_exit_2(proc, str(heads), "model.num_prototypes must be")
+    assert not (tmp_path / "k.json").exists()

@@ -17,7 +17,11 @@ in `loss_*.py`, heads in `heads.py`.
 
 from __future__ import annotations
 
+import os
+import resource
 from typing import TYPE_CHECKING
+
+import torch
 
 from slotmim.errors import SlotMIMError
 
@@ -46,5 +50,62 @@ def validate_method(cfg: "Config", where: str) -> None:
     method_class(cfg.method).validate(cfg, where)
 
 
-def build_method(cfg: "Config") -> "Method":
+def build_method(cfg: "Config", where: str = "config", memory_factor: float = 1.0,
+                 device: torch.device | str = "cpu") -> "Method":
+    """The method of `cfg`, after checking that `memory_factor` times its parameters fit (see `check_fits`)."""
+    check_fits(cfg, where, memory_factor, device)
     return method_class(cfg.method)(cfg)
+
+
+def parameter_count(cfg: "Config") -> int:
+    """Parameters and buffers of the method `cfg` builds (student and teacher), counted on PyTorch's meta
+    device: shapes only, no memory, whatever the sizes."""
+    with torch.device("meta"):
+        method = method_class(cfg.method)(cfg)
+    return sum(t.numel() for t in method.parameters()) + sum(t.numel() for t in method.buffers())
+
+
+def _meminfo_bytes(key: str, path: str = "/proc/meminfo") -> int | None:
+    try:
+        with open(path) as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) * 1024  # kB
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def available_memory(device: torch.device | str) -> tuple[int | None, str]:
+    """(bytes a new model may take, what that is) on `device`: the GPU's free memory, or the host's available
+    memory, lowered to what is left under this process's address-space limit (`ulimit -v`) when there is one."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        return free, f"free on {device}"
+    if device.type != "cpu":
+        return None, ""
+    have, what = _meminfo_bytes("MemAvailable"), "available on this machine"
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY:
+        used = _meminfo_bytes("VmSize", f"/proc/{os.getpid()}/status") or 0
+        left = max(soft - used, 0)
+        if have is None or left < have:
+            have, what = left, "left under this process's address-space limit (ulimit -v)"
+    return have, what
+
+
+def check_fits(cfg: "Config", where: str, memory_factor: float, device: torch.device | str = "cpu") -> None:
+    """A one-line SlotMIMError when `memory_factor` x 4 bytes x the method's parameter count exceeds the memory
+    `device` has (training holds the parameters, their gradients and two Adam moments: about 2.5 x student +
+    teacher). Refused before anything is allocated, instead of an allocator traceback or the OOM killer."""
+    count = parameter_count(cfg)
+    need = int(count * 4 * memory_factor)
+    have, what = available_memory(device)
+    if have is not None and need > have:
+        m = cfg.model
+        raise SlotMIMError(
+            f"{where}: the {cfg.method} model ({m.arch}, depth {m.depth or 'default'}, img_size {m.img_size}, "
+            f"num_prototypes {m.num_prototypes}) has {count / 1e6:,.0f}M parameters and needs about "
+            f"{need / 2**30:,.1f} GiB, but only {have / 2**30:,.1f} GiB is {what}; pick a smaller model.arch "
+            "or model.depth (or fewer prototypes / head dimensions)")
