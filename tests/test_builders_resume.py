@@ -90,7 +90,9 @@ def test_smaller_size_nests_inside_larger(sample_root, tmp_path):
 def test_ctrl_c_then_rerun_completes(sample_root, tmp_path):
     cmd = [str(BIN / "builders"), "build", "demo", "--data-root", str(sample_root), "--out", str(tmp_path),
            "--shard-size-mb", "0.4", "--workers", "2"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # SIGINT at its default disposition: a test run started as a shell's `&` job inherits it ignored
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     parts = tmp_path / "demo/.build/parts"
     deadline = time.time() + 120
     while time.time() < deadline and len(list(parts.glob("*[0-9].parquet")) if parts.exists() else []) < 2:
