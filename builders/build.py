@@ -37,6 +37,7 @@ from .sources import get_source
 __all__ = ["BuildError", "BuildOptions", "Reporter", "build", "open_readers", "resolve_data_root"]
 
 STATE_DIR = ".build"
+MAX_SHARD_SIZE_MB = 1_000_000  # 1 TB: past it the shard plan's arithmetic overflows (1e308 MB -> inf -> nan)
 
 
 @dataclass(frozen=True)
@@ -73,10 +74,15 @@ class Reporter:
 # ------------------------------------------------------------------------------------------ readers
 
 def resolve_data_root(recipe: Recipe, data_root: Path) -> Path:
+    _check_folder_arg("--data-root", Path(data_root), "the folder holding the raw datasets")
     root = Path(data_root) / recipe.data_subdir if recipe.data_subdir else Path(data_root)
     if recipe.name == "demo" and not root.exists():
         from .sample_data import write_sample_tree
-        write_sample_tree(root)
+        # Under a lock beside it: two first `build demo`s on one data root would both generate it, and the
+        # second rename would fail. The second waits, then finds the tree.
+        with _flock(root.with_name(f".{root.name}.lock"), blocking=True, what="the data root"):
+            if not root.exists():
+                write_sample_tree(root)
     if not root.is_dir() and not _simulated_only(recipe):
         raise BuildError(f"data root {root} does not exist; pass --data-root DIR or set SLOTMIM_DATA "
                          "(see datasets/README.md for the layouts)")
@@ -127,8 +133,9 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
     shard_size_mb = opts.shard_size_mb
     if shard_size_mb is None:
         shard_size_mb = float(recipe.defaults.get("shard_size_mb", 1000.0))
-    if shard_size_mb <= 0:
-        raise BuildError(f"--shard-size-mb must be positive, got {shard_size_mb}")
+    if not 0 < shard_size_mb <= MAX_SHARD_SIZE_MB:  # nan fails too
+        raise BuildError(f"--shard-size-mb must be positive and at most {MAX_SHARD_SIZE_MB:,} (1 TB), "
+                         f"got {shard_size_mb}")
     try:
         dedup_cfg = content.DedupConfig.from_recipe(recipe.dedup, opts.near_duplicates, opts.near_max_distance)
     except content.DedupError as exc:
@@ -139,6 +146,7 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
         final_dir = inside(opts.out, name)  # a safe folder name, inside --out (recipe names are checked too)
     except BadName as exc:
         raise BuildError(str(exc)) from None
+    _check_folder_arg("--out", Path(opts.out), "a folder for the builds (it is created if missing)")
     if opts.engine not in ("auto", "local", *runner.ENGINES):
         raise BuildError(f"--engine {opts.engine!r}: expected local or ray")
     if opts.ray_address and opts.engine != "ray":
@@ -355,26 +363,59 @@ def _plan_digest(build_dir: Path) -> str | None:
         return None
 
 
+def _check_folder_arg(flag: str, path: Path, what: str) -> None:
+    """`--out`/`--data-root` must be a folder or not exist yet, and must not lie under a file."""
+    for p in (path, *path.parents):
+        if p.exists() or p.is_symlink():
+            if not p.is_dir():
+                where = "is" if p == path else f"lies under {p}, which is"
+                raise BuildError(f"{flag} {path} {where} a file, not a folder; pass {what}")
+            return
+
+
+def _flock(path: Path, blocking: bool, what: str):
+    """An exclusive `flock` on `path` (created, with its folder): a context manager yielding the open fd. The
+    OS releases it when the process dies however it dies. Not writable there: a one-line BuildError."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+    except OSError as exc:
+        message = write_error(exc, path) or f"cannot create {path} ({exc.strerror or exc})"
+        raise BuildError(f"{message}; {what} must be a folder this user can write") from None
+    return _held(fd, blocking)
+
+
+class _Busy(Exception):
+    """The lock is held by another process; its first line (the holder's PID) is the argument."""
+
+
+@contextlib.contextmanager
+def _held(fd: int, blocking: bool):
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+        except BlockingIOError:
+            raise _Busy(os.pread(fd, 32, 0).decode(errors="replace").strip() or "another process") from None
+        yield fd
+    finally:
+        os.close(fd)  # releases the lock
+
+
 @contextlib.contextmanager
 def folder_lock(final_dir: Path):
     """An exclusive `flock` on `--out/.NAME.lock` for the whole build. The OS releases it when the process
     dies however it dies, so a stale lock cannot block a rerun; a second build of the same folder gets a
     one-line BuildError naming the process that holds it."""
-    final_dir.parent.mkdir(parents=True, exist_ok=True)
+    _check_folder_arg("--out", final_dir.parent, "a folder for the builds (it is created if missing)")
     path = final_dir.with_name(f".{final_dir.name}.lock")
-    fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "another process"
-            raise BuildError(f"{final_dir} is being built by process {holder} (lock {path}); wait for it to "
-                             "finish, or stop it, then rerun") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        yield
-    finally:
-        os.close(fd)  # releases the lock
+        with _flock(path, blocking=False, what="--out") as fd:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            yield
+    except _Busy as busy:
+        raise BuildError(f"{final_dir} is being built by process {busy.args[0]} (lock {path}); wait for it to "
+                         "finish, or stop it, then rerun") from None
 
 
 @contextlib.contextmanager

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from slotmim_data.catalogs import check_name
-from slotmim_data.errors import UserError
+from slotmim_data.errors import UserError, require_file
 from slotmim_data.tomlcfg import ConfigError, check_table, load_toml
 
 log = logging.getLogger(__name__)
@@ -175,8 +175,7 @@ def all_recipes() -> dict[str, Recipe]:
 
 def get_recipe(name_or_path: str) -> Recipe:
     if name_or_path.endswith(".toml"):
-        if not Path(name_or_path).is_file():
-            raise RecipeError(f"recipe file {name_or_path} does not exist")
+        require_file(name_or_path, "recipe file", "pass a recipe .toml file", RecipeError)
         return parse(Path(name_or_path))
     found, broken = scan_recipes()
     if name_or_path in found:

@@ -2,19 +2,42 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import duckdb
+import pyarrow.parquet as pq
+
+from slotmim_data.catalogs import BadCatalog, read_build_info
+
+COLUMNS = ("source", "source_split", "label", "num_objects", "video_uid", "orig_width", "orig_height", "width",
+           "height", "size")
 
 
 def _q(con, sql: str, path: Path):
-    return con.execute(sql.replace("CAT", "read_parquet(?)"), [str(path)])
+    try:
+        return con.execute(sql.replace("CAT", "read_parquet(?)"), [str(path)])
+    except duckdb.Error as exc:
+        raise BadCatalog(f"{path}: not a readable catalog ({str(exc).splitlines()[0]}); rerun `builders build` "
+                         "to rewrite it") from None
+
+
+def _check_catalog(path: Path) -> None:
+    """A damaged catalog.parquet, or one without the columns the summaries read, is one line (as `verify` says)."""
+    try:
+        names = set(pq.read_schema(path).names)
+    except Exception as exc:  # noqa: BLE001 - pyarrow raises its own types for every kind of damage
+        raise BadCatalog(f"{path}: not a readable catalog ({type(exc).__name__}: {str(exc).splitlines()[0]}); "
+                         "rerun `builders build` to rewrite it") from None
+    missing = [c for c in COLUMNS if c not in names]
+    if missing:
+        raise BadCatalog(f"{path}: not a catalog of this builder (no column {', '.join(missing)}); "
+                         "rerun `builders build` to rewrite it")
 
 
 def catalog_stats(build_dir: Path) -> dict:
     path = build_dir / "catalog.parquet"
-    info = json.loads((build_dir / "build.json").read_text())
+    info = read_build_info(build_dir)
+    _check_catalog(path)
     con = duckdb.connect(":memory:")
     row = _q(con, """
         SELECT count(*), avg(num_objects), count(num_objects), count(DISTINCT label),

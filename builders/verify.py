@@ -3,19 +3,15 @@
 from __future__ import annotations
 
 import hashlib
-import json
 import tarfile
 from collections import defaultdict
 from pathlib import Path
 
 import pyarrow.parquet as pq
 
+from slotmim_data.catalogs import BadCatalog, read_build_info, shard_path
+
 from .shards import file_digest
-
-
-def _plain_name(name: object) -> bool:
-    """A shard is named by a file name inside shards/, never a path (absolute, or with '..')."""
-    return isinstance(name, str) and name not in ("", ".", "..") and "/" not in name and "\\" not in name
 
 
 def verify(build_dir: Path, on_image=None) -> list[str]:
@@ -23,9 +19,12 @@ def verify(build_dir: Path, on_image=None) -> list[str]:
     catalog, truncated tars) is reported as problems, never raised."""
     problems: list[str] = []
     try:
-        info = json.loads((build_dir / "build.json").read_text())
+        info = read_build_info(build_dir)
         info["images"], info["shards"]  # noqa: B018 - the keys verify needs
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+        listed = {s["name"]: s for s in info["shards"]}
+    except BadCatalog as exc:
+        return [str(exc)]
+    except (KeyError, TypeError) as exc:
         return [f"{build_dir / 'build.json'}: not a readable build record ({type(exc).__name__}: {exc}); "
                 "the build is unfinished or damaged: rerun `builders build`"]
     try:
@@ -39,15 +38,18 @@ def verify(build_dir: Path, on_image=None) -> list[str]:
         rows[r["shard"]].append(r)
     if tbl.num_rows != info["images"]:
         problems.append(f"catalog has {tbl.num_rows} rows, build.json says {info['images']}")
-    listed = {s["name"]: s for s in info["shards"]}
     for name in set(rows) - set(listed):
         problems.append(f"catalog rows point to shard {name}, which build.json does not list")
-    for name in [n for n in set(rows) | set(listed) if not _plain_name(n)]:
-        problems.append(f"shard name {name!r} is not a file name inside {build_dir / 'shards'}; not read")
-        rows.pop(name, None)
-        listed.pop(name, None)
+    paths = {}
+    for name in set(rows) | set(listed):  # the core's containment rule, links resolved: nothing outside is read
+        try:
+            paths[name] = shard_path(build_dir, name)
+        except BadCatalog as exc:
+            problems.append(f"{exc}; not read")
+            rows.pop(name, None)
+            listed.pop(name, None)
     for name, shard in listed.items():
-        path = build_dir / "shards" / name
+        path = paths[name]
         if not path.is_file():
             problems.append(f"{path}: missing")
             continue

@@ -61,6 +61,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from evals.errors import EvalInputError
+from slotmim_data.errors import path_kind, require_file
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -296,8 +297,7 @@ def _cls_attention(attn: nn.Module, x: torch.Tensor, num_prefix_tokens: int) -> 
 def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     """Load a local weight file and unwrap it to a flat ``name -> tensor`` dict."""
     path = Path(path)
-    if not path.is_file():
-        raise EvalInputError(f"weights file {path} does not exist; pass an existing local file (nothing is downloaded)")
+    require_file(path, "weights file", "pass an existing local file (nothing is downloaded)", EvalInputError)
     suffix = path.suffix.lower()
     if suffix == ".safetensors":
         from safetensors.torch import load_file
@@ -464,9 +464,8 @@ def _load_timm(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
     arch, sep, weights = rest.partition("@")
     if sep and not weights:
         raise EvalInputError(f"bad encoder spec {spec!r}: nothing after '@' (expected a local weights file)")
-    if weights and not Path(weights).is_file():
-        raise EvalInputError(f"weights file {weights} does not exist; "
-                             "pass an existing local file (nothing is downloaded)")
+    if weights:
+        require_file(weights, "weights file", "pass an existing local file (nothing is downloaded)", EvalInputError)
     model = _create_timm(arch, img_size, seed, spec)
     info: dict = {"init": "random", "seed": seed}
     if weights:
@@ -532,8 +531,14 @@ def _load_slotmim(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
         from slotmim.errors import SlotMIMError
     except ImportError as exc:
         raise EvalInputError(f"cannot load {path}: the slotmim package lacks its checkpoint API ({exc})") from None
-    if path.name.endswith(".safetensors") and not heads_path(path).is_file():
-        return _load_slotmim_export(spec, path, img_size=img_size)  # backbone only: no prototypes
+    if path.name.endswith(".safetensors"):
+        heads = heads_path(path)
+        kind = path_kind(heads)
+        if kind == "does not exist":
+            return _load_slotmim_export(spec, path, img_size=img_size)  # backbone only: no prototypes
+        if kind is not None:  # a folder, FIFO or /dev/zero link there is not "no heads": say so
+            raise EvalInputError(f"heads file {heads} {kind}; remove it to evaluate the backbone alone, or write "
+                                 "the export again with `slotmim-train export`")
     try:
         teacher = load_teacher(path, map_location="cpu")
     except NoPrototypesError:  # MAE / DINO / iBOT: the backbone alone

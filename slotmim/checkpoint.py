@@ -59,6 +59,7 @@ from slotmim.methods import build_method, check_fits
 from slotmim.model import SlotMIMTeacher, build_teacher, timm_kwargs
 from slotmim_data.atomic import atomic_path
 from slotmim_data.atomic import sweep_stale_temps as sweep_temps
+from slotmim_data.errors import path_kind, require_file
 
 CHECKPOINT_FORMAT = "slotmim-train-checkpoint"
 CHECKPOINT_VERSION = 2  # 2: RNG states as tensors (1: as lists; both load with weights_only=True)
@@ -226,9 +227,8 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
                     for_resume: bool = False) -> dict[str, Any]:
     """A slotmim-train checkpoint, loaded weights-only and checked for the entries its users read."""
     path = Path(path)
-    if not path.is_file():
-        raise SlotMIMError(f"checkpoint {path} does not exist; "
-                           "pass a file written by slotmim-train (e.g. OUT/checkpoints/last.pt)")
+    require_file(path, "checkpoint", "pass a file written by slotmim-train (e.g. OUT/checkpoints/last.pt)",
+                 SlotMIMError)
     ckpt = load_weights_only(path, map_location, "checkpoint")
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise SlotMIMError(f"{path} is not a slotmim-train checkpoint (no format={CHECKPOINT_FORMAT!r} entry)")
@@ -296,8 +296,7 @@ def _load_strict(module: torch.nn.Module, state: dict[str, torch.Tensor], path: 
 def create_timm_backbone(path: str | Path, map_location: str = "cpu") -> torch.nn.Module:
     """Rebuild an exported backbone with plain timm and load its weights (strict)."""
     path = Path(path)
-    if not path.is_file():
-        raise SlotMIMError(f"exported backbone {path} does not exist; write it with `slotmim-train export CKPT OUT`")
+    require_file(path, "exported backbone", "write it with `slotmim-train export CKPT OUT`", SlotMIMError)
     meta = _safetensors_metadata(path, "exported backbone")
     if meta.get("format") != EXPORT_FORMAT:
         raise SlotMIMError(f"{path} is not a slotmim export "
@@ -318,9 +317,10 @@ def load_teacher(path: str | Path, map_location: str | torch.device = "cpu") -> 
     path = Path(path)
     if path.name.endswith(".safetensors"):
         sidecar = heads_path(path)
-        if not sidecar.is_file():
+        if path_kind(sidecar) == "does not exist":
             raise SlotMIMError(f"{sidecar} is missing: load_teacher needs the heads file written next to "
                                f"{path.name} by `slotmim-train export`")
+        require_file(sidecar, "heads file", "write it again with `slotmim-train export`", SlotMIMError)
         heads_meta = _safetensors_metadata(sidecar, "heads file")
         try:
             config = json.loads(heads_meta["config"])

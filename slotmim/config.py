@@ -358,4 +358,6 @@ def parse_override(text: str) -> dict[str, Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    except RecursionError:
+        raise SlotMIMError(f"--set {dotted.strip()}: the value is nested too deeply to be a setting") from None
     return {section: {key: value}}

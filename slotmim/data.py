@@ -16,13 +16,12 @@ resumed run sees bit-identical batches as long as world size and worker count ar
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import random
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -36,7 +35,7 @@ from slotmim.config import Config
 from slotmim.errors import SlotMIMError
 from slotmim.masking import BlockMasking
 from slotmim.views import TwoViewTransform
-from slotmim_data.catalogs import CatalogNotFound, catalog_file
+from slotmim_data.catalogs import BUILD_FILE, BadCatalog, CatalogNotFound, catalog_file, read_build_info, shard_path
 
 CATALOG_FILE = "catalog.parquet"
 AUTO_OPEN_SHARDS = 16  # train.open_shards = 0 on a grouped catalog (benchmarks/bench_ego4d.py --case mixing)
@@ -57,45 +56,45 @@ class Catalog:
     def name(self) -> str:
         return self.path.parent.name
 
+    def _build_info(self) -> dict:
+        """The build record beside the catalog ({} when there is none: a catalog written by hand); a damaged one
+        (not JSON, or not a JSON object) is a one-line error, never a traceback."""
+        if not (self.path.parent / BUILD_FILE).exists():
+            return {}
+        try:
+            return read_build_info(self.path.parent)
+        except BadCatalog as exc:
+            raise SlotMIMError(f"--catalog {self.path.parent}: {exc}") from None
+
     @property
     def grouped(self) -> bool:
         """True when the builder laid the shards out by locality (Ego4D: each shard a run of whole
         videos): the loader then reads several shards at once (train.open_shards auto)."""
-        try:
-            return json.loads((self.path.parent / "build.json").read_text()).get("shard_layout") == "grouped"
-        except (OSError, ValueError, AttributeError):
-            return False
+        return self._build_info().get("shard_layout") == "grouped"
 
     @property
     def recipe(self) -> str:
         """The recipe the catalog was built from (its build.json), else the folder name: recorded in
         checkpoints so evaluations can label results by pre-training dataset."""
-        try:
-            return str(json.loads((self.path.parent / "build.json").read_text())["recipe"])
-        except (OSError, ValueError, KeyError):
-            return self.name
+        value = self._build_info().get("recipe")
+        return value if isinstance(value, str) and value else self.name
 
     @property
     def digest(self) -> str | None:
         """The build's plan digest (build.json): the same rows and parameters give the same digest, so a
         rebuilt or moved copy of a catalog is recognised as the same catalog."""
-        try:
-            value = json.loads((self.path.parent / "build.json").read_text())["plan_digest"]
-        except (OSError, ValueError, KeyError, TypeError):
-            return None
-        return str(value) if value else None
+        value = self._build_info().get("plan_digest")
+        return str(value) if isinstance(value, (str, int)) and value else None
 
 
 def check_shard_name(name: Any, catalog: Path) -> str:
-    """A catalog's `shard` value must name a file inside its own shards/ folder: a relative path without
-    `..`, so a crafted or damaged catalog cannot make a reader open files elsewhere."""
-    if not isinstance(name, str) or not name or "\x00" in name or "\\" in name:
-        raise SlotMIMError(f"catalog {catalog}: shard {name!r} is not a file name under shards/; "
-                           "rebuild it with `builders build`")
-    parts = PurePosixPath(name).parts
-    if name.startswith("/") or any(part in ("..", ".") for part in parts) or name.endswith("/"):
-        raise SlotMIMError(f"catalog {catalog}: shard path {name!r} leaves the catalog's shards/ folder (absolute or "
-                           "'..'); shard paths must be relative to shards/: rebuild it with `builders build`")
+    """A catalog's `shard` value must name a file inside its own shards/ folder, links resolved (the core's one
+    rule, `slotmim_data.catalogs.shard_path`), so a crafted or damaged catalog cannot make a reader open files
+    elsewhere."""
+    try:
+        shard_path(Path(catalog).parent, name)
+    except BadCatalog as exc:
+        raise SlotMIMError(str(exc).replace(f"catalog {Path(catalog).parent}:", f"catalog {catalog}:", 1)) from None
     return name
 
 

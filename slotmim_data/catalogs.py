@@ -11,13 +11,16 @@ Anything else is a one-line :class:`CatalogNotFound` that says where it looked a
 
 from __future__ import annotations
 
+import json
 import os
 import re
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 from slotmim_data.errors import UserError
 
 CATALOG_FILE = "catalog.parquet"
+BUILD_FILE = "build.json"
+SHARD_DIR = "shards"
 ENV_CATALOGS = "SLOTMIM_CATALOGS"
 ENV_DATA = "SLOTMIM_DATA"
 
@@ -32,6 +35,10 @@ class CatalogNotFound(UserError):
 
 class BadName(UserError):
     pass
+
+
+class BadCatalog(UserError):
+    """A build folder whose build.json or shard list cannot be trusted (damaged, edited, or crafted)."""
 
 
 def catalogs_root(explicit: str | os.PathLike | None = None) -> Path:
@@ -99,3 +106,45 @@ def catalog_file(spec: str | os.PathLike, root: str | os.PathLike | None = None)
     if path.is_file() and path.suffix == ".parquet":
         return path
     return resolve_catalog(spec, root) / CATALOG_FILE
+
+
+def read_build_info(build_dir: str | os.PathLike) -> dict:
+    """The build record (``build.json``) of a build folder as a dict; a one-line :class:`BadCatalog` when it is
+    missing, not JSON, or not a JSON object (a list, a number)."""
+    path = Path(build_dir) / BUILD_FILE
+    try:
+        info = json.loads(path.read_bytes())
+    except OSError as exc:
+        raise BadCatalog(f"{path}: cannot be read ({exc.strerror or exc}); the build is unfinished or damaged: "
+                         "rerun `builders build`") from None
+    except ValueError as exc:
+        raise BadCatalog(f"{path}: not JSON ({str(exc)[:120]}); the build is damaged: rerun `builders build`") from None
+    if not isinstance(info, dict):
+        raise BadCatalog(f"{path}: expected a JSON object (the build record), got a JSON {type(info).__name__}; "
+                         "the build is damaged: rerun `builders build`")
+    return info
+
+
+def shard_path(build_dir: str | os.PathLike, name: object) -> Path:
+    """The one shard containment rule (training, ``verify``, the viewer): a catalog's ``shard`` value names a file
+    under the build's ``shards/`` folder, as a relative path without ``.``/``..`` parts, and the file it reaches,
+    links resolved, is inside that folder too (a shard symlinked elsewhere is refused like ``../x.tar``). Returns
+    the resolved path; a one-line :class:`BadCatalog` otherwise. The file need not exist."""
+    build_dir = Path(build_dir)
+    if not isinstance(name, str) or not name or "\x00" in name or "\\" in name:
+        raise BadCatalog(f"catalog {build_dir}: shard {name!r} is not a file name under {SHARD_DIR}/; "
+                         "rebuild it with `builders build`")
+    parts = PurePosixPath(name).parts
+    if name.startswith("/") or name.endswith("/") or any(part in ("..", ".") for part in parts):
+        raise BadCatalog(f"catalog {build_dir}: shard path {name!r} leaves the catalog's {SHARD_DIR}/ folder (absolute "
+                         f"or '..'); shard paths must be relative to {SHARD_DIR}/: rebuild it with `builders build`")
+    root = (build_dir / SHARD_DIR).resolve()
+    try:
+        target = (root / name).resolve()
+    except (OSError, RuntimeError) as exc:  # a symlink loop
+        raise BadCatalog(f"catalog {build_dir}: shard {name!r} cannot be resolved ({exc}); "
+                         "rebuild it with `builders build`") from None
+    if not target.is_relative_to(root):
+        raise BadCatalog(f"catalog {build_dir}: shard {name!r} leaves the catalog's {SHARD_DIR}/ folder: it resolves "
+                         f"to {target}, outside {root} (a link out of the build); rebuild it with `builders build`")
+    return target

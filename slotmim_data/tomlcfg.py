@@ -26,7 +26,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from slotmim_data.errors import UserError
+from slotmim_data.errors import UserError, path_kind
 
 
 class ConfigError(UserError):
@@ -46,9 +46,14 @@ def unknown_key(where: str, key: str, known: Iterable[str], kind: str = "key") -
 
 def load_toml(path: str | os.PathLike) -> dict[str, Any]:
     """Parse a TOML file; unreadable files, bad UTF-8 and syntax errors are one-line :class:`ConfigError`."""
+    kind = path_kind(path)
+    if kind == "does not exist":
+        raise ConfigError(f"{path}: no such file")
+    if kind is not None:  # a FIFO would block the read, /dev/zero would never end it
+        raise ConfigError(f"{path} {kind}; give a TOML file")
     try:
         text = Path(path).read_bytes().decode("utf-8")
-        return tomllib.loads(text)
+        return loads(text, str(path))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
     except UnicodeDecodeError as exc:
@@ -57,6 +62,15 @@ def load_toml(path: str | os.PathLike) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+
+
+def loads(text: str, where: str) -> dict[str, Any]:
+    """``tomllib.loads``, with nesting past Python's recursion limit (a 5,000-deep array) a one-line ConfigError."""
+    try:
+        return tomllib.loads(text)
+    except RecursionError:
+        raise ConfigError(f"{where}: nested too deeply to be a configuration (arrays or tables thousands of levels "
+                          "deep)") from None
 
 
 def _type_name(spec: Any) -> str:

@@ -143,7 +143,10 @@ def test_verify_reports_damaged_builds(demo_build, tmp_path):
     cases.append((a, "not a readable tar"))
     b = damaged("b")
     (b / "build.json").write_text("{")
-    cases.append((b, "build.json: not a readable build record"))
+    cases.append((b, "build.json: not JSON"))
+    b2 = damaged("b2")
+    (b2 / "build.json").write_text("[1, 2]")
+    cases.append((b2, "build.json: expected a JSON object"))
     c = damaged("c")
     (c / "catalog.parquet").write_bytes(b"PAR1 garbage")
     cases.append((c, "catalog.parquet: not a readable catalog"))
@@ -154,7 +157,13 @@ def test_verify_reports_damaged_builds(demo_build, tmp_path):
     import pyarrow as pa
     pq.write_table(tbl.set_column(tbl.schema.get_field_index("shard"), "shard", pa.array(shards)),
                    d / "catalog.parquet")
-    cases.append((d, "is not a file name inside"))
+    cases.append((d, "leaves the catalog's shards/ folder"))
+    e = damaged("e")  # issue 26 item 13: a shard symlinked out of the build, as training and the viewer refuse it
+    first = sorted((e / "shards").iterdir())[0]
+    outside = tmp_path / "outside.tar"
+    shutil.move(first, outside)
+    first.symlink_to(outside)
+    cases.append((e, "resolves to"))
     for folder, message in cases:
         proc = run_cli("verify", str(folder), check=False)
         err = " ".join(proc.stderr.split())

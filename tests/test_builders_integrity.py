@@ -180,3 +180,21 @@ def test_rerun_after_an_input_changed_never_rewrites_the_live_build(sample_root,
     assert all(new[r["id"]]["width"] == 200 for r in changed)
     assert not (out / ".demo.staging").exists() and not list(out.glob(".demo.old-*"))
     run_cli("verify", "demo", "--out", str(out))
+
+
+def test_disk_full_without_a_file_name_names_the_build_folder_and_its_mount(sample_root, tmp_path, monkeypatch):
+    """Issue 26 item 12: an ENOSPC that carries no file name named the cwd's mount ("the output folder")."""
+    from builders import shards
+    from builders.build import BuildError, BuildOptions, build
+    from slotmim_data.atomic import mount_point
+
+    def full(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(shards.ShardWriter, "add", full)
+    monkeypatch.chdir("/")
+    out = tmp_path / "out"
+    with pytest.raises(BuildError) as info:
+        build(BuildOptions(recipe="demo", data_root=sample_root, out=out, workers=1, check_leakage=False,
+                           engine="serial"))
+    assert f"no space left on {mount_point(out)} writing {out / 'demo'}" in str(info.value)

@@ -171,9 +171,14 @@ def _relocated_catalog(tiny_catalog, tmp_path, shard_value):
     return folder, value
 
 
-@pytest.mark.parametrize("kind", ["absolute", "dotdot"])
+@pytest.mark.parametrize("kind", ["absolute", "dotdot", "symlink"])
 def test_shard_paths_stay_inside_the_catalog(tiny_catalog, tiny_run, tmp_path, kind):
-    shard_value = (lambda p: str(p)) if kind == "absolute" else (lambda p: f"../../{p.name}")
+    if kind == "symlink":  # issue 26 item 13: a plain name whose file is a link out of the build
+        def shard_value(p):
+            (tmp_path / "cat" / "shards" / "linked.tar").symlink_to(p)
+            return "linked.tar"
+    else:
+        shard_value = (lambda p: str(p)) if kind == "absolute" else (lambda p: f"../../{p.name}")
     folder, value = _relocated_catalog(tiny_catalog, tmp_path, shard_value)
     assert (folder / "shards" / value).is_file()  # the path does reach a real tar
     out = tmp_path / "run"

@@ -11,6 +11,8 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from slotmim_data.errors import path_kind
+
 from ..listing import image_names
 from . import register
 from ._cocoformat import read_images_and_counts
@@ -42,11 +44,15 @@ class Coco(Source):
                 raise LayoutError(f"source 'coco': image folder {root / split} is missing; unpack {split}.zip "
                                   f"into {root} (expected {self.layout})")
             ann = ANNOTATION_FILES.get(split)
-            if ann and not (root / "annotations" / ann).is_file():
+            kind = path_kind(root / "annotations" / ann) if ann else None
+            if kind == "does not exist":
                 raise LayoutError(
                     f"source 'coco': {root / 'annotations' / ann} is missing (object counts for {split}); "
                     f"unpack annotations_trainval2017.zip into {root}"
                 )
+            if kind is not None:
+                raise LayoutError(f"source 'coco': annotation file {root / 'annotations' / ann} {kind}; put the "
+                                  f"JSON file of annotations_trainval2017.zip there")
 
     def records(self, root: Path, splits: Iterable[str]) -> Iterator[Record]:
         for split in splits:

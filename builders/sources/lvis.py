@@ -15,6 +15,8 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from slotmim_data.errors import path_kind
+
 from . import register
 from ._cocoformat import read_images_and_counts
 from .base import LayoutError, Record, Source
@@ -54,8 +56,10 @@ class Lvis(Source):
         coco = root.parent / "coco"
         for split in splits:
             ann = root / ANNOTATION_FILES[split]
-            if not ann.is_file():
-                raise LayoutError(f"source 'lvis': {ann} is missing; unzip lvis_v1_{split}.json.zip into {root}")
+            kind = path_kind(ann)
+            if kind is not None:
+                missing = "is missing" if kind == "does not exist" else kind
+                raise LayoutError(f"source 'lvis': {ann} {missing}; unzip lvis_v1_{split}.json.zip into {root}")
             for folder in COCO_FOLDERS[split]:
                 if not (coco / folder).is_dir():
                     raise LayoutError(
