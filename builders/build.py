@@ -29,7 +29,7 @@ from slotmim_data.catalogs import BadName, inside
 
 from . import __version__, content, runner, schemas
 from . import plan as planning
-from .recipes import Recipe, RecipeError, get_recipe
+from .recipes import UNION_VIEW, Recipe, RecipeError, get_recipe, view_name
 from .records import BuildError, LayoutError
 from .runner import ShardTask, shard_name
 from .sources import get_source
@@ -147,6 +147,7 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
     except BadName as exc:
         raise BuildError(str(exc)) from None
     _check_folder_arg("--out", Path(opts.out), "a folder for the builds (it is created if missing)")
+    _check_queryable(final_dir)
     if opts.engine not in ("auto", "local", *runner.ENGINES):
         raise BuildError(f"--engine {opts.engine!r}: expected local or ray")
     if opts.ray_address and opts.engine != "ray":
@@ -361,6 +362,23 @@ def _plan_digest(build_dir: Path) -> str | None:
         return json.loads((build_dir / STATE_DIR / "plan.json").read_text()).get("digest")
     except (OSError, ValueError, AttributeError):
         return None
+
+
+def _check_queryable(final_dir: Path) -> None:
+    """A build must be reachable by `builders query`: its SQL view name (`a.b` -> `a_b`) may be neither the union
+    view's nor that of another build under the same --out (`a-b`), or one of the two is never queryable."""
+    name, view = final_dir.name, view_name(final_dir.name)
+    if view == UNION_VIEW:
+        raise BuildError(f"build name {name!r} cannot be queried: its SQL view would be {view!r}, the union of all "
+                         "catalogs; pick another name (--name)")
+    try:
+        siblings = [d.name for d in final_dir.parent.iterdir() if not d.name.startswith(".") and d.name != name]
+    except OSError:
+        return
+    for other in sorted(siblings):
+        if view_name(other) == view and (final_dir.parent / other / "build.json").exists():
+            raise BuildError(f"build name {name!r} cannot be queried beside {final_dir.parent / other}: both would "
+                             f"be the SQL view {view!r}; pick another name (--name) or remove the other build")
 
 
 def _check_folder_arg(flag: str, path: Path, what: str) -> None:

@@ -28,11 +28,10 @@ from pathlib import Path
 import duckdb
 import pyarrow as pa
 
-from .recipes import view_name
+from .recipes import UNION_VIEW, view_name
 
 log = logging.getLogger(__name__)
 
-UNION_VIEW = "catalogs"
 DEFAULT_TIMEOUT_S = 60.0  # `builders query --timeout` and the viewer's SQL box: a runaway query is stopped
 
 
@@ -50,6 +49,14 @@ def quote_literal(value: str) -> str:
     if "\x00" in value:
         raise ValueError("a NUL byte cannot be part of an SQL string")
     return "'" + value.replace("'", "''") + "'"
+
+
+def glob_literal(path: str | Path) -> str:
+    """`path` as a DuckDB file pattern that matches exactly that file: `read_parquet` expands `*`, `?` and `[...]`
+    (so a folder named `demo-v?` or `*` would read other catalogs, or the hidden staging folder of a build in
+    progress); each is escaped as a one-character class. DuckDB's globs have no other metacharacter (a
+    backslash is literal)."""
+    return "".join(f"[{ch}]" if ch in "*?[" else ch for ch in str(path))
 
 
 def built_catalogs(out: Path) -> dict[str, Path]:
@@ -108,7 +115,7 @@ def open_catalogs(out: Path, extra: dict[str, Path] | None = None, on_warning=No
                         f"rename the folder")
             continue
         try:
-            lit = quote_literal(str(path))
+            lit = quote_literal(glob_literal(path))
             con.execute(f"DESCRIBE SELECT * FROM read_parquet({lit})")  # reads the footer: fails if corrupt
             con.execute(f"CREATE VIEW {quote_ident(view)} AS SELECT * FROM read_parquet({lit})")
         except (duckdb.Error, ValueError, UnicodeError) as exc:
@@ -129,7 +136,9 @@ def open_catalogs(out: Path, extra: dict[str, Path] | None = None, on_warning=No
         con.execute(f"CREATE OR REPLACE VIEW {UNION_VIEW} AS " + " UNION ALL BY NAME ".join(union_parts))
     else:
         _drop(con, UNION_VIEW)
-    _lock_down(con, [str(p) for p in cats.paths.values()])
+    # The escaped pattern of a name with glob characters is checked against allowed_paths as it is, then the one
+    # file it matches: both are allowed (the pattern matches nothing else).
+    _lock_down(con, sorted({s for p in cats.paths.values() for s in (str(p), glob_literal(p))}))
     return cats
 
 
@@ -187,7 +196,7 @@ def check_read_only(sql: str) -> list[str]:
     try:
         statements = duckdb.extract_statements(sql)
     except duckdb.Error as exc:
-        raise QueryError(f"SQL does not parse: {str(exc).splitlines()[0]}") from None
+        raise QueryError(f"SQL does not parse: {_sandbox_advice(str(exc).splitlines()[0])}") from None
     except (TypeError, UnicodeError) as exc:
         raise QueryError(f"SQL does not parse: {exc}") from None
     if not statements:
@@ -254,8 +263,17 @@ def execute(cats: Catalogs | duckdb.DuckDBPyConnection, sql: str, out: Path | No
     raise exc
 
 
+def _sandbox_advice(msg: str) -> str:
+    """DuckDB's message, less advice the locked connection refuses (SET is not a read): "Use SET max_expression_depth
+    TO x to increase ..." becomes what a user can do."""
+    if "SET " in msg and "max_expression_depth" in msg:
+        head = msg.split(" Use ", 1)[0].rstrip()
+        return f"{head} (the limit is fixed here: write the expression with less nesting)"
+    return msg
+
+
 def _error_line(exc: duckdb.Error, cats, out: Path | None) -> str:
-    msg = str(exc).splitlines()[0]
+    msg = _sandbox_advice(str(exc).splitlines()[0])
     hint = ""
     if "does not exist" in msg and isinstance(cats, Catalogs):
         names = ", ".join(cats.views.values()) or "none"

@@ -67,6 +67,9 @@ class Recipe:
         return view_name(self.name)
 
 
+UNION_VIEW = "catalogs"  # `builders query`'s view over every catalog: no build may have it as its own view
+
+
 def view_name(name: str) -> str:
     """SQL view name of a catalog: `inet-241k` -> `inet_241k`, `inet-1.28m` -> `inet_1_28m`."""
     out = "".join(ch if ch.isalnum() else "_" for ch in name.lower())

@@ -248,3 +248,51 @@ def test_output_file_errors_are_one_line_and_writes_are_atomic(tmp_path, home):
         assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == [], "a temporary was left"
     ok = _query("SELECT 42 AS x", tmp_path, home, tmp_path, "-o", str(target), "-f", "json")
     assert ok.returncode == 0 and json.loads(target.read_text()) == [{"x": 42}]
+
+
+def test_glob_characters_in_folder_names_and_out_read_exactly_one_catalog(demo_build, tmp_path, home):
+    """Issue 26 item 12: `read_parquet` expanded `*`, `?` and `[...]` in folder names: `demo-v?` read demo-v1 too,
+    and a build named `*` matched the hidden staging folder of another build, which broke the union view."""
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "c*ts?"
+    names = ["demo-v1", "demo-v?", "*", "a[1]", "a1"]
+    for n in names:
+        _copy_build(demo_build, out / n)
+    staging = _copy_build(demo_build, out / ".old.staging")  # a build in progress: never read
+    small = pq.read_table(staging / "catalog.parquet").slice(0, 7)
+    pq.write_table(small, staging / "catalog.parquet")
+    for n in ("a1", "demo-v1"):  # each catalog its own size: a view reading two would show it
+        pq.write_table(small.slice(0, 3 if n == "a1" else 5), out / n / "catalog.parquet")
+    _copy_build(demo_build, tmp_path / "cats" / "demo")  # a sibling of --out that `c*ts?` would match
+    proc = _query("SELECT catalog, count(*) AS n FROM catalogs GROUP BY 1 ORDER BY 1", out, home, tmp_path,
+                  "--format", "json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout) == [{"catalog": "*", "n": 360}, {"catalog": "a1", "n": 3},
+                                       {"catalog": "a[1]", "n": 360}, {"catalog": "demo-v1", "n": 5},
+                                       {"catalog": "demo-v?", "n": 360}]
+    proc = _query('SELECT count(*) AS n FROM "demo_v_"', out, home, tmp_path, "--format", "json")
+    assert proc.returncode == 0 and json.loads(proc.stdout) == [{"n": 360}], proc.stderr
+    _refused(_query(f"SELECT * FROM read_parquet('{out}/[.]old.staging/catalog.parquet')", out, home, tmp_path),
+             "disabled by configuration")
+
+
+def test_build_names_that_could_never_be_queried_are_refused(sample_root, tmp_path):
+    out = tmp_path / "out"
+    for name, message in [("catalogs", "the union of all catalogs")]:
+        proc = run_cli("build", "demo", "--data-root", str(sample_root), "--out", str(out), "--name", name,
+                       check=False)
+        _refused(proc, message, "--name")
+    run_cli("build", "demo", "--data-root", str(sample_root), "--out", str(out), "--name", "a-b", "--workers", "1",
+            "--no-check-leakage")
+    proc = run_cli("build", "demo", "--data-root", str(sample_root), "--out", str(out), "--name", "a.b", check=False)
+    _refused(proc, "cannot be queried beside", "'a_b'")
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["a-b"]
+
+
+def test_a_too_deep_expression_is_not_told_to_use_set(tmp_path, home):
+    """Issue 26 item 12: DuckDB's parser says `Use "SET max_expression_depth TO x"`, which the sandbox refuses."""
+    for sql in ("SELECT " + "(" * 1200 + "1" + ")" * 1200, "SELECT " + "1 + " * 3000 + "1"):
+        line = _query(sql, tmp_path, home, tmp_path).stderr.strip()
+        _refused(_query(sql, tmp_path, home, tmp_path), "Max expression depth", "less nesting")
+        assert "SET" not in line, line
