@@ -106,6 +106,7 @@ def open_readers(recipe: Recipe, root: Path, seed: int) -> list:
             src = get_source(comp.source, comp.options)  # the reader holds a copy of the options
         except KeyError as exc:
             raise BuildError(f"recipe {recipe.name}: {exc.args[0]}") from None
+        src.check_options()  # one rule for every reader: an option it does not read is an error
         if src.seeded_by_build:  # simulated sources draw their episodes from --seed
             src.options["seed"] = seed
         splits = comp.splits or src.default_splits

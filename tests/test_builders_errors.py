@@ -188,3 +188,26 @@ def test_a_file_size_limit_is_one_line(sample_root, tmp_path):
                           text=True, preexec_fn=limit, timeout=300)
     assert_clean_error(proc, "grew past the largest file allowed", "ulimit -f", str(out / "demo"))
     assert not (out / "demo" / "build.json").exists()
+
+
+def test_an_unknown_reader_option_is_refused_by_every_reader(sample_root, tmp_path):
+    """Issue 26 item 13: the ImageNet reader accepted any option silently (Ego4D refused it): one rule now."""
+    from builders.records import LayoutError
+    from builders.sources import get_source, source_names
+
+    for source in source_names():
+        src = get_source(source, {"lisitng": "train.txt"})
+        try:
+            src.check_options()
+        except LayoutError as exc:
+            assert "unknown option 'lisitng'" in str(exc) and source in str(exc)
+        else:
+            raise AssertionError(f"source {source} accepted an unknown option")
+        get_source(source, {k: None for k in src.known_options}).check_options()  # its own options pass
+    recipe = tmp_path / "typo.toml"
+    recipe.write_text('name = "typo"\n[[components]]\nsource = "imagenet"\nsplits = ["train"]\n'
+                      'options = { lisitng = "train.txt" }\n')
+    out = tmp_path / "out"
+    proc = run_cli("build", str(recipe), "--data-root", str(sample_root), "--out", str(out), check=False)
+    assert_clean_error(proc, "source 'imagenet': unknown option 'lisitng'", "known: listing")
+    assert nothing_written(out)

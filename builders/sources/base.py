@@ -53,6 +53,9 @@ class Source:
     # Set by the build driver before records(): a folder next to the catalogs where the reader may
     # cache what it derives from its raw files (cc12m: tar member indexes). None: no cache.
     index_dir = None
+    # The recipe options this reader reads (`options = {...}` of its component). Any other key is a one-line
+    # error before a build starts (check_options), for every reader alike: a typo is never silently ignored.
+    known_options: ClassVar[tuple[str, ...]] = ()
     options: dict[str, Any] = field(default_factory=dict)  # per-recipe reader options
     # Filled by records(): facts about what was read (e.g. objects365's version), copied into
     # build.json's per-source counts.
@@ -77,6 +80,14 @@ class Source:
         layout (Ego4D: frames of one video, in time order), or None: the plan's rank order. Only the
         layout changes (which shard and key a record gets), never which records are selected."""
         return None
+
+    def check_options(self) -> None:
+        """LayoutError for a recipe option this reader does not read (`seed` is the build's, for seeded readers)."""
+        allowed = set(self.known_options) | ({"seed"} if self.seeded_by_build else set())
+        unknown = sorted(set(self.options) - allowed, key=str)
+        if unknown:
+            known = ", ".join(self.known_options) or "none"
+            raise LayoutError(f"source '{self.name}': unknown option {unknown[0]!r} in the recipe; known: {known}")
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
         """Raise LayoutError (one line: what is missing, where, what to do) before a build starts."""

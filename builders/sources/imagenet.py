@@ -24,6 +24,7 @@ class ImageNet(Source):
     default_splits = ("train",)
     layout = "imagenet/train/<wnid>/*.JPEG (ILSVRC-2012 class folders), optional imagenet/val/<wnid>/*.JPEG"
     kind = "Object"
+    known_options = ("listing",)
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
         super().check(root, splits)

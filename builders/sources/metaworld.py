@@ -131,6 +131,8 @@ class MetaWorld(Source):
     kind = "Robot"
     needs_raw_data = False  # the runner accepts a missing data root for recipes made only of such sources
     seeded_by_build = True  # the runner hands its --seed to options["seed"]
+    known_options = ("tasks", "demos_per_task", "max_attempts", "width", "height", "shadows", "reflections",
+                     "multisamples", "resize")  # RenderSettings' keys from width on
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
         from slotmim_data.robots.metaworld import known_tasks

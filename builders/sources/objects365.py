@@ -45,6 +45,7 @@ class Objects365(Source):
     layout = ("objects365/train/patch*/*.jpg + zhiyuan_objv2_train.json (v2), or objects365/train/*.jpg + "
               "objects365_train.json (v1)")
     kind = "Scene"
+    known_options = ("version",)
 
     def version(self, root: Path, splits: Iterable[str]) -> str:
         wanted = self.options.get("version", "auto")

@@ -54,6 +54,7 @@ class OpenImages(Source):
     default_splits = ("train",)
     layout = "openimages/train/<image_id>.jpg, optional openimages/*train-annotations-bbox.csv (object counts)"
     kind = "Scene"
+    known_options = ("listing", "require_boxes")
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
         super().check(root, splits)

@@ -92,10 +92,7 @@ class Ego4D(Source):
 
     @property
     def interval_ms(self) -> int:
-        unknown = sorted(set(self.options) - set(self.known_options))
-        if unknown:
-            raise LayoutError(f"source 'ego4d': unknown option {unknown[0]!r} in the recipe; "
-                              f"known: {', '.join(self.known_options)}")
+        self.check_options()
         value = self.options.get("frame_interval_s", DEFAULT_INTERVAL_S)
         ok = isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0
         ms = round(value * 1000) if ok else 0
