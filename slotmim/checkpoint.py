@@ -238,6 +238,9 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
             found = "missing" if key not in ckpt else f"a {type(ckpt[key]).__name__}"
             raise SlotMIMError(f"checkpoint {path} is incomplete: its {key!r} entry is {found}, expected a "
                                f"{kind.__name__}; pass a checkpoint written by slotmim-train")
+    if ckpt["step"] < 0:
+        raise SlotMIMError(f"checkpoint {path} is damaged: its step is {ckpt['step']}, expected 0 or more; "
+                           "pass a checkpoint written by slotmim-train")
     return ckpt
 
 

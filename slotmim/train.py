@@ -136,6 +136,50 @@ def autocast_for(cfg: Config, device: torch.device):
     return torch.autocast("cuda", dtype=dtype)
 
 
+def _restore(ckpt: dict, ckpt_path: Path, model: Method, optimizer, scaler, rank: int, world: int,
+             cfg: Config) -> tuple["TrainState", dict]:
+    """Load a resumed run's state; an entry that does not fit this run (a tensor of another shape, no rank
+    states, optimizer groups of another model, a K-bar state of other fields, a negative step) is one line
+    naming it, before anything is written."""
+    for key in ("step", "skipped_steps", "corrupt_total"):
+        if ckpt[key] < 0:
+            raise SlotMIMError(f"--resume: checkpoint {ckpt_path} is damaged: its {key!r} is {ckpt[key]}, expected a "
+                               "count of 0 or more; resume from another checkpoint")
+    if not ckpt["ranks"]:
+        raise SlotMIMError(f"--resume: checkpoint {ckpt_path} is damaged: it holds no rank state (ranks = []); "
+                           "resume from another checkpoint")
+    entry = "model"
+    try:
+        model.load_state_dict(ckpt["model"])
+        entry = "optimizer"
+        optimizer.load_state_dict(ckpt["optimizer"])
+        for param, slots in optimizer.state.items():  # a moment of another shape fails only at the first step
+            for name, value in slots.items():
+                if isinstance(value, torch.Tensor) and value.dim() and value.shape != param.shape:
+                    raise ValueError(f"state {name!r} has shape {tuple(value.shape)} for a parameter of shape "
+                                     f"{tuple(param.shape)}")
+        entry = "scaler"
+        scaler.load_state_dict(ckpt["scaler"])
+        entry = "ranks"
+        saved = ckpt["ranks"][rank] if rank < len(ckpt["ranks"]) else ckpt["ranks"][0]
+        set_rng_state(saved["rng"])
+        entry = "kbar"
+        kbar = RunningMean(**ckpt["kbar"])
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vars(kbar).values()):
+            raise TypeError(f"values {vars(kbar)}")
+        entry = "slot state"
+        state = TrainState(step=ckpt["step"], skipped_steps=ckpt["skipped_steps"], corrupt_total=ckpt["corrupt_total"],
+                           kbar=kbar, num_workers=cfg.train.num_workers, world_size=world)
+        model.slot_capacity = int(ckpt.get("slot_capacity", model.slot_capacity))
+        state.slot_keys_max = float(ckpt.get("slot_keys_max", 0.0))
+        state.slot_overflow_steps = int(ckpt.get("slot_overflow_steps", 0))
+    except (RuntimeError, ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise SlotMIMError(f"--resume: checkpoint {ckpt_path} is damaged: its {entry!r} entry does not fit this run "
+                           f"({type(exc).__name__}: {first[:200]}); resume from another checkpoint") from None
+    return state, saved
+
+
 def train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool = False, stop_at: int | None = None,
           allow_other_catalog: bool = False) -> dict[str, Any]:
     """Train (or continue) a run in `out_dir`; returns a summary of the last step."""
@@ -196,18 +240,13 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
     random.seed(cfg.train.seed + rank)
     np.random.seed(cfg.train.seed + rank)
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scaler.load_state_dict(ckpt["scaler"])
-        saved = ckpt["ranks"][rank] if rank < len(ckpt["ranks"]) else ckpt["ranks"][0]
-        set_rng_state(saved["rng"])
-        state = TrainState(step=ckpt["step"], skipped_steps=ckpt["skipped_steps"], corrupt_total=ckpt["corrupt_total"],
-                           kbar=RunningMean(**ckpt["kbar"]), num_workers=cfg.train.num_workers, world_size=world)
-        model.slot_capacity = int(ckpt.get("slot_capacity", model.slot_capacity))
-        state.slot_keys_max = float(ckpt.get("slot_keys_max", 0.0))
-        state.slot_overflow_steps = int(ckpt.get("slot_overflow_steps", 0))
+        state, saved = _restore(ckpt, ckpt_path, model, optimizer, scaler, rank, world, cfg)
         if ckpt["world_size"] == world and ckpt["num_workers"] == cfg.train.num_workers:
-            state.cursors, state.corrupt = dict(saved["cursors"]), dict(saved["corrupt"])
+            try:
+                state.cursors, state.corrupt = dict(saved["cursors"]), dict(saved["corrupt"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise SlotMIMError(f"--resume: checkpoint {ckpt_path} is damaged: its loader positions do not read "
+                                   f"({type(exc).__name__}: {exc}); resume from another checkpoint") from None
         elif rank == 0:
             logger.warning("resuming with %d ranks x %d workers instead of %d x %d: the data order of this epoch "
                            "restarts", world, cfg.train.num_workers, ckpt["world_size"], ckpt["num_workers"])

@@ -315,3 +315,56 @@ def test_sizes_in_checkpoint_and_heads_configs_are_checked(tiny_catalog, tiny_ru
                         "--img-size", "64", "--out", tmp_path / "k.json")
     _one_line_exit_2(proc, str(heads), "model.num_prototypes must be")
     assert not (tmp_path / "k.json").exists()
+
+
+def _damage(ckpt, kind):
+    ckpt = dict(ckpt)
+    if kind == "model-shape":
+        key = next(iter(ckpt["model"]))
+        ckpt["model"] = {**ckpt["model"], key: torch.zeros(3, 1)}
+    elif kind == "ranks-empty":
+        ckpt["ranks"] = []
+    elif kind == "optimizer-groups":
+        opt = dict(ckpt["optimizer"])
+        opt["param_groups"] = opt["param_groups"][:1]
+        ckpt["optimizer"] = opt
+    elif kind == "optimizer-moment":
+        opt = dict(ckpt["optimizer"])
+        first = next(iter(opt["state"]))
+        opt["state"] = {**opt["state"], first: {**opt["state"][first], "exp_avg": torch.zeros(7, 7)}}
+        ckpt["optimizer"] = opt
+    elif kind == "kbar-fields":
+        ckpt["kbar"] = {"total": 1.0, "count": 2, "extra": 3}
+    elif kind == "kbar-values":
+        ckpt["kbar"] = {"total": "many", "count": 2}
+    elif kind == "step-negative":
+        ckpt["step"] = -5
+    return ckpt
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("model-shape", "its 'model' entry does not fit this run"),
+    ("ranks-empty", "it holds no rank state (ranks = [])"),
+    ("optimizer-groups", "its 'optimizer' entry does not fit this run"),
+    ("optimizer-moment", "its 'optimizer' entry does not fit this run"),
+    ("kbar-fields", "its 'kbar' entry does not fit this run"),
+    ("kbar-values", "its 'kbar' entry does not fit this run"),
+    ("step-negative", "its step is -5, expected 0 or more"),
+])
+def test_resume_from_a_damaged_checkpoint_is_one_line(tiny_catalog, tiny_run, tmp_path, capsys, kind, message):
+    """Issue 26 items 11 and 13: each damaged entry used to be a traceback at resume (or later, at the first step);
+    step = -5 was accepted."""
+    from slotmim.cli import main
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    last = run / "checkpoints" / "last.pt"
+    torch.save(_damage(torch.load(last, weights_only=True), kind), last)
+    before = last.read_bytes()
+    code = main(["--catalog", str(tiny_catalog), *TINY, "--batch-size", "8", "--max-steps", "4", "--out", str(run),
+                 "--resume"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    line = _one_line_exit_2(subprocess.CompletedProcess([], 2, "", err), str(last))
+    assert message in line, line
+    assert last.read_bytes() == before  # nothing was written over it
