@@ -20,10 +20,13 @@ Export (`slotmim-train export CKPT OUT`) writes two safetensors files:
 - OUT: the teacher backbone's state dict with timm's own key names, loadable with
   `timm.create_model(meta["timm_model"], pretrained=False, num_classes=0, **json.loads(meta["timm_kwargs"]))`
   then `load_state_dict(strict=True)`. Metadata: format, timm_model, timm_kwargs (JSON, at least
-  img_size), img_size, patch_size, embed_dim, num_prototypes, step, preset, heads_file.
+  img_size), img_size, patch_size, embed_dim, num_prototypes, step, preset, heads_file, pair.
   `create_timm_backbone(OUT)` does exactly this.
 - OUT with `.safetensors` -> `.heads.safetensors`: `projector.*` and `prototype_layer.weight`
-  (raw, un-normalised), with the full training config as JSON metadata.
+  (raw, un-normalised), with the full training config as JSON metadata and the same `pair` id: the two
+  files are written to temporaries and renamed heads first, and a backbone and heads whose ids differ
+  (an export interrupted between the renames, or one file replaced alone) are refused. Every tensor must be
+  floating-point and finite.
 
 Training checkpoints (`<out>/checkpoints/last.pt`, written via a temporary file and an atomic
 rename) hold the model (student, teacher, center), optimizer, grad scaler, step, RNG states, the
@@ -42,6 +45,7 @@ import json
 import pickle
 import random
 import re
+import secrets
 import warnings
 import zipfile
 from pathlib import Path
@@ -50,14 +54,14 @@ from typing import Any
 import numpy as np
 import timm
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from slotmim.config import Config
 from slotmim.errors import SlotMIMError
 from slotmim.methods import build_method, check_fits
 from slotmim.model import SlotMIMTeacher, build_teacher, timm_kwargs
-from slotmim_data.atomic import atomic_path
+from slotmim_data.atomic import atomic_path, write_error
 from slotmim_data.atomic import sweep_stale_temps as sweep_temps
 from slotmim_data.errors import path_kind, require_file
 
@@ -281,11 +285,21 @@ def _safetensors_metadata(path: Path, what: str) -> dict[str, str]:
 
 
 def _safetensors_tensors(path: Path, what: str, device: str) -> dict[str, torch.Tensor]:
+    """The tensors of an export file, each floating-point and finite: load_state_dict would silently cast int8
+    weights, and NaN prototypes would make every assignment NaN."""
     try:
-        return load_file(str(path), device=device)
+        tensors = load_file(str(path), device=device)
     except Exception as exc:  # the header parsed but the data is short or damaged
         raise SlotMIMError(f"{what} {path} is damaged ({_first_line(exc)}); "
                            "write it again with `slotmim-train export CKPT OUT`") from None
+    for name, tensor in tensors.items():
+        if not tensor.is_floating_point():
+            raise SlotMIMError(f"{what} {path}: {name} is {tensor.dtype}, expected floating-point weights; the file "
+                               "is damaged or was edited: write it again with `slotmim-train export`")
+        if not bool(torch.isfinite(tensor).all()):
+            raise SlotMIMError(f"{what} {path}: {name} holds NaN or infinite values; the file is damaged or was "
+                               "edited: write it again with `slotmim-train export`")
+    return tensors
 
 
 def _load_strict(module: torch.nn.Module, state: dict[str, torch.Tensor], path: Path) -> None:
@@ -325,6 +339,12 @@ def load_teacher(path: str | Path, map_location: str | torch.device = "cpu") -> 
                                f"{path.name} by `slotmim-train export`")
         require_file(sidecar, "heads file", "write it again with `slotmim-train export`", SlotMIMError)
         heads_meta = _safetensors_metadata(sidecar, "heads file")
+        backbone_meta = _safetensors_metadata(path, "exported backbone")
+        pairs = (heads_meta.get("pair"), backbone_meta.get("pair"))
+        if any(pairs) and pairs[0] != pairs[1]:
+            raise SlotMIMError(f"heads file {sidecar} does not belong to {path.name}: they come from different "
+                               "exports (one was replaced alone, or an export was interrupted); write the pair again "
+                               "with `slotmim-train export`")
         try:
             config = json.loads(heads_meta["config"])
         except (KeyError, ValueError) as exc:
@@ -334,7 +354,7 @@ def load_teacher(path: str | Path, map_location: str | torch.device = "cpu") -> 
             raise SlotMIMError(f"heads file {sidecar}: its 'config' metadata is not a table; "
                                "write it again with `slotmim-train export`")
         cfg = Config.from_dict(config, f"{sidecar} config")
-        pretrain_dataset = _safetensors_metadata(path, "exported backbone").get("pretrain_dataset") or None
+        pretrain_dataset = backbone_meta.get("pretrain_dataset") or None
         check_fits(cfg, f"{sidecar} config", 0.5)  # the teacher: about half of student + teacher
         teacher = build_teacher(cfg)
         _load_strict(teacher.backbone, _safetensors_tensors(path, "exported backbone", str(map_location)), path)
@@ -407,11 +427,25 @@ def export_teacher(checkpoint: str | Path, out: str | Path) -> tuple[Path, Path 
     }
     if heads is not None:
         meta["num_prototypes"] = str(int(heads["prototype_layer.weight"].shape[0]))
+    # The two files are one export: both carry the same pair id, and a loader refuses a backbone and heads of
+    # different exports. Both are written to temporaries first; then the heads file is renamed, then the
+    # backbone: a crash between the two renames leaves a pair that does not match (refused), never a mixed one.
+    pair = secrets.token_hex(8)
+    meta["pair"] = pair
     backbone_state = {k: v.contiguous() for k, v in backbone.state_dict().items()}
-    save_file(backbone_state, str(out), metadata=meta)
+    try:
+        with atomic_path(out) as tmp_backbone:
+            save_file(backbone_state, str(tmp_backbone), metadata=meta)
+            if heads is not None:
+                with atomic_path(sidecar) as tmp_heads:
+                    save_file({k: v.contiguous() for k, v in heads.items()}, str(tmp_heads),
+                              metadata={"format": "slotmim-teacher-heads", "config": json.dumps(cfg.to_dict()),
+                                        "pair": pair})
+    except (OSError, SafetensorError) as exc:
+        why = (write_error(exc, out) if isinstance(exc, OSError) else None) or _first_line(exc)
+        raise SlotMIMError(f"export to {out} failed ({why}); the previous export, if any, is kept as it was: "
+                           "free space (or raise the limit) and rerun") from None
     if heads is None:
-        sidecar.unlink(missing_ok=True)  # a stale heads file would be read as this export's
+        sidecar.unlink(missing_ok=True)  # a stale heads file would be read as this export's (and is refused)
         return out, None
-    save_file({k: v.contiguous() for k, v in heads.items()}, str(sidecar),
-              metadata={"format": "slotmim-teacher-heads", "config": json.dumps(cfg.to_dict())})
     return out, sidecar

@@ -368,3 +368,64 @@ def test_resume_from_a_damaged_checkpoint_is_one_line(tiny_catalog, tiny_run, tm
     line = _one_line_exit_2(subprocess.CompletedProcess([], 2, "", err), str(last))
     assert message in line, line
     assert last.read_bytes() == before  # nothing was written over it
+
+
+def test_an_export_is_replaced_as_a_pair_and_its_heads_are_checked(tiny_catalog, tiny_run, tmp_path):
+    """Issue 26 items 11 and 13: a heads file that is a folder, FIFO or /dev/zero link silently gave a
+    backbone-only encoder; NaN or int8 prototypes were accepted; a backbone with another export's heads was
+    loaded as one teacher; an export onto a full disk was a SafetensorError traceback."""
+    import resource
+
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    from evals.encoders import load_encoder
+    from slotmim_data.errors import UserError
+
+    def refused(*fragments):  # the real loader on the real files, in this process (one CLI run below)
+        with pytest.raises(UserError) as info:
+            load_encoder(f"slotmim:{first}", img_size=64)
+        for fragment in fragments:
+            assert fragment in str(info.value), str(info.value)
+
+    first, second = tmp_path / "a" / "t.safetensors", tmp_path / "b" / "t.safetensors"
+    for target in (first, second):
+        assert _cli("slotmim-train", "export", tiny_run / "checkpoints" / "last.pt", target).returncode == 0
+    heads = first.with_name("t.heads.safetensors")
+    original = heads.read_bytes()
+    # another export's heads beside this backbone: what a crash between the two renames (or a copy) leaves
+    shutil.copy(second.with_name("t.heads.safetensors"), heads)
+    refused("does not belong to t.safetensors", "different exports")
+    heads.write_bytes(original)
+    with safe_open(str(heads), framework="pt") as f:
+        tensors, meta = {k: f.get_tensor(k) for k in f.keys()}, f.metadata()
+    for name, bad in [("NaN", tensors["prototype_layer.weight"].clone().fill_(float("nan"))),
+                      ("int8", tensors["prototype_layer.weight"].to(torch.int8))]:
+        save_file({**tensors, "prototype_layer.weight": bad}, str(heads), metadata=meta)
+        refused(str(heads), name)
+    heads.unlink()
+    heads.mkdir()
+    refused(str(heads), "is a folder")
+    heads.rmdir()
+    os.mkfifo(heads)
+    _one_line_exit_2(_cli("slotmim-eval", "kbar", "-e", f"slotmim:{first}", "--catalog", tiny_catalog,
+                          "--img-size", "64", "--out", tmp_path / "k.json"), str(heads), "is a FIFO")
+    heads.unlink()
+    heads.symlink_to("/dev/zero")
+    refused(str(heads), "/dev/zero, a character device")
+    heads.unlink()
+    heads.write_bytes(original)
+    assert load_encoder(f"slotmim:{first}", img_size=64).num_prototypes > 0
+
+    # onto a "full" disk (a 64 KB file-size limit): one line, and the previous pair is kept as it was
+    before = (first.read_bytes(), heads.read_bytes())
+
+    def small_files():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, 64 * 1024))
+
+    proc = subprocess.run([str(BIN / "slotmim-train"), "export", str(tiny_run / "checkpoints" / "last.pt"),
+                           str(first)], capture_output=True, text=True, env={**SUBPROCESS_ENV, "COLUMNS": "200"},
+                          timeout=180, preexec_fn=small_files)
+    _one_line_exit_2(proc, f"export to {first} failed", "previous export")
+    assert (first.read_bytes(), heads.read_bytes()) == before
+    assert sorted(p.name for p in first.parent.iterdir()) == ["t.heads.safetensors", "t.safetensors"]
