@@ -429,3 +429,33 @@ def test_an_export_is_replaced_as_a_pair_and_its_heads_are_checked(tiny_catalog,
     _one_line_exit_2(proc, f"export to {first} failed", "previous export")
     assert (first.read_bytes(), heads.read_bytes()) == before
     assert sorted(p.name for p in first.parent.iterdir()) == ["t.heads.safetensors", "t.safetensors"]
+
+
+def test_files_that_are_not_files_are_named_as_what_they_are(tiny_catalog, tmp_path, capsys):
+    """Issue 26 items 11 and 12: a FIFO, a folder or a /dev/zero link given as a checkpoint or weights file was
+    reported as "does not exist" (or a read would block or never end); a --catalog whose build.json is a list
+    was a traceback."""
+    from evals.encoders import load_encoder
+    from slotmim.checkpoint import create_timm_backbone, read_checkpoint
+    from slotmim.cli import main
+    from slotmim_data.errors import UserError
+
+    os.mkfifo(tmp_path / "fifo.pt")
+    (tmp_path / "zero.pt").symlink_to("/dev/zero")
+    (tmp_path / "folder.pt").mkdir()
+    cases = {"fifo.pt": "is a FIFO", "zero.pt": "is a link to /dev/zero, a character device",
+             "folder.pt": "is a folder"}
+    for name, kind in cases.items():
+        path = tmp_path / name
+        for load, what in [(read_checkpoint, "checkpoint"), (create_timm_backbone, "exported backbone"),
+                           (lambda p: load_encoder(f"timm:{ARCH}@{p}", img_size=64), "weights file")]:
+            with pytest.raises(UserError) as info:
+                load(path)
+            assert f"{what} {path} {kind}" in str(info.value), str(info.value)
+    catalog = tmp_path / "cat"
+    shutil.copytree(tiny_catalog.parent, catalog)
+    (catalog / "build.json").write_text("[1, 2]")
+    out = tmp_path / "run"
+    assert main(["--catalog", str(catalog), *TINY, "--batch-size", "8", "--max-steps", "1", "--out", str(out)]) == 2
+    line = _one_line_exit_2(subprocess.CompletedProcess([], 2, "", capsys.readouterr().err))
+    assert "build.json: expected a JSON object" in line and not out.exists()

@@ -27,6 +27,7 @@ from collections.abc import Iterable, Iterator
 from fractions import Fraction
 from pathlib import Path
 
+from slotmim_data.errors import path_kind
 from slotmim_data.extras import require
 
 from ...records import LayoutError, Payload, Record, Reject
@@ -124,7 +125,14 @@ class Ego4D(Source):
         return [(v, root / v / "full_scale") for v in VERSIONS if (root / v / "full_scale").is_dir()]
 
     def metadata_path(self, root: Path) -> Path | None:
-        return next((root / n for n in METADATA_NAMES if (root / n).is_file()), None)
+        for name in METADATA_NAMES:
+            kind = path_kind(root / name)
+            if kind is None:
+                return root / name
+            if kind != "does not exist":  # a FIFO would block the read, a /dev/zero link never end it
+                raise LayoutError(f"source 'ego4d': metadata file {root / name} {kind}; put the ego4d.json of your "
+                                  "Ego4D download there")
+        return None
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
         require("av", "Ego4D")  # one line naming the video extra, before anything is written
