@@ -142,5 +142,5 @@ def test_open_shards_interleave_and_resume_exactly(tiny_catalog):
     for a, b in zip(full[4:], rest, strict=True):
         assert torch.equal(a["view1"], b["view1"]) and torch.equal(a["cursor"], b["cursor"])
     cfg.train.open_shards = -1
-    with pytest.raises(SlotMIMError, match="open_shards must be a finite number in [0, 4096], got -1"):
+    with pytest.raises(SlotMIMError, match=r"open_shards must be a finite number in \[0, 4096\], got -1"):
         cfg.validate("test")
