@@ -839,7 +839,7 @@ def test_writing_errors_keep_other_os_errors():
 def test_build_refuses_bad_shard_size_unknown_split_and_an_empty_tree(tmp_path):
     from builders.build import BuildError, BuildOptions, build
 
-    with pytest.raises(BuildError, match="--shard-size-mb must be positive, got 0"):
+    with pytest.raises(BuildError, match=r"--shard-size-mb must be positive and at most 1,000,000 \(1 TB\), got 0"):
         build(BuildOptions("demo", tmp_path, tmp_path / "out", shard_size_mb=0))
     recipe = _recipe(tmp_path, 'name = "tiny"\n[[components]]\nsource = "imagenet"\nsplits = ["test"]\n', "tiny.toml")
     with pytest.raises(BuildError, match=r"source imagenet has no split 'test' \(splits: train, val\)"):
