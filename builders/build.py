@@ -24,12 +24,12 @@ from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from slotmim_data.atomic import fsync_dir, write_atomic
+from slotmim_data.atomic import fsync_dir, write_atomic, write_error
 from slotmim_data.catalogs import BadName, inside
 
 from . import __version__, content, runner, schemas
 from . import plan as planning
-from .recipes import Recipe, RecipeError, get_recipe
+from .recipes import UNION_VIEW, Recipe, RecipeError, get_recipe, view_name
 from .records import BuildError, LayoutError
 from .runner import ShardTask, shard_name
 from .sources import get_source
@@ -37,6 +37,7 @@ from .sources import get_source
 __all__ = ["BuildError", "BuildOptions", "Reporter", "build", "open_readers", "resolve_data_root"]
 
 STATE_DIR = ".build"
+MAX_SHARD_SIZE_MB = 1_000_000  # 1 TB: past it the shard plan's arithmetic overflows (1e308 MB -> inf -> nan)
 
 
 @dataclass(frozen=True)
@@ -73,13 +74,18 @@ class Reporter:
 # ------------------------------------------------------------------------------------------ readers
 
 def resolve_data_root(recipe: Recipe, data_root: Path, rep: Reporter | None = None) -> Path:
+    _check_folder_arg("--data-root", Path(data_root), "the folder holding the raw datasets")
     root = Path(data_root) / recipe.data_subdir if recipe.data_subdir else Path(data_root)
     if recipe.name == "demo" and not root.exists():
         from .sample_data import SAMPLE_IMAGES, write_sample_tree
-        rep = rep or Reporter()
-        rep.phase(f"writing the sample raw tree to {root}", total=SAMPLE_IMAGES)
-        write_sample_tree(root, on_image=rep.advance)
-        rep.done()
+        # Under a lock beside it: two first `build demo`s on one data root would both generate it, and the
+        # second rename would fail. The second waits, then finds the tree.
+        with _flock(root.with_name(f".{root.name}.lock"), blocking=True, what="the data root"):
+            if not root.exists():
+                rep = rep or Reporter()
+                rep.phase(f"writing the sample raw tree to {root}", total=SAMPLE_IMAGES)
+                write_sample_tree(root, on_image=rep.advance)
+                rep.done()
     if not root.is_dir() and not _simulated_only(recipe):
         raise BuildError(f"data root {root} does not exist; pass --data-root DIR or set SLOTMIM_DATA "
                          "(see datasets/README.md for the layouts)")
@@ -112,6 +118,7 @@ def open_readers(recipe: Recipe, root: Path, seed: int) -> list:
             src = get_source(comp.source, comp.options)  # the reader holds a copy of the options
         except KeyError as exc:
             raise BuildError(f"recipe {recipe.name}: {exc.args[0]}") from None
+        src.check_options()  # one rule for every reader: an option it does not read is an error
         if src.seeded_by_build:  # simulated sources draw their episodes from --seed
             src.options["seed"] = seed
         splits = comp.splits or src.default_splits
@@ -139,8 +146,9 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
     shard_size_mb = opts.shard_size_mb
     if shard_size_mb is None:
         shard_size_mb = float(recipe.defaults.get("shard_size_mb", 1000.0))
-    if shard_size_mb <= 0:
-        raise BuildError(f"--shard-size-mb must be positive, got {shard_size_mb}")
+    if not 0 < shard_size_mb <= MAX_SHARD_SIZE_MB:  # nan fails too
+        raise BuildError(f"--shard-size-mb must be positive and at most {MAX_SHARD_SIZE_MB:,} (1 TB), "
+                         f"got {shard_size_mb}")
     try:
         dedup_cfg = content.DedupConfig.from_recipe(recipe.dedup, opts.near_duplicates, opts.near_max_distance)
     except content.DedupError as exc:
@@ -151,6 +159,8 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
         final_dir = inside(opts.out, name)  # a safe folder name, inside --out (recipe names are checked too)
     except BadName as exc:
         raise BuildError(str(exc)) from None
+    _check_folder_arg("--out", Path(opts.out), "a folder for the builds (it is created if missing)")
+    _check_queryable(final_dir)
     if opts.engine not in ("auto", "local", *runner.ENGINES):
         raise BuildError(f"--engine {opts.engine!r}: expected local or ray")
     if opts.ray_address and opts.engine != "ray":
@@ -174,7 +184,7 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
 
     # From here on the build writes: one build per folder at a time (the lock is the OS's, so it goes with
     # any death of this process), and a finished build is replaced only by a finished build.
-    with folder_lock(final_dir), _writing_errors():
+    with folder_lock(final_dir), _writing_errors(final_dir):
         return _build_locked(opts, recipe, plan, root, final_dir, workers, shard_size_mb, dedup_cfg, rep, timings, t0)
 
 
@@ -213,19 +223,30 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
                # shards whose JSON members carry every key (nulls too): shards of older builds are not reused
                "sidecar": "all-keys"})
 
+    stats: dict = {}
+    inputs = [runner.inputs_digest(root, shard, stats) for shard in plan.shards]
+    # The finished build is this very plan: a rerun whose every shard is still complete (same input files)
+    # changes no shard and refreshes its catalog and build.json in place, one atomic rename each. Any shard to
+    # redo (an input file changed) is written in the staging folder, the unchanged shards linked into it,
+    # and the whole is swapped in at the end: the live build is never partly rewritten.
+    adopt_from = None
     if out_dir != final_dir and _plan_digest(final_dir) == plan.digest:
-        shutil.rmtree(out_dir, ignore_errors=True)  # the finished build is this very plan: refresh it in place
-        out_dir = final_dir
+        if all(_completed(final_dir, i, inputs[i]) for i in range(len(plan.shards))):
+            shutil.rmtree(out_dir, ignore_errors=True)
+            out_dir = final_dir
+        else:
+            adopt_from = final_dir
 
     # Shards: skip those an earlier run finished from the same input files, write the rest.
     shard_dir, parts_dir = prepare_out_dir(out_dir, plan, rep)
     tasks, results = [], []
     readers = {name: src.fresh() for name, src in plan.readers.items()}
-    stats: dict = {}
     for index, (shard, first_key) in enumerate(zip(plan.shards, plan.first_keys())):
         name = shard_name(index)
-        done = runner.completed_shard(parts_dir, shard_dir, index, name,
-                                      inputs=runner.inputs_digest(root, shard, stats))
+        done = runner.completed_shard(parts_dir, shard_dir, index, name, inputs=inputs[index])
+        if not done and adopt_from is not None and _completed(adopt_from, index, inputs[index]):
+            _link_shard(adopt_from, out_dir, index)
+            done = runner.completed_shard(parts_dir, shard_dir, index, name, inputs=inputs[index])
         if done:
             results.append(done)
         else:
@@ -295,6 +316,28 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
 
 # ----------------------------------------------------------------------------- the build folder
 
+def _completed(build_dir: Path, index: int, inputs: str) -> runner.ShardResult | None:
+    return runner.completed_shard(build_dir / STATE_DIR / "parts", build_dir / "shards", index, shard_name(index),
+                                  inputs=inputs)
+
+
+def _link_shard(src_dir: Path, dst_dir: Path, index: int) -> None:
+    """Shard `index` of the finished build `src_dir` (its tar and catalog parts) into the staging folder `dst_dir`
+    as hard links: finished shard files are only ever replaced by a rename, never written in place, so sharing
+    them is safe. A copy where links are not possible. The tar goes last: it is what makes the shard count."""
+    files = [(runner.part_path(src_dir / STATE_DIR / "parts", index, kind),
+              runner.part_path(dst_dir / STATE_DIR / "parts", index, kind)) for kind in ("rejects", "")]
+    files.append((src_dir / "shards" / shard_name(index), dst_dir / "shards" / shard_name(index)))
+    for src, dst in files:
+        tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
+
+
 def staging_dir(final_dir: Path) -> Path:
     return final_dir.with_name(f".{final_dir.name}.staging")
 
@@ -336,48 +379,91 @@ def _plan_digest(build_dir: Path) -> str | None:
         return None
 
 
+def _check_queryable(final_dir: Path) -> None:
+    """A build must be reachable by `builders query`: its SQL view name (`a.b` -> `a_b`) may be neither the union
+    view's nor that of another build under the same --out (`a-b`), or one of the two is never queryable."""
+    name, view = final_dir.name, view_name(final_dir.name)
+    if view == UNION_VIEW:
+        raise BuildError(f"build name {name!r} cannot be queried: its SQL view would be {view!r}, the union of all "
+                         "catalogs; pick another name (--name)")
+    try:
+        siblings = [d.name for d in final_dir.parent.iterdir() if not d.name.startswith(".") and d.name != name]
+    except OSError:
+        return
+    for other in sorted(siblings):
+        if view_name(other) == view and (final_dir.parent / other / "build.json").exists():
+            raise BuildError(f"build name {name!r} cannot be queried beside {final_dir.parent / other}: both would "
+                             f"be the SQL view {view!r}; pick another name (--name) or remove the other build")
+
+
+def _check_folder_arg(flag: str, path: Path, what: str) -> None:
+    """`--out`/`--data-root` must be a folder or not exist yet, and must not lie under a file."""
+    for p in (path, *path.parents):
+        if p.exists() or p.is_symlink():
+            if not p.is_dir():
+                where = "is" if p == path else f"lies under {p}, which is"
+                raise BuildError(f"{flag} {path} {where} a file, not a folder; pass {what}")
+            return
+
+
+def _flock(path: Path, blocking: bool, what: str):
+    """An exclusive `flock` on `path` (created, with its folder): a context manager yielding the open fd. The
+    OS releases it when the process dies however it dies. Not writable there: a one-line BuildError."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+    except OSError as exc:
+        message = write_error(exc, path) or f"cannot create {path} ({exc.strerror or exc})"
+        raise BuildError(f"{message}; {what} must be a folder this user can write") from None
+    return _held(fd, blocking)
+
+
+class _Busy(Exception):
+    """The lock is held by another process; its first line (the holder's PID) is the argument."""
+
+
+@contextlib.contextmanager
+def _held(fd: int, blocking: bool):
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+        except BlockingIOError:
+            raise _Busy(os.pread(fd, 32, 0).decode(errors="replace").strip() or "another process") from None
+        yield fd
+    finally:
+        os.close(fd)  # releases the lock
+
+
 @contextlib.contextmanager
 def folder_lock(final_dir: Path):
     """An exclusive `flock` on `--out/.NAME.lock` for the whole build. The OS releases it when the process
     dies however it dies, so a stale lock cannot block a rerun; a second build of the same folder gets a
     one-line BuildError naming the process that holds it."""
-    final_dir.parent.mkdir(parents=True, exist_ok=True)
+    _check_folder_arg("--out", final_dir.parent, "a folder for the builds (it is created if missing)")
     path = final_dir.with_name(f".{final_dir.name}.lock")
-    fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "another process"
-            raise BuildError(f"{final_dir} is being built by process {holder} (lock {path}); wait for it to "
-                             "finish, or stop it, then rerun") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        yield
-    finally:
-        os.close(fd)  # releases the lock
-
-
-def _mount_point(path: Path) -> Path:
-    path = Path(os.path.abspath(path))
-    while not os.path.ismount(path) and path.parent != path:
-        path = path.parent
-    return path
+        with _flock(path, blocking=False, what="--out") as fd:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            yield
+    except _Busy as busy:
+        raise BuildError(f"{final_dir} is being built by process {busy.args[0]} (lock {path}); wait for it to "
+                         "finish, or stop it, then rerun") from None
 
 
 @contextlib.contextmanager
-def _writing_errors():
-    """A full disk or a read-only output folder is one line, not a traceback; finished shards are kept."""
+def _writing_errors(target: Path):
+    """A full disk, a file-size limit or a read-only output folder is one line naming what was written (the
+    build folder `target` when the error names no file), not a traceback; finished shards are kept."""
     try:
         yield
     except OSError as exc:
-        where = exc.filename or "the output folder"
-        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise BuildError(f"no space left on {_mount_point(Path(str(where)))} writing {where}; free space "
-                             "and rerun: finished shards are kept") from None
+        message = write_error(exc, target)
+        if message is None:
+            raise
         if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
-            raise BuildError(f"cannot write {where} ({exc.strerror}); pass a writable --out") from None
-        raise
+            raise BuildError(f"{message}; pass a writable --out") from None
+        raise BuildError(f"{message}; free space (or raise the limit) and rerun: finished shards are kept") from None
 
 
 def source_index_dir(out: Path, source: str, root: Path) -> Path:

@@ -9,7 +9,8 @@ The connection reads the catalogs and nothing else, by two mechanisms together:
   and SHOW parse as SELECT), and EXPLAIN only of a SELECT and without ANALYZE (EXPLAIN ANALYZE executes
   its statement, so `EXPLAIN ANALYZE COPY ... TO` would write);
 - DuckDB's sandbox, set after the views exist: `allowed_paths` is the catalog files, external access is
-  off (no other file, no URL, no glob), extensions are neither installed nor loaded on demand, and the
+  off (no other file, no URL, no glob), `allowed_directories` is empty (spilling to disk is off: DuckDB
+  would otherwise allow its temp folder, `<cwd>/.tmp/`), extensions are neither installed nor loaded on demand, and the
   configuration is locked so no statement can undo any of it.
 
 Folder names are user data: they reach SQL only as properly quoted identifiers and literals. A folder
@@ -20,17 +21,20 @@ name that is reserved) is skipped with a one-line warning; the other catalogs st
 from __future__ import annotations
 
 import logging
+import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import duckdb
+import pyarrow as pa
 
-from .recipes import view_name
+from .recipes import UNION_VIEW, view_name
 
 log = logging.getLogger(__name__)
 
-UNION_VIEW = "catalogs"
 REPORT_TABLES = ("duplicates", "near_duplicates", "leakage", "rejects")  # <build>/<name>.parquet
+DEFAULT_TIMEOUT_S = 60.0  # `builders query --timeout` and the viewer's SQL box: a runaway query is stopped
 
 
 class QueryError(Exception):
@@ -47,6 +51,14 @@ def quote_literal(value: str) -> str:
     if "\x00" in value:
         raise ValueError("a NUL byte cannot be part of an SQL string")
     return "'" + value.replace("'", "''") + "'"
+
+
+def glob_literal(path: str | Path) -> str:
+    """`path` as a DuckDB file pattern that matches exactly that file: `read_parquet` expands `*`, `?` and `[...]`
+    (so a folder named `demo-v?` or `*` would read other catalogs, or the hidden staging folder of a build in
+    progress); each is escaped as a one-character class. DuckDB's globs have no other metacharacter (a
+    backslash is literal)."""
+    return "".join(f"[{ch}]" if ch in "*?[" else ch for ch in str(path))
 
 
 def built_catalogs(out: Path) -> dict[str, Path]:
@@ -92,8 +104,10 @@ def _warn(cats: Catalogs, message: str) -> None:
 
 def open_catalogs(out: Path, extra: dict[str, Path] | None = None, on_warning=None) -> Catalogs:
     """Creates the views over every build under `out` (plus `extra`), then locks the connection down."""
+    # No spilling: DuckDB adds its temp_directory (default `.tmp` under the process's cwd) to the folders a
+    # locked connection may read, which would open every file there to queries.
     con = duckdb.connect(":memory:", config={"autoinstall_known_extensions": False,
-                                             "autoload_known_extensions": False})
+                                             "autoload_known_extensions": False, "temp_directory": ""})
     cats = Catalogs(con, on_warning=on_warning)
     taken = {UNION_VIEW: "the union of all catalogs"}
     union_parts: list[str] = []
@@ -105,7 +119,7 @@ def open_catalogs(out: Path, extra: dict[str, Path] | None = None, on_warning=No
                         f"rename the folder")
             continue
         try:
-            lit = quote_literal(str(path))
+            lit = quote_literal(glob_literal(path))
             con.execute(f"DESCRIBE SELECT * FROM read_parquet({lit})")  # reads the footer: fails if corrupt
             con.execute(f"CREATE VIEW {quote_ident(view)} AS SELECT * FROM read_parquet({lit})")
         except (duckdb.Error, ValueError, UnicodeError) as exc:
@@ -127,7 +141,9 @@ def open_catalogs(out: Path, extra: dict[str, Path] | None = None, on_warning=No
         con.execute(f"CREATE OR REPLACE VIEW {UNION_VIEW} AS " + " UNION ALL BY NAME ".join(union_parts))
     else:
         _drop(con, UNION_VIEW)
-    _lock_down(con, [str(p) for p in [*cats.paths.values(), *cats.report_files]])
+    # The escaped pattern of a name with glob characters is checked against allowed_paths as it is, then the one
+    # file it matches: both are allowed (the pattern matches nothing else).
+    _lock_down(con, sorted({s for p in [*cats.paths.values(), *cats.report_files] for s in (str(p), glob_literal(p))}))
     return cats
 
 
@@ -143,7 +159,7 @@ def _report_views(con, cats: Catalogs, name: str, view: str, taken: dict[str, st
             _warn(cats, f"skipping report {path}: its view name {rview!r} is already taken by {taken[rview]}")
             continue
         try:
-            lit = quote_literal(str(path))
+            lit = quote_literal(glob_literal(path))
             con.execute(f"CREATE VIEW {quote_ident(rview)} AS SELECT * FROM read_parquet({lit})")
             con.execute(f"DESCRIBE {quote_ident(rview)}")
         except (duckdb.Error, ValueError, UnicodeError) as exc:
@@ -209,7 +225,7 @@ def check_read_only(sql: str) -> list[str]:
     try:
         statements = duckdb.extract_statements(sql)
     except duckdb.Error as exc:
-        raise QueryError(f"SQL does not parse: {str(exc).splitlines()[0]}") from None
+        raise QueryError(f"SQL does not parse: {_sandbox_advice(str(exc).splitlines()[0])}") from None
     except (TypeError, UnicodeError) as exc:
         raise QueryError(f"SQL does not parse: {exc}") from None
     if not statements:
@@ -223,28 +239,100 @@ def check_read_only(sql: str) -> list[str]:
     return [st.query for st in statements]
 
 
-def execute(cats: Catalogs | duckdb.DuckDBPyConnection, sql: str, out: Path | None = None):
+def execute(cats: Catalogs | duckdb.DuckDBPyConnection, sql: str, out: Path | None = None,
+            timeout_s: float | None = None):
     """Checks `sql`, runs it on the sandboxed connection and returns the last statement's result as a
-    pyarrow Table. Every refusal or SQL error is a one-line QueryError."""
+    pyarrow Table. Every refusal or SQL error is a one-line QueryError; so is a query stopped after
+    `timeout_s` seconds (None or 0: no limit).
+
+    The statements run in a worker thread while this one waits: a Python signal handler runs only between
+    bytecodes of the main thread, never while it is inside DuckDB, so Ctrl-C would otherwise wait for the
+    query to end. On KeyboardInterrupt (in the main thread) the query is interrupted (DuckDB's
+    `interrupt()`) and the KeyboardInterrupt goes on up."""
     queries = check_read_only(sql)
     con = cats.cursor() if isinstance(cats, Catalogs) else cats
+    done: dict = {}
+    finished = threading.Event()  # waited on, not Thread.join: a join that Ctrl-C interrupts marks the thread done
+
+    def work():
+        try:
+            for q in queries:  # at least one, each a SELECT or EXPLAIN SELECT: each gives a relation
+                rel = con.sql(q)
+            tbl = rel.arrow()
+            done["table"] = tbl.read_all() if hasattr(tbl, "read_all") else tbl
+        except BaseException as exc:  # noqa: BLE001 - handed to the waiting thread, which raises it
+            done["error"] = exc
+        finally:
+            finished.set()
+
+    deadline = time.monotonic() + timeout_s if timeout_s else None
+    timed_out = False
+    worker = threading.Thread(target=work, name="builders-query", daemon=True)
+    worker.start()
     try:
-        for q in queries:  # at least one, each a SELECT or EXPLAIN SELECT: each gives a relation
-            rel = con.sql(q)
-        tbl = rel.arrow()
-        return tbl.read_all() if hasattr(tbl, "read_all") else tbl
-    except duckdb.Error as exc:
-        msg = str(exc).splitlines()[0]
-        hint = ""
-        if "does not exist" in msg and isinstance(cats, Catalogs):
-            names = ", ".join(cats.views.values()) or "none"
-            hint = f" (views{f' under {out}' if out else ''}: {names}, plus {UNION_VIEW!r})"
-        elif "disabled by configuration" in msg or "Permission Error" in msg:
-            hint = " (queries read the catalogs' views only: no other files, URLs or extensions)"
-        raise QueryError(msg + hint) from None
+        while not finished.wait(0.1):
+            if deadline is not None and time.monotonic() >= deadline and not timed_out:
+                timed_out = True
+                con.interrupt()
+    except KeyboardInterrupt:
+        con.interrupt()
+        while not finished.wait(0.1):  # the interrupted query ends at its next check, within milliseconds
+            pass
+        worker.join()  # its DuckDB objects are released before the process may exit
+        raise
+    worker.join()
+    if "table" in done and not timed_out:
+        return done["table"]
+    exc = done.get("error")
+    if timed_out:
+        raise QueryError(f"the query ran longer than {timeout_s:g} s and was stopped; narrow it (WHERE, LIMIT) "
+                         "or allow more time (--timeout SECONDS, 0 for none)")
+    if isinstance(exc, duckdb.Error):
+        raise QueryError(_error_line(exc, cats, out)) from None
+    raise exc
 
 
-def run(sql: str, out: Path, on_warning=None):
+def _sandbox_advice(msg: str) -> str:
+    """DuckDB's message, less advice the locked connection refuses (SET is not a read): "Use SET max_expression_depth
+    TO x to increase ..." becomes what a user can do."""
+    if "SET " in msg and "max_expression_depth" in msg:
+        head = msg.split(" Use ", 1)[0].rstrip()
+        return f"{head} (the limit is fixed here: write the expression with less nesting)"
+    return msg
+
+
+def _error_line(exc: duckdb.Error, cats, out: Path | None) -> str:
+    msg = _sandbox_advice(str(exc).splitlines()[0])
+    hint = ""
+    if "does not exist" in msg and isinstance(cats, Catalogs):
+        names = ", ".join(cats.views.values()) or "none"
+        hint = f" (views{f' under {out}' if out else ''}: {names}, plus {UNION_VIEW!r})"
+    elif "disabled by configuration" in msg or "Permission Error" in msg:
+        hint = " (queries read the catalogs' views only: no other files, URLs or extensions)"
+    return msg + hint
+
+
+def python_values(column: pa.ChunkedArray | pa.Array) -> list:
+    """The values of one result column as Python objects. Values Python cannot hold (DuckDB's infinite dates
+    and timestamps, years past 9999, ...) make pyarrow's conversion raise: such a column is rendered as
+    DuckDB's own text for each value instead (our fixed SQL, on a private connection that reads only this
+    in-memory column)."""
+    try:
+        return column.to_pylist()
+    except (OverflowError, ValueError, TypeError, NotImplementedError, pa.ArrowException):
+        with duckdb.connect(":memory:", config={"enable_external_access": False}) as con:
+            rel = con.from_arrow(pa.table({"v": column}))
+            return [row[0] for row in rel.project("CAST(v AS VARCHAR)").fetchall()]
+
+
+def python_rows(tbl: pa.Table) -> list[dict]:
+    """The rows of a result as dicts of Python values (see `python_values`)."""
+    columns = [python_values(tbl.column(i)) for i in range(tbl.num_columns)]
+    names = tbl.column_names
+    return [dict(zip(names, values)) for values in zip(*columns)] if columns else [{} for _ in range(tbl.num_rows)]
+
+
+def run(sql: str, out: Path, on_warning=None, timeout_s: float | None = DEFAULT_TIMEOUT_S):
     """`builders query`: the result of `sql` over the builds under `out`, as a pyarrow Table."""
     check_read_only(sql)  # refuse before touching any catalog
-    return execute(open_catalogs(out, on_warning=on_warning), sql, out)
+    return execute(open_catalogs(out, on_warning=on_warning), sql, out, timeout_s=timeout_s)

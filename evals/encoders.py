@@ -86,6 +86,7 @@ from slotmim.checkpoint import (
     load_weights_only,
 )
 from slotmim.errors import SlotMIMError
+from slotmim_data.errors import path_kind, require_file
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -346,8 +347,7 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
 def load_weights_object(path: Path) -> Any:
     """The object a local weights file holds (safetensors: its tensors), read weights-only."""
     path = Path(path)
-    if not path.is_file():
-        raise EvalInputError(f"weights file {path} does not exist; pass an existing local file (nothing is downloaded)")
+    require_file(path, "weights file", "pass an existing local file (nothing is downloaded)", EvalInputError)
     suffix = path.suffix.lower()
     if suffix == ".safetensors":
         try:
@@ -598,9 +598,8 @@ def _load_timm(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
         raise EvalInputError(f"bad encoder spec {spec!r}: nothing after '@' (expected a local weights file)")
     if weights and is_export_folder(weights):
         weights = str(export_weights_file(weights))
-    if weights and not Path(weights).is_file():
-        raise EvalInputError(f"weights file {weights} does not exist; "
-                             "pass an existing local file (nothing is downloaded)")
+    if weights:
+        require_file(weights, "weights file", "pass an existing local file (nothing is downloaded)", EvalInputError)
     model = _create_timm(arch, img_size, seed, spec)
     info: dict = {"init": "random", "seed": seed}
     digest = None
@@ -668,8 +667,14 @@ def _load_slotmim(spec: str, rest: str, *, img_size: int, seed: int) -> Encoder:
             raise EvalInputError(f"SlotMIM run folder {path} holds no checkpoints/last.pt (nor an export's "
                                  "config.json + model.safetensors); pass the checkpoint file")
         path = found[0]
-    if path.name.endswith(".safetensors") and not heads_path(path).is_file():
-        return _load_slotmim_export(spec, path, img_size=img_size)  # backbone only: no prototypes
+    if path.name.endswith(".safetensors"):
+        heads = heads_path(path)
+        kind = path_kind(heads)
+        if kind == "does not exist":
+            return _load_slotmim_export(spec, path, img_size=img_size)  # backbone only: no prototypes
+        if kind is not None:  # a folder, FIFO or /dev/zero link there is not "no heads": say so
+            raise EvalInputError(f"heads file {heads} {kind}; remove it to evaluate the backbone alone, or write "
+                                 "the export again with `slotmim-train export`")
     try:
         teacher = load_teacher(path, map_location="cpu")
     except NoPrototypesError:  # MAE / DINO / iBOT: the backbone alone

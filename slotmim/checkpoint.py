@@ -23,10 +23,13 @@ OUT ending in .safetensors gives the older pair of two safetensors files:
 - OUT: the teacher backbone's state dict with timm's own key names, loadable with
   `timm.create_model(meta["timm_model"], pretrained=False, num_classes=0, **json.loads(meta["timm_kwargs"]))`
   then `load_state_dict(strict=True)`. Metadata: format, timm_model, timm_kwargs (JSON, at least
-  img_size), img_size, patch_size, embed_dim, num_prototypes, step, preset, heads_file.
+  img_size), img_size, patch_size, embed_dim, num_prototypes, step, preset, heads_file, pair.
   `create_timm_backbone(OUT)` does exactly this.
 - OUT with `.safetensors` -> `.heads.safetensors`: `projector.*` and `prototype_layer.weight`
-  (raw, un-normalised), with the full training config as JSON metadata.
+  (raw, un-normalised), with the full training config as JSON metadata and the same `pair` id: the two
+  files are written to temporaries and renamed heads first, and a backbone and heads whose ids differ
+  (an export interrupted between the renames, or one file replaced alone) are refused. Every tensor must be
+  floating-point and finite.
 
 Readers honour only the timm kwargs an export writes (EXPORT_KWARGS). `load_teacher` also reads the CVMI-Lab
 SlotMIM reference's ckpt_epoch_*.pth (its EMA teacher encoder_k, projector_k and grouping_k prototypes).
@@ -53,6 +56,7 @@ import pathlib
 import pickle
 import random
 import re
+import secrets
 import shutil
 import warnings
 import zipfile
@@ -62,14 +66,16 @@ from typing import Any
 import numpy as np
 import timm
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from slotmim.config import Config
 from slotmim.errors import SlotMIMError
+from slotmim.methods import build_method, check_fits
 from slotmim.model import IMAGENET_MEAN, IMAGENET_STD, Prototypes, SlotMIMTeacher, build_teacher, mlp, timm_kwargs
-from slotmim_data.atomic import atomic_path, fsync_dir
+from slotmim_data.atomic import atomic_path, fsync_dir, write_error
 from slotmim_data.atomic import sweep_stale_temps as sweep_temps
+from slotmim_data.errors import path_kind, require_file
 
 CHECKPOINT_FORMAT = "slotmim-train-checkpoint"
 CHECKPOINT_VERSION = 2  # 2: RNG states as tensors (1: as lists; both load with weights_only=True)
@@ -292,6 +298,9 @@ def check_checkpoint(ckpt: Any, path: Path | str, for_resume: bool = False) -> d
             found = "missing" if key not in ckpt else f"a {type(ckpt[key]).__name__}"
             raise SlotMIMError(f"checkpoint {path} is incomplete: its {key!r} entry is {found}, expected a "
                                f"{kind.__name__}; pass a checkpoint written by slotmim-train")
+    if ckpt["step"] < 0:
+        raise SlotMIMError(f"checkpoint {path} is damaged: its step is {ckpt['step']}, expected 0 or more; "
+                           "pass a checkpoint written by slotmim-train")
     return ckpt
 
 
@@ -299,9 +308,8 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
                     for_resume: bool = False) -> dict[str, Any]:
     """A slotmim-train checkpoint, loaded weights-only and checked for the entries its users read."""
     path = Path(path)
-    if not path.is_file():
-        raise SlotMIMError(f"checkpoint {path} does not exist; "
-                           "pass a file written by slotmim-train (e.g. OUT/checkpoints/last.pt)")
+    require_file(path, "checkpoint", "pass a file written by slotmim-train (e.g. OUT/checkpoints/last.pt)",
+                 SlotMIMError)
     return check_checkpoint(load_weights_only(path, map_location, "checkpoint"), path, for_resume)
 
 
@@ -322,6 +330,7 @@ def _teacher_from_checkpoint(ckpt: dict[str, Any], where: str = "checkpoint") ->
     if cfg.method != "slotmim":
         raise NoPrototypesError(f"{where} was trained with {cfg.method}, which has no SlotMIM prototypes; "
                                 "load its backbone with slotmim.checkpoint.load_backbone or `slotmim-train export` it")
+    check_fits(cfg, f"{where} config", 0.5)  # the teacher: about half of student + teacher
     teacher = build_teacher(cfg)
     prefix = "teacher."
     state = {k[len(prefix):]: v for k, v in ckpt["model"].items() if k.startswith(prefix)}
@@ -517,11 +526,21 @@ def heads_metadata(path: str | Path) -> dict[str, str]:
 
 
 def _safetensors_tensors(path: Path, what: str, device: str) -> dict[str, torch.Tensor]:
+    """The tensors of an export file, each floating-point and finite: load_state_dict would silently cast int8
+    weights, and NaN prototypes would make every assignment NaN."""
     try:
-        return load_file(str(path), device=device)
+        tensors = load_file(str(path), device=device)
     except Exception as exc:  # the header parsed but the data is short or damaged
         raise SlotMIMError(f"{what} {path} is damaged ({_first_line(exc)}); "
                            "write it again with `slotmim-train export CKPT OUT`") from None
+    for name, tensor in tensors.items():
+        if not tensor.is_floating_point():
+            raise SlotMIMError(f"{what} {path}: {name} is {tensor.dtype}, expected floating-point weights; the file "
+                               "is damaged or was edited: write it again with `slotmim-train export`")
+        if not bool(torch.isfinite(tensor).all()):
+            raise SlotMIMError(f"{what} {path}: {name} holds NaN or infinite values; the file is damaged or was "
+                               "edited: write it again with `slotmim-train export`")
+    return tensors
 
 
 def _load_strict(module: torch.nn.Module, state: dict[str, torch.Tensor], path: Path) -> None:
@@ -535,8 +554,7 @@ def _load_strict(module: torch.nn.Module, state: dict[str, torch.Tensor], path: 
 def create_timm_backbone(path: str | Path, map_location: str = "cpu") -> torch.nn.Module:
     """Rebuild an exported backbone (folder or file) with plain timm and load its weights (strict)."""
     path = export_weights_file(path)
-    if not path.is_file():
-        raise SlotMIMError(f"exported backbone {path} does not exist; write it with `slotmim-train export CKPT OUT`")
+    require_file(path, "exported backbone", "write it with `slotmim-train export CKPT OUT`", SlotMIMError)
     meta = _safetensors_metadata(path, "exported backbone")
     if meta.get("format") != EXPORT_FORMAT:
         raise SlotMIMError(f"{path} is not a slotmim export "
@@ -554,10 +572,16 @@ def create_timm_backbone(path: str | Path, map_location: str = "cpu") -> torch.n
 
 def _teacher_from_export(path: Path, map_location: str | torch.device) -> SlotMIMTeacher:
     sidecar = heads_path(path)
-    if not sidecar.is_file():
+    if path_kind(sidecar) == "does not exist":
         raise SlotMIMError(f"{sidecar} is missing: load_teacher needs the heads file written next to "
                            f"{path.name} by `slotmim-train export`")
+    require_file(sidecar, "heads file", "write it again with `slotmim-train export`", SlotMIMError)
     heads_meta = _safetensors_metadata(sidecar, "heads file")
+    pairs = (heads_meta.get("pair"), _safetensors_metadata(path, "exported backbone").get("pair"))
+    if any(pairs) and pairs[0] != pairs[1]:
+        raise SlotMIMError(f"heads file {sidecar} does not belong to {path.name}: they come from different "
+                           "exports (one was replaced alone, or an export was interrupted); write the pair again "
+                           "with `slotmim-train export`")
     heads = _safetensors_tensors(sidecar, "heads file", str(map_location))
     if "config" not in heads_meta:  # a conversion (e.g. of the CVMI-Lab reference): shapes define the heads
         backbone = create_timm_backbone(path, str(map_location))
@@ -582,6 +606,7 @@ def _teacher_from_export(path: Path, map_location: str | torch.device) -> SlotMI
         raise SlotMIMError(f"heads file {sidecar}: its 'config' metadata is not a table; "
                            "write it again with `slotmim-train export`")
     cfg = Config.from_dict(config, f"{sidecar} config")
+    check_fits(cfg, f"{sidecar} config", 0.5)  # the teacher: about half of student + teacher
     teacher = build_teacher(cfg)
     _load_strict(teacher.backbone, _safetensors_tensors(path, "exported backbone", str(map_location)), path)
     if "prototype_layer.weight" not in heads:
@@ -611,9 +636,8 @@ def load_teacher(path: str | Path, map_location: str | torch.device = "cpu") -> 
         source.update(step=export_int(meta, "step", path), source_format=meta.get("source_format") or EXPORT_FORMAT,
                       run_config=meta.get("run_config") or None)
     else:
-        if not path.is_file():
-            raise SlotMIMError(f"checkpoint {path} does not exist; "
-                               "pass a file written by slotmim-train (e.g. OUT/checkpoints/last.pt)")
+        require_file(path, "checkpoint", "pass a file written by slotmim-train (e.g. OUT/checkpoints/last.pt)",
+                     SlotMIMError)
         ckpt = load_weights_only(path, map_location, "checkpoint")
         if is_reference_checkpoint(ckpt):
             teacher, info = reference_teacher(ckpt, f"CVMI-Lab SlotMIM checkpoint {path}")
@@ -634,10 +658,8 @@ def load_teacher(path: str | Path, map_location: str | torch.device = "cpu") -> 
 
 def method_from_checkpoint(ckpt: dict[str, Any], where: str = "checkpoint"):
     """(config, the trained method module in eval mode) of a training checkpoint, for any method."""
-    from slotmim.methods import build_method  # the methods import this package's model code
-
     cfg = Config.from_dict(ckpt["config"], f"{where} config")
-    method = build_method(cfg)
+    method = build_method(cfg, f"{where} config")
     try:
         method.load_state_dict(ckpt["model"])
     except RuntimeError as exc:
@@ -694,7 +716,21 @@ def write_export(out: str | Path, backbone: torch.nn.Module, *, name: str, kwarg
             **meta}
     if heads is not None:
         meta["num_prototypes"] = str(int(heads["prototype_layer.weight"].shape[0]))
-    heads_meta = {"format": "slotmim-teacher-heads", **(heads_meta or {})}
+    # The two files are one export: both carry the same pair id, and a loader refuses a backbone and heads of
+    # different exports (the file pair is renamed heads first: a crash between the renames leaves a pair that
+    # does not match, refused, never a mixed one; a folder is swapped in whole).
+    meta["pair"] = secrets.token_hex(8)
+    heads_meta = {"format": "slotmim-teacher-heads", **(heads_meta or {}), "pair": meta["pair"]}
+    try:
+        return _write_export(out, backbone, name, kwargs, meta, heads, heads_meta)
+    except (OSError, SafetensorError) as exc:
+        why = (write_error(exc, out) if isinstance(exc, OSError) else None) or _first_line(exc)
+        raise SlotMIMError(f"export to {out} failed ({why}); the previous export, if any, is kept as it was: "
+                           "free space (or raise the limit) and rerun") from None
+
+
+def _write_export(out: Path, backbone: torch.nn.Module, name: str, kwargs: dict, meta: dict[str, str],
+                  heads: dict[str, torch.Tensor] | None, heads_meta: dict[str, str]) -> tuple[Path, Path | None]:
     if out.name.endswith(".safetensors"):
         if out.is_dir():
             raise SlotMIMError(f"export target {out} is a folder; pass a new name (a folder export takes a path "
@@ -702,11 +738,14 @@ def write_export(out: str | Path, backbone: torch.nn.Module, *, name: str, kwarg
         out.parent.mkdir(parents=True, exist_ok=True)
         sidecar = heads_path(out)
         meta["heads_file"] = sidecar.name if heads is not None else ""
-        _save_safetensors(backbone.state_dict(), out, meta)
         if heads is None:
+            _save_safetensors(backbone.state_dict(), out, meta)
             sidecar.unlink(missing_ok=True)  # a stale heads file would be read as this export's
             return out, None
-        _save_safetensors(heads, sidecar, heads_meta)
+        with atomic_path(out) as tmp_backbone:  # both written first; the heads renamed first
+            save_file({k: v.detach().contiguous() for k, v in backbone.state_dict().items()}, str(tmp_backbone),
+                      metadata=meta)
+            _save_safetensors(heads, sidecar, heads_meta)
         return out, sidecar
     if out.exists() and not (out.is_dir() and (is_export_folder(out) or not any(out.iterdir()))):
         raise SlotMIMError(f"export target {out} exists and is not an export folder; pass a new folder name")
