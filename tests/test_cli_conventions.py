@@ -87,7 +87,10 @@ def test_shell_completion_answers(tool, words, expected):
 
 
 def test_install_completion_writes_the_bash_script(tmp_path):
-    proc = run_cli("--install-completion", "bash", env={"HOME": str(tmp_path)}, tool="slotmim-eval")
+    # The shell named explicitly: typer otherwise detects it from the process's ancestors, and a test run need
+    # not have a shell among them (CI's runner, a job started with `(... &)`).
+    proc = run_cli("--install-completion", "bash", tool="slotmim-eval",
+                   env={"HOME": str(tmp_path), "_TYPER_COMPLETE_TEST_DISABLE_SHELL_DETECTION": "1"})
     assert proc.returncode == 0, proc.stderr
     script = tmp_path / ".bash_completions" / "slotmim-eval.sh"
     assert "_SLOTMIM_EVAL_COMPLETE" in script.read_text()
