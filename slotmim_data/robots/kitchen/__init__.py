@@ -8,8 +8,12 @@ success rule), ``ACTION_DIM``, ``make_env(task, camera=None, render=None)`` and 
 
 from .env import (
     EXTRA_CAMERAS,
+    HU_TOLERANCE,
+    REST_QPOS,
     SUCCESS_THRESHOLD,
+    SUCCESS_VARIANT,
     TASKS,
+    HuSuccess,
     KitchenEnv,
     KitchenError,
     KitchenTask,
@@ -29,6 +33,7 @@ def make_env(task: str, camera: str | None = None, render: RenderSettings | None
     return KitchenEnv(task, camera, render)
 
 
-__all__ = ["ACTION_DIM", "EXTRA_CAMERAS", "NAME", "SUCCESS_THRESHOLD", "TASKS", "KitchenEnv", "KitchenError",
+__all__ = ["ACTION_DIM", "EXTRA_CAMERAS", "HU_TOLERANCE", "NAME", "REST_QPOS", "SUCCESS_THRESHOLD", "SUCCESS_VARIANT",
+           "HuSuccess", "TASKS", "KitchenEnv", "KitchenError",
            "KitchenExpert", "KitchenTask", "RenderSettings", "clip_action", "episode_seed", "get_task", "make_env",
            "make_expert", "run_expert", "versions"]

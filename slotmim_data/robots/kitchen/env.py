@@ -6,27 +6,33 @@ pose randomised and the kitchen fixed (their README: ``FIXED_ENTRY_POINT = RANDO
 task solved on more than 5 steps. mj_envs cannot be installed here; gymnasium-robotics ships the same kitchen
 model (the same bodies, joints and sites at the same places), so the tasks are rebuilt on it:
 
-=============  ===========================================  ==================  ======================================
-Hu's task      joints (qpos index) in ``FrankaKitchen-v1``   goal                where the goal comes from
-=============  ===========================================  ==================  ======================================
-micro_open     microwave (22)                               -0.75               gymnasium-robotics "microwave"
-light_on       light_switch, light_joint (17, 18)           -0.69, -0.05        gymnasium-robotics "light switch"
-sdoor_open     slide_cabinet (19)                           0.37                gymnasium-robotics "slide cabinet"
-ldoor_open     left_hinge_cabinet, right_hinge_cabinet      -1.45, 0            gymnasium's "hinge cabinet" goal
-               (20, 21)                                                         (0, 1.45) opens the *right* door;
-                                                                                mirrored onto the left one
-knob1_on       knob_Joint_1, bottom_right_burner (9, 10)    -0.88, -0.01        gymnasium's burner-knob goal; see
-                                                                                below
-=============  ===========================================  ==================  ======================================
+**Success (default: Hu's, mj_envs' ``solved``).** Each task is registered in mj_envs with one goal, the others
+left where the kitchen starts, and a state is solved when *every* object joint mj_envs lists is within 0.15 x its
+joint range of its goal (``kitchen_multitask_v2.py``, ``KitchenBase.get_reward_dict``; ranges from ``jnt_range``).
+The object joints are mj_envs' 15: the four knobs, the light switch, the slide door, both hinge doors, the
+microwave and the kettle's six (x, y, z, rx, ry, rz) joints; the burner and light-bulb slides are not among them.
+In gymnasium-robotics' model the kettle has a free joint: its position is the three slides' value (mj_envs' slides
+have ``ref`` = the start, so their qpos is a world coordinate) and its rotation is read as x-y-z angles (the
+order of mj_envs' three hinges); their ranges are mj_envs' (3 m each, 6.28 rad each).
 
-A task is solved when the Euclidean distance of those joints to the goal is below 0.3 (gymnasium-robotics'
-``BONUS_THRESH``), computed from the simulator's joint positions (not the noisy observation).
+=============  =========================  =========  ============================  ================================
+Hu's task      task joint (qpos index)    goal       solved (task joint alone)     gymnasium-robotics variant
+=============  =========================  =========  ============================  ================================
+knob1_on       knob_Joint_1 (9)           -1.57      < -1.3345                     (knob, burner) near (-0.88, -0.01)
+light_on       light_switch (17)          -0.7       < -0.595                      (switch, bulb) near (-0.69, -0.05)
+sdoor_open     slide_cabinet (19)         0.44       > 0.374                       door near 0.37
+ldoor_open     left_hinge_cabinet (20)    -1.25      in (-1.4855, -1.0145)         (left, right) near (-1.45, 0)
+micro_open     microwave (22)             -1.25      in (-1.5641, -0.9359)         door near -0.75
+=============  =========================  =========  ============================  ================================
+
+The gymnasium-robotics rule (``SUCCESS_VARIANT`` = "gymnasium") is kept as a named variant: the element's joints
+within Euclidean distance 0.3 (``BONUS_THRESH``) of gymnasium-robotics' goal (knob1_on and ldoor_open, which have
+no element there, get one built like its burner and hinge elements). Both flags are computed from the
+simulator's joint positions (not the noisy observation) after every environment step; the rollouts store both.
 
 mj_envs' "knob 1" is the body ``knob 1`` whose joint mj_envs calls ``knob1_joint`` (oven_body.xml, at
 (-0.148, 0.22, 1.243) in the oven frame: the lower row, right of knob 2). gymnasium-robotics names the joint of
-that same body ``knob_Joint_1``, coupled to ``bottom_right_burner``: qpos 9 and 10. None of its
-``OBS_ELEMENT_INDICES`` is that knob: "bottom burner" is qpos 11-12 (``knob_Joint_2``, knob 2) and "top burner"
-qpos 15-16 (``knob_Joint_4``). So knob1_on here is a sixth element built like the two burner elements.
+that same body ``knob_Joint_1``, coupled to ``bottom_right_burner``: qpos 9 and 10.
 
 Cameras: mj_envs' ``left_cap2`` (at (-1.4, -1.0, 1.8), aimed at the body ``knob 1``) and ``right_cap2`` (at
 (1.3, -0.7, 3.4), aimed at the body ``microwave``) are not in gymnasium-robotics' model, whose ``left_cap`` /
@@ -34,9 +40,11 @@ Cameras: mj_envs' ``left_cap2`` (at (-1.4, -1.0, 1.8), aimed at the body ``knob 
 model editing (``mujoco.MjSpec``); the package's XML files are not touched. Frames are rendered with our own
 ``mujoco.Renderer`` (``slotmim_data.robots.rendering.Camera``, with the suites' shared ``RenderSettings``).
 
-Start state: the kitchen's fixed initial state (``FrankaRobot.init_qpos`` as KitchenEnv sets it) with the nine
-arm and finger joints moved by ``0.05 * (u - 0.5) * (joint range)``, u uniform in [0, 1) per joint (mj_envs'
-``KitchenFrankaRandom``), drawn from the episode seed; nothing else in the kitchen moves.
+Start state (Hu's): mj_envs' rest keyframe (``franka_kitchen.xml`` key 1, which ``kitchen_multitask_v2.py``
+loads as ``init_qpos``; :data:`REST_QPOS`), the task joint at 0 (the task's ``obj_init``), zero velocities, and
+the nine arm and finger joints moved by ``0.05 * (u - 0.5) * (joint range)``, u uniform in [0, 1) per joint
+(mj_envs' ``KitchenFrankaRandom.reset``), drawn from the episode seed; nothing else in the kitchen moves.
+gymnasium-robotics' own start (``FrankaRobot.init_qpos``) is not used.
 
 Actions are the environment's: 9 joint velocities in [-1, 1] (x 2 rad/s, or m/s for the fingers), turned into
 position targets from the last (noisy) observed joint positions; one step is 40 physics steps of 2 ms (80 ms).
@@ -59,14 +67,18 @@ class KitchenError(RobotError):
     """A Franka Kitchen setup problem (unknown task or camera): one line for a person."""
 
 
-SUCCESS_THRESHOLD = 0.3  # gymnasium-robotics' BONUS_THRESH
+SUCCESS_THRESHOLD = 0.3  # gymnasium-robotics' BONUS_THRESH (the "gymnasium" variant)
+HU_TOLERANCE = 0.15  # mj_envs: solved when every object joint is within this fraction of its range of the goal
+SUCCESS_VARIANT = "gymnasium"  # the name the gymnasium-robotics rule's flags are stored under
 
 
 @dataclass(frozen=True)
 class KitchenTask(TaskProtocol):
     name: str  # Hu's name, e.g. "micro_open"
-    joints: tuple[str, ...]  # joints of the element, in gymnasium-robotics' model
-    goal: tuple[float, ...]
+    hu_joint: str  # the task's joint (gymnasium-robotics' name of mj_envs' joint)
+    hu_goal: float  # mj_envs' goal of that joint (relay_kitchen/__init__.py, kitchen_<task>-v3)
+    joints: tuple[str, ...]  # joints of gymnasium-robotics' element (the "gymnasium" variant)
+    goal: tuple[float, ...]  # gymnasium-robotics' goal of that element
     camera: str  # Hu's camera
     bodies: tuple[str, ...]  # the manipulated part: every geom in these bodies' subtrees (robot-objectness)
     site: str  # the interaction site the expert aims at
@@ -79,17 +91,83 @@ class KitchenTask(TaskProtocol):
 
 
 TASKS: dict[str, KitchenTask] = {t.name: t for t in (
-    KitchenTask("knob1_on", ("knob_Joint_1", "bottom_right_burner"), (-0.88, -0.01), "left_cap2", ("knob 1",),
-                "knob1_site", None, "turn the lower right oven knob (mj_envs knob 1)"),
-    KitchenTask("light_on", ("light_switch", "light_joint"), (-0.69, -0.05), "right_cap2", ("lightswitchroot",),
-                "light_site", "light switch", "flip the light switch on"),
-    KitchenTask("sdoor_open", ("slide_cabinet",), (0.37,), "right_cap2", ("slidelink",), "slide_site",
-                "slide cabinet", "slide the cabinet door open"),
-    KitchenTask("ldoor_open", ("left_hinge_cabinet", "right_hinge_cabinet"), (-1.45, 0.0), "left_cap2",
-                ("hingeleftdoor",), "hinge_site1", None, "open the left door of the hinge cabinet"),
-    KitchenTask("micro_open", ("microwave",), (-0.75,), "left_cap2", ("microdoorroot",), "microhandle_site",
-                "microwave", "open the microwave door"),
+    KitchenTask("knob1_on", "knob_Joint_1", -1.57, ("knob_Joint_1", "bottom_right_burner"), (-0.88, -0.01),
+                "left_cap2", ("knob 1",), "knob1_site", None, "turn the lower right oven knob (mj_envs knob 1)"),
+    KitchenTask("light_on", "light_switch", -0.7, ("light_switch", "light_joint"), (-0.69, -0.05), "right_cap2",
+                ("lightswitchroot",), "light_site", "light switch", "flip the light switch on"),
+    KitchenTask("sdoor_open", "slide_cabinet", 0.44, ("slide_cabinet",), (0.37,), "right_cap2", ("slidelink",),
+                "slide_site", "slide cabinet", "slide the cabinet door open"),
+    KitchenTask("ldoor_open", "left_hinge_cabinet", -1.25, ("left_hinge_cabinet", "right_hinge_cabinet"),
+                (-1.45, 0.0), "left_cap2", ("hingeleftdoor",), "hinge_site1", None,
+                "open the left door of the hinge cabinet"),
+    KitchenTask("micro_open", "microwave", -1.25, ("microwave",), (-0.75,), "left_cap2", ("microdoorroot",),
+                "microhandle_site", "microwave", "open the microwave door"),
 )}
+
+# mj_envs' object joints (KitchenFrankaFixed.OBJ_JNT_NAMES) by gymnasium-robotics' names; the kettle's six joints
+# are read off its free joint (see kettle_coordinates).
+OBJECT_JOINTS = ("knob_Joint_1", "knob_Joint_2", "knob_Joint_3", "knob_Joint_4", "light_switch", "slide_cabinet",
+                 "left_hinge_cabinet", "right_hinge_cabinet", "microwave")
+KETTLE_JOINT = "kettle"
+# The kettle's goal = where mj_envs' model starts it (its slides' ref: -0.269, 0.35, 1.61523; hinges at 0), and
+# the ranges of mj_envs' kettle joints (franka_kitchen.xml: x -1.25..1.75, y -1.5..1.5, z -0.1..2.9, +-3.14 rad).
+KETTLE_GOAL = (-0.269, 0.35, 1.61523, 0.0, 0.0, 0.0)
+KETTLE_RANGES = (3.0, 3.0, 3.0, 6.28, 6.28, 6.28)
+
+# mj_envs' rest keyframe (relay_kitchen/assets/franka_kitchen.xml, key 1): the 9 robot dofs, then qpos 9-22 of the
+# appliances (knobs and burners, light, slide door, hinge doors, microwave), then the kettle's 6 joints.
+REST_QPOS = (0.101020992, -1.76349747, 1.88974607, -2.4766171, 0.325189114, 0.82909441, 1.62463629,
+             0.039976038, 0.0399791002,
+             2.45778156e-05, 2.95590127e-07, 2.4577741e-05, 2.95589217e-07, 2.4577741e-05, 2.95589217e-07,
+             2.4577741e-05, 2.95589217e-07, 2.16196258e-05, 5.08073663e-06, 0.0, 0.0, 0.0, 0.0)
+REST_KETTLE = (-0.268999994, 0.349999994, 1.61928391, 6.89039584e-19, -2.2612212e-05, -8.87580375e-19)
+
+
+def _euler_xyz_to_quat(angles) -> np.ndarray:
+    """Quaternion (w, x, y, z) of successive rotations about x, then the new y, then the new z."""
+    out = np.array([1.0, 0.0, 0.0, 0.0])
+    for axis, angle in zip(np.eye(3), angles):
+        q = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+        w1, v1, w2, v2 = out[0], out[1:], q[0], q[1:]
+        out = np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+    return out
+
+
+def kettle_coordinates(free_qpos: np.ndarray) -> np.ndarray:
+    """mj_envs' six kettle joint values (x, y, z, rx, ry, rz) of a free joint's qpos (position, quaternion):
+    the rotation read as successive x-y-z angles, the order of mj_envs' three hinges."""
+    w, x, y, z = np.asarray(free_qpos[3:7], dtype=np.float64) / np.linalg.norm(free_qpos[3:7])
+    r02 = 2 * (x * z + w * y)
+    r12, r22 = 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
+    r01, r00 = 2 * (x * y - w * z), 1 - 2 * (y * y + z * z)
+    return np.concatenate([free_qpos[:3], [np.arctan2(-r12, r22), np.arcsin(np.clip(r02, -1, 1)),
+                                           np.arctan2(-r01, r00)]])
+
+
+class HuSuccess:
+    """mj_envs' ``solved`` for one task on gymnasium-robotics' model: every object joint within 0.15 x its range
+    of its goal (the task joint's goal is the task's, the others' is where the kitchen starts)."""
+
+    def __init__(self, model, task: KitchenTask):
+        import mujoco
+
+        ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in OBJECT_JOINTS]
+        self.qpos_index = np.array([model.jnt_qposadr[i] for i in ids])
+        kettle = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, KETTLE_JOINT)
+        self.kettle_adr = int(model.jnt_qposadr[kettle])
+        goal = np.zeros(len(OBJECT_JOINTS))
+        goal[OBJECT_JOINTS.index(task.hu_joint)] = task.hu_goal
+        self.goal = np.concatenate([goal, KETTLE_GOAL])
+        self.ranges = np.concatenate([model.jnt_range[ids, 1] - model.jnt_range[ids, 0], KETTLE_RANGES])
+        self.task_index = OBJECT_JOINTS.index(task.hu_joint)
+
+    def joints(self, qpos: np.ndarray) -> np.ndarray:
+        """The 15 object joint values mj_envs reads (9 appliance joints, 6 kettle coordinates)."""
+        return np.concatenate([qpos[self.qpos_index], kettle_coordinates(qpos[self.kettle_adr:self.kettle_adr + 7])])
+
+    def __call__(self, qpos: np.ndarray) -> bool:
+        return bool(np.all(np.abs(self.goal - self.joints(qpos)) < HU_TOLERANCE * self.ranges))
+
 
 # Hu's cameras (mj_envs relay_kitchen/assets/franka_kitchen.xml): position, and the body they are aimed at.
 EXTRA_CAMERAS = {
@@ -98,6 +176,20 @@ EXTRA_CAMERAS = {
 }
 ROBOT_DOFS = 9
 ARM_NOISE = 0.05  # fraction of each joint's range (mj_envs KitchenFrankaRandom)
+
+
+def rest_qpos(model, task: KitchenTask) -> np.ndarray:
+    """Hu's start before the arm noise: mj_envs' rest keyframe on gymnasium-robotics' model (the kettle's free
+    joint from its six joint values), the task joint at 0 (mj_envs' ``obj_init``)."""
+    import mujoco
+
+    qpos = np.zeros(model.nq)
+    qpos[:len(REST_QPOS)] = REST_QPOS
+    kettle = int(model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, KETTLE_JOINT)])
+    qpos[kettle:kettle + 3] = REST_KETTLE[:3]
+    qpos[kettle + 3:kettle + 7] = _euler_xyz_to_quat(REST_KETTLE[3:])
+    qpos[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, task.hu_joint)]] = 0.0
+    return qpos
 
 
 def get_task(name: str) -> KitchenTask:
@@ -157,6 +249,11 @@ class KitchenEnv:
         self.qpos_index = np.array([model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j)]
                                     for j in self.spec.joints])
         self.goal = np.asarray(self.spec.goal, dtype=np.float64)
+        self.hu_success = HuSuccess(model, self.spec)
+        self.hu_index = int(model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT,
+                                                                 self.spec.hu_joint)])
+        self.start_qpos = rest_qpos(model, self.spec)
+        self.flags = {"hu": False, SUCCESS_VARIANT: False}  # both rules' flags after the last step
         self.camera = camera
         self.render_settings = render or RenderSettings()
         self._cameras: dict[str, Camera] = {}
@@ -167,13 +264,15 @@ class KitchenEnv:
 
     # -- episodes
     def reset(self, seed: int) -> np.ndarray:
-        """The fixed kitchen with the arm's start pose drawn from ``seed``; returns the 59-d observation."""
+        """Hu's start (the rest keyframe, the arm's joints moved by noise drawn from ``seed``); returns the 59-d
+        observation."""
         self.kitchen.reset(seed=int(seed))  # seeds the environment's observation noise
         rng = np.random.default_rng(int(seed))
-        qpos = np.array(self.robot.init_qpos, dtype=np.float64).copy()
+        qpos = self.start_qpos.copy()
         ranges = self.model.jnt_range[:ROBOT_DOFS]
         qpos[:ROBOT_DOFS] += ARM_NOISE * (rng.uniform(size=ROBOT_DOFS) - 0.5) * (ranges[:, 1] - ranges[:, 0])
         self.robot.set_state(qpos, np.zeros(self.model.nv))
+        self.flags = self._flags()
         self.episode += 1
         self.obs = self._observe()
         return self.obs
@@ -187,15 +286,37 @@ class KitchenEnv:
         return np.asarray(self.robot._last_robot_qpos, dtype=np.float64)
 
     def solved(self) -> bool:
+        """Hu's rule (mj_envs' ``solved``) on the simulator's state now."""
+        return self.hu_success(self.data.qpos)
+
+    def solved_gymnasium(self) -> bool:
+        """gymnasium-robotics' rule: the element's joints within 0.3 (Euclidean) of its goal."""
         return bool(np.linalg.norm(self.data.qpos[self.qpos_index] - self.goal) < SUCCESS_THRESHOLD)
 
+    def _flags(self) -> dict[str, bool]:
+        return {"hu": self.solved(), SUCCESS_VARIANT: self.solved_gymnasium()}
+
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
+        """One environment step; the success flag is Hu's (``self.flags`` holds every variant's)."""
         obs, _, _, _, _ = self.kitchen.step(clip_action(action))
         self.obs = np.asarray(obs["observation"], dtype=np.float32)
-        return self.obs, self.solved()
+        self.flags = self._flags()
+        return self.obs, self.flags["hu"]
+
+    def variant_flags(self) -> dict[str, bool]:
+        """The other success rules' flags after the last step (suite interface: stored beside the default)."""
+        return {k: v for k, v in self.flags.items() if k != "hu"}
+
+    def task_joint(self) -> float:
+        """The task joint's position (mj_envs' joint, the one Hu's goal is set for)."""
+        return float(self.data.qpos[self.hu_index])
 
     def element_state(self) -> np.ndarray:
         return self.data.qpos[self.qpos_index].copy()
+
+    def object_state(self) -> np.ndarray:
+        """The 15 object joint values mj_envs observes (``objs_jnt``): appliances and the kettle's six."""
+        return self.hu_success.joints(self.data.qpos)
 
     # -- pixels
     def _camera(self, name: str) -> Camera:
