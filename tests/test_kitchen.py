@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from slotmim_data.robots import RobotError
-from slotmim_data.robots.kitchen import TASKS, KitchenEnv, KitchenError, RenderSettings, run_expert
+from slotmim_data.robots.kitchen import (
+    REST_QPOS,
+    TASKS,
+    KitchenEnv,
+    KitchenError,
+    RenderSettings,
+    run_expert,
+)
+from slotmim_data.robots.kitchen.env import _euler_xyz_to_quat, kettle_coordinates, rest_qpos
 
 SIZE = 96
 
@@ -50,6 +58,78 @@ def test_hu_cameras_differ_from_the_package_ones():
         env.reset(0)
         ours, theirs = env.render("right_cap2").astype(int), env.render("right_cap").astype(int)
         assert np.abs(ours - theirs).mean() > 20
+
+
+# Hu's regions, by hand: goal +- 0.15 x range, ranges from franka_kitchen.xml (knob 1.57, switch 0.7, slide 0.44,
+# hinge 1.57, microwave 2.094). (inside, outside) values of the task joint, the others at rest.
+HU_REGIONS = {"knob1_on": ([-1.34, -1.57], [-1.33, -0.97]), "light_on": ([-0.6, -0.7], [-0.59, -0.39]),
+              "sdoor_open": ([0.375, 0.44], [0.373, 0.34]), "ldoor_open": ([-1.02, -1.48], [-1.01, -1.49]),
+              "micro_open": ([-0.94, -1.56], [-0.93, -1.57])}
+
+
+@pytest.mark.parametrize("task", list(TASKS))
+def test_hu_success_against_hand_computed_states(task):
+    with KitchenEnv(task) as env:
+        qpos = rest_qpos(env.model, env.spec)
+        assert not env.hu_success(qpos)  # the start is not solved
+        inside, outside = HU_REGIONS[task]
+        for value in inside:
+            qpos[env.hu_index] = value
+            assert env.hu_success(qpos), (task, value)
+        # the all-joints clause: the task joint solved, another object out of its tolerance, is not solved
+        qpos[env.hu_index] = inside[0]
+        other = "microwave" if task != "micro_open" else "slide_cabinet"
+        moved = qpos.copy()
+        moved[env.model.joint(other).qposadr[0]] = {"microwave": -0.32, "slide_cabinet": 0.067}[other]
+        assert not env.hu_success(moved)
+        moved[env.model.joint(other).qposadr[0]] = {"microwave": -0.31, "slide_cabinet": 0.065}[other]
+        assert env.hu_success(moved)
+        kettle = env.model.joint("kettle").qposadr[0]
+        for offset, ok in ((0.44, True), (0.46, False)):  # mj_envs' kettle x range is 3 m: tolerance 0.45 m
+            moved = qpos.copy()
+            moved[kettle] += offset
+            assert env.hu_success(moved) == ok
+        for angle, ok in ((0.93, True), (0.95, False)):  # its hinges' range 6.28 rad: tolerance 0.942 rad
+            moved = qpos.copy()
+            moved[kettle + 3:kettle + 7] = _euler_xyz_to_quat([0.0, 0.0, angle])
+            assert env.hu_success(moved) == ok
+        for value in outside:
+            qpos[env.hu_index] = value
+            assert not env.hu_success(qpos), (task, value)
+
+
+def test_kettle_angles_read_back_from_the_free_joint():
+    angles = np.array([0.3, -0.4, 1.1])
+    free = np.concatenate([[0.1, 0.2, 0.3], 2.0 * _euler_xyz_to_quat(angles)])  # unnormalised on purpose
+    np.testing.assert_allclose(kettle_coordinates(free), [0.1, 0.2, 0.3, *angles], atol=1e-12)
+
+
+def test_start_is_the_rest_keyframe_within_the_noise_bound_seeded():
+    with KitchenEnv("ldoor_open") as env:
+        ranges = env.model.jnt_range[:9, 1] - env.model.jnt_range[:9, 0]
+        starts = []
+        for seed in range(6):
+            env.reset(seed)
+            q = env.data.qpos.copy()
+            starts.append(q)
+            offset = q[:9] - np.asarray(REST_QPOS[:9])
+            assert np.all(np.abs(offset) <= 0.025 * ranges) and np.abs(offset).max() > 1e-4
+            np.testing.assert_allclose(q[9:23], REST_QPOS[9:23])  # appliances as in the keyframe, task joint 0
+            np.testing.assert_allclose(q[23:26], [-0.268999994, 0.349999994, 1.61928391])
+            np.testing.assert_allclose(env.object_state()[9:], [-0.269, 0.35, 1.61928391, 0, -2.26e-5, 0],
+                                       atol=1e-6)
+            assert not np.any(env.data.qvel)
+        env.reset(3)
+        np.testing.assert_array_equal(env.data.qpos, starts[3])
+        assert np.abs(starts[0][:9] - starts[1][:9]).max() > 1e-3
+
+
+def test_both_success_flags_are_kept_per_step():
+    with KitchenEnv("sdoor_open") as env:
+        env.reset(0)
+        env.data.qpos[env.hu_index] = 0.35  # inside gymnasium's region (0.37 +- 0.3), outside Hu's (> 0.374)
+        env.step(np.zeros(9))
+        assert env.flags == {"hu": False, "gymnasium": True} and env.variant_flags() == {"gymnasium": True}
 
 
 def test_arm_start_is_seeded_and_only_the_arm_moves():

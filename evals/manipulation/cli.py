@@ -213,9 +213,12 @@ def experts_command(
     specs = [as_spec(spec) for name in suites for task, spec in get_suite(name).TASKS.items()
              if not wanted or task in wanted.get(name, [])]
     rates = expert_success(specs, episodes, eval_seed, workers or os.cpu_count() or 1)
-    typer.echo(f"{'task':26s} {'suite':9s} {'rule':>13s} {'hu':>5s} {'any':>5s} {'final':>5s}   ({episodes} episodes)")
+    typer.echo(f"{'task':26s} {'suite':9s} {'rule':>13s} {'hu':>5s} {'any':>5s} {'final':>5s}   ({episodes} episodes; "
+               "variant: another success test, same rule)")
     for spec in specs:
         r = rates[spec.name]
+        others = "".join(f"  {k.split(':')[0]} {v:.0f}" for k, v in r.items() if k == k.split(":")[0] + ":"
+                         + spec.success_rule)
         typer.echo(f"{spec.name:26s} {spec.suite:9s} {spec.success_rule:>13s} {r['hu']:5.0f} {r['any']:5.0f} "
-                   f"{r['final']:5.0f}   {r['seconds']:.0f} s")
+                   f"{r['final']:5.0f}   {r['seconds']:.0f} s{others}")
     typer.echo(f"mean over {len(specs)} task(s): {np.mean([rates[s.name]['hu'] for s in specs]):.1f}% (hu rule)")

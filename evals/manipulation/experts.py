@@ -15,16 +15,21 @@ from evals.manipulation.rollout import SuccessRule, evaluation_seeds, reported_r
 from slotmim_data.robots import TaskSpec
 
 
-def expert_flags(spec: TaskSpec, seeds: list[int]) -> np.ndarray:
-    """Episodes x policy steps success flags of the scripted expert of ``spec``."""
+def expert_flags(spec: TaskSpec, seeds: list[int], variants: dict | None = None) -> np.ndarray:
+    """Episodes x policy steps success flags of the scripted expert of ``spec``; ``variants``, when given, gets
+    the other success rules' flags (name -> episodes x policy steps)."""
     from slotmim_data.robots import get_suite, run_policy_episode
 
     suite = get_suite(spec.suite)
-    flags = []
+    flags, per_episode = [], []
     with suite.make_env(spec.name) as env:
         for seed in seeds:
             expert = suite.make_expert(env)
-            flags.append(run_policy_episode(env, lambda obs, _f: expert(obs), seed, spec)[1])
+            per_episode.append({})
+            flags.append(run_policy_episode(env, lambda obs, _f: expert(obs), seed, spec,
+                                            variants=per_episode[-1])[1])
+    if variants is not None:
+        variants.update({k: np.stack([v[k] for v in per_episode]) for k in per_episode[0]})
     return np.stack(flags)
 
 
@@ -32,8 +37,9 @@ def _one_task(args) -> tuple[str, dict, float]:
     spec_dict, episodes, seed = args
     spec = TaskSpec(**spec_dict)
     start = time.perf_counter()
-    flags = expert_flags(spec, evaluation_seeds(spec.name, episodes, seed))
-    rates = success_rates(flags, reported_rules(spec, SuccessRule.parse("hu", spec)))
+    variants: dict = {}
+    flags = expert_flags(spec, evaluation_seeds(spec.name, episodes, seed), variants)
+    rates = success_rates(flags, reported_rules(spec, SuccessRule.parse("hu", spec)), variants)
     return spec.name, {"hu": rates[spec.success_rule], **rates}, time.perf_counter() - start
 
 

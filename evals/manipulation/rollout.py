@@ -19,6 +19,11 @@ environment step), so any success rule can be read off afterwards:
                    selected by);
 * ``final``        the flag is set after the last action (VC-1 / CortexBench).
 
+A suite may define other success rules beside its default flag (an env's ``variant_flags()``, e.g. Kitchen's
+"gymnasium" rule beside Hu's): :attr:`RolloutPool.variant_flags` keeps their flags of the last run, and
+:func:`success_rates` names their rates ``<variant>:<rule>`` (``gymnasium:more_than_5``), stored beside the
+default's in every result.
+
 Evaluation episodes come from the "eval" seed stream (``episode_seed(seed, "eval", task, i)``), disjoint from
 the demos' "demo" stream, and are the same for every evaluation, seed and encoder (common random numbers).
 """
@@ -87,12 +92,15 @@ def reported_rules(spec: Optional[TaskSpec] = None, headline: Optional[SuccessRu
     return tuple(dict.fromkeys((*REPORTED_RULES, *own, *((headline.name,) if headline else ()))))
 
 
-def success_rates(flags: np.ndarray, rules=REPORTED_RULES) -> dict[str, float]:
-    """Percent of episodes (rows of ``flags``, episodes x horizon) that succeed, per rule."""
+def success_rates(flags: np.ndarray, rules=REPORTED_RULES, variants: Optional[dict] = None) -> dict[str, float]:
+    """Percent of episodes (rows of ``flags``, episodes x horizon) that succeed, per rule; with ``variants``
+    (name -> flags of another success test), also ``<name>:<rule>`` for each of them."""
     out = {}
     for text in rules:
         rule = SuccessRule.parse(text)
         out[rule.name] = 100.0 * float(np.mean([rule(row) for row in flags])) if len(flags) else float("nan")
+    for name, variant in (variants or {}).items():
+        out.update({f"{name}:{k}": v for k, v in success_rates(variant, rules).items()})
     return out
 
 
@@ -110,7 +118,7 @@ def default_workers() -> int:
 def _worker(conn, spec: dict, render: dict, codec: tuple[int, int], img_size: int, num_envs: int) -> None:
     # One llvmpipe thread per worker: the parallelism comes from the processes.
     os.environ.setdefault("LP_NUM_THREADS", "1")
-    from slotmim_data.robots import TaskSpec, get_suite, policy_step, run_policy_episode
+    from slotmim_data.robots import TaskSpec, get_suite, policy_step, run_policy_episode, variant_flags
     from slotmim_data.robots.rendering import ensure_offscreen_gl
 
     ensure_offscreen_gl()
@@ -136,18 +144,24 @@ def _worker(conn, spec: dict, render: dict, codec: tuple[int, int], img_size: in
                 active = envs[:len(seeds)]
                 for env, s in zip(active, seeds):
                     env.reset(s)
-                conn.send(("ok", (frames() if render_frames else None, None)))
+                conn.send(("ok", (frames() if render_frames else None, None, None)))
             elif command == "step":
                 actions, env_steps_left, render_frames = payload
                 success = np.asarray([policy_step(env, a, task.action_repeat, env_steps_left)[1]
                                       for env, a in zip(active, actions)], dtype=bool)
-                conn.send(("ok", (frames() if render_frames else None, success)))
+                variants = [variant_flags(env) for env in active]
+                variants = {k: np.asarray([v[k] for v in variants], dtype=bool) for k in variants[0]}
+                conn.send(("ok", (frames() if render_frames else None, success, variants)))
             elif command == "expert":
-                flags = []
+                flags, variants = [], []
                 for s in payload[0]:
                     expert = suite.make_expert(envs[0])
-                    flags.append(run_policy_episode(envs[0], lambda obs, _f: expert(obs), s, task)[1])
-                conn.send(("ok", (None, np.stack(flags) if flags else np.zeros((0, task.policy_steps), bool))))
+                    variants.append({})
+                    flags.append(run_policy_episode(envs[0], lambda obs, _f: expert(obs), s, task,
+                                                    variants=variants[-1])[1])
+                variants = {k: np.stack([v[k] for v in variants]) for k in (variants[0] if variants else {})}
+                conn.send(("ok", (None, np.stack(flags) if flags else np.zeros((0, task.policy_steps), bool),
+                                  variants)))
     except (EOFError, KeyboardInterrupt):
         pass
     except BaseException:  # noqa: BLE001 - reported to the main process, which raises it
@@ -175,6 +189,7 @@ class RolloutPool:
         self.num_workers = workers or default_workers()
         self.envs_per_worker = max(1, envs_per_worker)
         self.stats = {"episodes": 0, "policy_steps": 0, "env_s": 0.0, "policy_s": 0.0}
+        self.variant_flags: dict[str, np.ndarray] = {}  # the other success rules' flags of the last run
         ctx = mp.get_context("spawn")
         self._procs, self._conns = [], []
         for _ in range(self.num_workers):
@@ -229,7 +244,9 @@ class RolloutPool:
         replies = [self._receive(conn) for conn, _ in used]
         frames = np.concatenate([r[0] for r in replies]) if replies[0][0] is not None else None
         success = np.concatenate([r[1] for r in replies]) if replies[0][1] is not None else None
-        return frames, success
+        variants = ({k: np.concatenate([r[2][k] for r in replies]) for k in replies[0][2]}
+                    if replies[0][2] is not None else None)
+        return frames, success, variants
 
     def _chunks(self, items: list) -> tuple[list, np.ndarray]:
         """Contiguous chunks of ``items``, spread evenly over the workers, and their bounds."""
@@ -243,11 +260,12 @@ class RolloutPool:
         spec = self.spec
         steps = spec.policy_steps
         flags = np.zeros((len(seeds), steps), dtype=bool)
+        self.variant_flags = {}
         for start in range(0, len(seeds), self.slots):
             wave = list(seeds[start:start + self.slots])
             chunks, bounds = self._chunks(wave)
             t0 = time.perf_counter()
-            images, _ = self._broadcast("reset", chunks, True)
+            images, _, _ = self._broadcast("reset", chunks, True)
             self.stats["env_s"] += time.perf_counter() - t0
             left = spec.horizon
             for t in range(steps):
@@ -256,9 +274,12 @@ class RolloutPool:
                 t1 = time.perf_counter()
                 action_chunks = [actions[bounds[w]:bounds[w + 1]] for w in range(self.num_workers)]
                 # No frame is needed after the last action.
-                images, success = self._broadcast("step", action_chunks, left, t < steps - 1)
+                images, success, variants = self._broadcast("step", action_chunks, left, t < steps - 1)
                 left -= min(spec.action_repeat, left)
                 flags[start:start + len(wave), t] = success
+                for name, flag in variants.items():
+                    self.variant_flags.setdefault(name, np.zeros((len(seeds), steps), dtype=bool))[
+                        start:start + len(wave), t] = flag
                 self.stats["policy_s"] += t1 - t0
                 self.stats["env_s"] += time.perf_counter() - t1
             self.stats["episodes"] += len(wave)
@@ -269,7 +290,7 @@ class RolloutPool:
         """Success flags (episodes x policy steps) of the scripted expert on these seeds, physics only, in
         the workers, on the same clock as :meth:`run`."""
         chunks, _ = self._chunks(list(seeds))
-        _, flags = self._broadcast("expert", chunks)
+        _, flags, self.variant_flags = self._broadcast("expert", chunks)
         return flags
 
     def close(self) -> None:

@@ -29,7 +29,9 @@ step) and:
 * ``render() -> H x W x 3 uint8``: the current state through ``camera``, upright, at the render settings' size;
 * ``role_mask() -> H x W uint8``: 1 where the manipulated object is visible, 2 the target, 0 elsewhere (the
   same pixels as ``render()``);
-* ``close()``; environments are context managers.
+* ``close()``; environments are context managers;
+* optionally ``variant_flags() -> {name: bool}``: the flags of named other success rules after the last step
+  (Kitchen: "gymnasium", gymnasium-robotics' rule beside Hu's); rollouts store their rates beside the default.
 
 Action repeat and the policy's clock are handled here, once, for every suite: :func:`policy_step` applies one
 policy action for ``action_repeat`` environment steps (fewer when the horizon ends first) and returns the
@@ -187,11 +189,20 @@ def policy_step(env, action: np.ndarray, action_repeat: int = 1, env_steps_left:
     return obs, success, repeat
 
 
-def run_policy_episode(env, act, seed: int, spec: TaskSpec, render: bool = False):
+def variant_flags(env) -> dict[str, bool]:
+    """The flags of a task's other success rules after the last step (an env's optional ``variant_flags()``,
+    e.g. Kitchen's "gymnasium" rule beside Hu's); {} for suites with one rule."""
+    get = getattr(env, "variant_flags", None)
+    return dict(get()) if get is not None else {}
+
+
+def run_policy_episode(env, act, seed: int, spec: TaskSpec, render: bool = False,
+                       variants: dict | None = None):
     """One episode under ``spec``'s clock: ``act(obs, frame)`` is asked once per policy step.
 
     Returns (actions: policy_steps x A float32, success: policy_steps bool, frames: list or None). Frame t (when
-    ``render``) is the observation before action t."""
+    ``render``) is the observation before action t. ``variants``, when given, is filled with the other success
+    rules' flags per policy step (name -> policy_steps bool; see :func:`variant_flags`)."""
     obs = env.reset(seed)
     steps = spec.policy_steps
     actions, success, frames = [], np.zeros(steps, dtype=bool), [] if render else None
@@ -203,9 +214,13 @@ def run_policy_episode(env, act, seed: int, spec: TaskSpec, render: bool = False
         action = np.asarray(act(obs, frame), dtype=np.float32)
         actions.append(action)
         obs, success[t], taken = policy_step(env, action, spec.action_repeat, left)
+        if variants is not None:
+            for name, flag in variant_flags(env).items():
+                variants.setdefault(name, np.zeros(steps, dtype=bool))[t] = flag
         left -= taken
     return np.stack(actions), success, frames
 
 
 __all__ = ["INTERFACE", "SUITES", "RobotError", "TaskSpec", "as_spec", "available_suites", "episode_seed",
-           "find_task", "get_suite", "policy_step", "run_policy_episode", "suite_of", "why_unavailable"]
+           "find_task", "get_suite", "policy_step", "run_policy_episode", "suite_of", "variant_flags",
+           "why_unavailable"]

@@ -34,6 +34,8 @@ POSTURE_GAIN = 0.05
 JOINT_COST = np.array([4.0, 1.0, 4.0, 1.0, 1.0, 1.0, 1.0])
 KNOB_PITCH = -0.3
 KNOB_GRIP_HEIGHT = 0.025
+SLIDE_PUSH = 0.5  # m the fingertips push the sliding door's handle (Hu's goal needs > 0.374)
+KNOB_TURN = 2.1  # rad the hand turns about the knob's axis (the knob lags it: Hu's goal needs < -1.335)
 SEGMENT, SEGMENT_ROT = 0.03, 0.2  # longest straight piece between two IK waypoints (m, rad)
 ORIENTATION_WEIGHT = 0.3  # metres per radian in the IK error: position first
 
@@ -141,7 +143,8 @@ class KitchenExpert:
             # The fingertips reach ~4.5 cm past the end-effector site: the site stops 3.5 cm short of the bar's middle,
             # so the pads close on the bar in front of the knob's base disc.
             grip = np.array([0.0, -0.035, KNOB_GRIP_HEIGHT])
-            turns = [at(knob, _rot([0, 1, 0], a) @ grip, _rot([0, 1, 0], a) @ base) for a in np.linspace(0.2, 1.4, 7)]
+            turns = [at(knob, _rot([0, 1, 0], a) @ grip, _rot([0, 1, 0], a) @ base)
+                     for a in np.linspace(0.2, KNOB_TURN, 10)]
             return [Phase([at(knob, grip + [0, -0.06, 0], base)], OPEN, 25, 0.12),
                     Phase([at(knob, grip, base)], OPEN, 12, 0.04),
                     Phase([at(knob, grip, base)], CLOSED, 2, 0.0),
@@ -156,7 +159,7 @@ class KitchenExpert:
             handle = data.site("slide_site").xpos.copy()
             return [Phase([at(handle, (-0.07, -0.10, 0))], CLOSED, 25, 0.05),
                     Phase([at(handle, (-0.07, 0.0, 0))], CLOSED, 8),
-                    Phase([at(handle, (x, 0.0, 0)) for x in np.linspace(0.0, 0.3, 6)], CLOSED, 4)]
+                    Phase([at(handle, (x, 0.0, 0)) for x in np.linspace(0.0, SLIDE_PUSH, 6)], CLOSED, 3)]
         if task in ("ldoor_open", "micro_open"):
             site, joint, opened, grip_height = {"ldoor_open": ("hinge_site1", "left_hinge_cabinet", -1.5, 0.0),
                                                 "micro_open": ("microhandle_site", "microwave", -1.3, 0.06)}[task]
