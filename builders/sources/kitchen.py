@@ -1,9 +1,13 @@
-"""Franka Kitchen scripted-expert demonstrations, rendered: the `kitchen` source (no raw data).
+"""Franka Kitchen demonstrations, rendered: the `kitchen` source (no raw data).
 
-A thin source over :mod:`slotmim_data.robots.kitchen` (environment, tasks, cameras, expert). Like the `metaworld`
-source: `records()` runs the expert physics-only to find the first `demos_per_task` successful episodes of each
-task (success: the task solved on more than 5 of its 50 steps, Hu et al.'s rule); `load()` replays them from
-their seeds with rendering on and rejects any frame whose replayed action differs from the recorded one.
+A thin source over :mod:`slotmim_data.robots.kitchen` (environment, tasks, cameras, demonstrators). Like the
+`metaworld` source: `records()` runs each task's demonstrator physics-only to find the first `demos_per_task`
+successful episodes (success: Hu's test, mj_envs' `solved`, on more than 5 of the 50 steps); `load()` replays
+them from their seeds with rendering on. The demonstrator is the scripted IK expert or, where no script reaches
+Hu's region (`DEMONSTRATORS`), the sampling-based MPC planner; a scripted episode is replayed by running the
+script again (a frame whose action differs from the recorded one is rejected), a planned one by sending the
+recorded actions (planning is not repeated), and an episode whose replayed success flags differ from the
+recorded ones is rejected from there on.
 
 Episode seeds are `slotmim_data.robots.episode_seed(seed, "demo", task, attempt)` (the suites' one rule);
 evaluation episodes use the stream "eval", so no evaluation episode is a demonstration.
@@ -16,8 +20,10 @@ Recipe options (see `builders/recipes/kitchen-demos.toml`)::
 
 A record per frame: id `kitchen/<task>/<episode>/<step>`, `label` = task, `video_uid` = the episode, and `meta` =
 {task, episode, step, action (9 joint velocities, clipped), state (the 9 arm and finger joint positions the
-policy would observe, before the action), element (the task's joint positions), success (solved after the
-action), camera, horizon, episode_seed, attempt, first_success_step, success_steps, render, versions}.
+policy would observe, before the action), objects (mj_envs' 15 object joint values, before the action),
+element (the task's joint positions in gymnasium-robotics' element), success (Hu's test after the action),
+gymnasium_success (gymnasium-robotics' rule after the action), demonstrator ("script" or "planner"), camera,
+horizon, episode_seed, attempt, first_success_step, success_steps, gymnasium_success_steps, render, versions}.
 Frame t is the observation before action t.
 """
 
@@ -84,7 +90,7 @@ class Kitchen(Source):
         _config(self.options)
 
     def records(self, root: Path, splits: Iterable[str]) -> Iterator[Record]:
-        from slotmim_data.robots.kitchen import KitchenEnv, KitchenExpert, episode_seed, versions
+        from slotmim_data.robots.kitchen import KitchenEnv, demonstrator_name, episode_seed, make_demonstrator, versions
 
         tasks, demos_per_task, max_attempts, seed, render = _config(self.options)
         sim = versions()
@@ -94,42 +100,45 @@ class Kitchen(Source):
                 min_steps = env.spec.success_steps
                 for attempt in range(max_attempts):
                     ep_seed = episode_seed(seed, "demo", spec.name, attempt)
-                    expert = KitchenExpert(spec.name)
                     env.reset(ep_seed)
+                    demonstrator = make_demonstrator(env, ep_seed)
                     steps = []
                     for _ in range(spec.horizon):
-                        state = env.observed_qpos.copy()
-                        action = expert(env)
+                        state, objects = env.observed_qpos.copy(), env.object_state()
+                        action = demonstrator(env)
                         _, solved = env.step(action)
-                        steps.append((state, action, solved, env.element_state()))
-                    flags = np.array([s[2] for s in steps])
+                        steps.append((state, objects, action, solved, env.flags["gymnasium"], env.element_state()))
+                    flags = np.array([s[3] for s in steps])
                     if flags.sum() <= min_steps:
                         continue
                     first = int(np.flatnonzero(flags)[0])
+                    gym_steps = int(sum(s[4] for s in steps))
                     uid = f"kitchen/{spec.name}/{kept:03d}"
-                    for step, (state, action, solved, element) in enumerate(steps):
+                    for step, (state, objects, action, solved, gym, element) in enumerate(steps):
                         yield Record(
                             id=f"{uid}/{step:03d}", source=self.name, source_split="train", source_path=uid,
                             label=spec.name, label_index=task_index, video_uid=uid,
                             frame_time_s=round(step * env.dt, 6), frame_index=step,
                             meta={"task": spec.name, "episode": kept, "step": step, "action": _round(action),
-                                  "state": _round(state), "element": _round(element), "success": bool(solved),
-                                  "camera": spec.camera, "horizon": spec.horizon, "episode_seed": ep_seed,
-                                  "attempt": attempt, "first_success_step": first,
-                                  "success_steps": int(flags.sum()), "width": render.width,
+                                  "state": _round(state), "objects": _round(objects), "element": _round(element),
+                                  "success": bool(solved), "gymnasium_success": bool(gym),
+                                  "demonstrator": demonstrator_name(spec.name), "camera": spec.camera,
+                                  "horizon": spec.horizon, "episode_seed": ep_seed, "attempt": attempt,
+                                  "first_success_step": first, "success_steps": int(flags.sum()),
+                                  "gymnasium_success_steps": gym_steps, "width": render.width,
                                   "height": render.height, "render": render.to_dict(), "versions": sim})
                     kept += 1
                     if kept == demos_per_task:
                         break
             if kept < demos_per_task:
-                raise LayoutError(f"source 'kitchen': the {spec.name} expert succeeded in only {kept} of "
+                raise LayoutError(f"source 'kitchen': the {spec.name} demonstrator succeeded in only {kept} of "
                                   f"{max_attempts} episodes, {demos_per_task} are needed; raise max_attempts in "
                                   "the recipe (docs/kitchen.md lists the expert's success rates)")
 
     def load(self, root: Path, records: list[Record]) -> Iterator[tuple[Record, Any]]:
         from PIL import Image
 
-        from slotmim_data.robots.kitchen import KitchenEnv, KitchenExpert, RenderSettings
+        from slotmim_data.robots.kitchen import KitchenEnv, KitchenExpert, RenderSettings, make_demonstrator
 
         episodes: dict[str, list[Record]] = {}
         for rec in records:
@@ -144,22 +153,38 @@ class Kitchen(Source):
                 if key not in envs:
                     envs[key] = KitchenEnv(meta["task"], meta["camera"], settings)
                 env = envs[key]
-                expert = KitchenExpert(env.task)
+                # A scripted episode is replayed by its script (checked against the recorded actions); a
+                # planned one by its recorded actions (the planner rounds its actions as the catalog does), and
+                # where a shard starts in the middle of an episode, its earlier steps by planning them again
+                # (the planner is deterministic given the episode seed).
+                scripted = meta.get("demonstrator", "script") == "script"
                 env.reset(meta["episode_seed"])
+                expert = KitchenExpert(env.task) if scripted else make_demonstrator(env, meta["episode_seed"])
                 wanted = {r.frame_index: r for r in recs}
                 for step in range(max(wanted) + 1):
-                    action = expert(env)
                     rec = wanted.get(step)
-                    if rec is not None:
-                        if not np.allclose(action, rec.meta["action"], atol=1e-5):
-                            for later in recs:
-                                if later.frame_index >= step:
-                                    yield later, Reject("replay diverged", f"{rec.id}: expert action "
-                                                        f"{np.round(action, 6).tolist()} != recorded "
-                                                        f"{rec.meta['action']}")
-                            break
-                        yield rec, Image.fromarray(env.render())
-                    env.step(action)
+                    if scripted or rec is None:
+                        action = np.asarray(expert(env), dtype=np.float64)
+                    else:
+                        action = np.asarray(rec.meta["action"], dtype=np.float64)
+                    if rec is None:
+                        env.step(action)
+                        continue
+                    why = ""
+                    if not np.allclose(action, rec.meta["action"], atol=1e-5):
+                        why = (f"{rec.id}: demonstrator action {np.round(action, 6).tolist()} != recorded "
+                               f"{rec.meta['action']}")
+                    else:
+                        frame = Image.fromarray(env.render())
+                        _, solved = env.step(action)
+                        if solved != rec.meta["success"]:
+                            why = f"{rec.id}: replayed success {solved} != recorded {rec.meta['success']}"
+                    if why:
+                        for later in recs:
+                            if later.frame_index >= step:
+                                yield later, Reject("replay diverged", why)
+                        break
+                    yield rec, frame
         finally:
             for env in envs.values():
                 env.close()

@@ -1,6 +1,6 @@
 """Franka Kitchen (gymnasium-robotics ``FrankaKitchen-v1``) as hu2023pre uses it: five single-element tasks, Hu's
-cameras added through MuJoCo model editing, a seeded arm start, a scripted IK expert (see :mod:`.env`,
-:mod:`.expert` and docs/kitchen.md).
+cameras added through MuJoCo model editing, Hu's start state and success test, a scripted IK expert and a
+sampling-based MPC demonstrator (see :mod:`.env`, :mod:`.expert`, :mod:`.planner` and docs/kitchen.md).
 
 As a robot suite it exposes ``NAME``, ``TASKS`` (name, camera, horizon in environment steps, action repeat,
 success rule), ``ACTION_DIM``, ``make_env(task, camera=None, render=None)`` and ``make_expert(env)``.
@@ -23,7 +23,8 @@ from .env import (
     get_task,
     versions,
 )
-from .expert import KitchenExpert, make_expert, run_expert
+from .expert import KitchenExpert, run_expert
+from .planner import DEMONSTRATORS, Planner, demonstrator_name, make_demonstrator, make_expert, run_planner
 
 NAME = "kitchen"
 ACTION_DIM = 9  # joint velocities of the 7 arm joints and the 2 fingers
@@ -33,7 +34,7 @@ def make_env(task: str, camera: str | None = None, render: RenderSettings | None
     return KitchenEnv(task, camera, render)
 
 
-__all__ = ["ACTION_DIM", "EXTRA_CAMERAS", "HU_TOLERANCE", "NAME", "REST_QPOS", "SUCCESS_THRESHOLD", "SUCCESS_VARIANT",
-           "HuSuccess", "TASKS", "KitchenEnv", "KitchenError",
-           "KitchenExpert", "KitchenTask", "RenderSettings", "clip_action", "episode_seed", "get_task", "make_env",
-           "make_expert", "run_expert", "versions"]
+__all__ = ["ACTION_DIM", "DEMONSTRATORS", "EXTRA_CAMERAS", "HU_TOLERANCE", "NAME", "REST_QPOS", "SUCCESS_THRESHOLD",
+           "SUCCESS_VARIANT", "TASKS", "HuSuccess", "KitchenEnv", "KitchenError", "KitchenExpert", "KitchenTask",
+           "Planner", "RenderSettings", "clip_action", "demonstrator_name", "episode_seed", "get_task",
+           "make_demonstrator", "make_env", "make_expert", "run_expert", "run_planner", "versions"]

@@ -261,6 +261,7 @@ class KitchenEnv:
             self._camera(camera)  # an unknown camera is a one-line error now, not at the first frame
         self.obs: np.ndarray | None = None
         self.episode = 0  # incremented by every reset (a stateful expert notices new episodes by it)
+        self.seed: int | None = None  # the last episode's seed (a planner's samples are drawn from it)
 
     # -- episodes
     def reset(self, seed: int) -> np.ndarray:
@@ -273,6 +274,7 @@ class KitchenEnv:
         qpos[:ROBOT_DOFS] += ARM_NOISE * (rng.uniform(size=ROBOT_DOFS) - 0.5) * (ranges[:, 1] - ranges[:, 0])
         self.robot.set_state(qpos, np.zeros(self.model.nv))
         self.flags = self._flags()
+        self.seed = int(seed)
         self.episode += 1
         self.obs = self._observe()
         return self.obs

@@ -19,7 +19,6 @@ Motions (the gripper approaches along +y, towards the kitchen, fingers spread al
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,7 +34,12 @@ JOINT_COST = np.array([4.0, 1.0, 4.0, 1.0, 1.0, 1.0, 1.0])
 KNOB_PITCH = -0.3
 KNOB_GRIP_HEIGHT = 0.025
 SLIDE_PUSH = 0.5  # m the fingertips push the sliding door's handle (Hu's goal needs > 0.374)
-KNOB_TURN = 2.1  # rad the hand turns about the knob's axis (the knob lags it: Hu's goal needs < -1.335)
+LDOOR_GRIP = -0.13  # m below the handle site: the lower end of the bar is within reach, its middle is not
+# The microwave's handle is carried along the door's arc with the hand turning the other way (-0.3 rad per rad
+# of door): turning with the door, the handle leaves the arm's reach past 0.45 rad; this way it stays within
+# 2 mm of the IK target to 1.0 rad (the grip 12 cm above the handle site, nearer the shoulder).
+MICRO_OPENED, MICRO_GRIP, MICRO_YAW = -1.2, 0.12, -0.3
+KNOB_TURN = 2.4  # rad the hand turns about the knob's axis (the knob lags it: Hu's goal needs < -1.335)
 SEGMENT, SEGMENT_ROT = 0.03, 0.2  # longest straight piece between two IK waypoints (m, rad)
 ORIENTATION_WEIGHT = 0.3  # metres per radian in the IK error: position first
 
@@ -144,11 +148,11 @@ class KitchenExpert:
             # so the pads close on the bar in front of the knob's base disc.
             grip = np.array([0.0, -0.035, KNOB_GRIP_HEIGHT])
             turns = [at(knob, _rot([0, 1, 0], a) @ grip, _rot([0, 1, 0], a) @ base)
-                     for a in np.linspace(0.2, KNOB_TURN, 10)]
+                     for a in np.linspace(0.3, KNOB_TURN, 6)]
             return [Phase([at(knob, grip + [0, -0.06, 0], base)], OPEN, 25, 0.12),
                     Phase([at(knob, grip, base)], OPEN, 12, 0.04),
                     Phase([at(knob, grip, base)], CLOSED, 2, 0.0),
-                    Phase(turns, CLOSED, 2, 0.08)]
+                    Phase(turns, CLOSED, 2, 0.15)]
         if task == "light_on":
             lever = data.site("light_site").xpos.copy()
             # Pushed near its pivot (the lever turns about z), so a short stroke turns it a long way.
@@ -161,15 +165,16 @@ class KitchenExpert:
                     Phase([at(handle, (-0.07, 0.0, 0))], CLOSED, 8),
                     Phase([at(handle, (x, 0.0, 0)) for x in np.linspace(0.0, SLIDE_PUSH, 6)], CLOSED, 3)]
         if task in ("ldoor_open", "micro_open"):
-            site, joint, opened, grip_height = {"ldoor_open": ("hinge_site1", "left_hinge_cabinet", -1.5, 0.0),
-                                                "micro_open": ("microhandle_site", "microwave", -1.3, 0.06)}[task]
+            # (site, hinge, last angle of the arc, grip height above the site, hand yaw per door angle, waypoints)
+            site, joint, opened, grip_height, yaw, count = {
+                "ldoor_open": ("hinge_site1", "left_hinge_cabinet", -1.5, LDOOR_GRIP, 1.0, 13),
+                "micro_open": ("microhandle_site", "microwave", MICRO_OPENED, MICRO_GRIP, MICRO_YAW, 8)}[task]
             handle = data.site(site).xpos + np.array([0.0, 0.0, grip_height])
             anchor, axis = data.joint(joint).xanchor.copy(), data.joint(joint).xaxis.copy()
             arc = []
-            for angle in np.linspace(0, opened, 14)[1:]:
-                r = _rot(axis, angle)
-                arc.append((anchor + r @ (handle - anchor), r @ FORWARD))
-            return [Phase([at(handle, (0, -0.10, 0))], OPEN, 25, 0.05),
+            for angle in np.linspace(0, opened, count + 1)[1:]:
+                arc.append((anchor + _rot(axis, angle) @ (handle - anchor), _rot(axis, yaw * angle) @ FORWARD))
+            return [Phase([at(handle, (0, -0.10, 0))], OPEN, 25, 0.1 if task == "micro_open" else 0.05),
                     Phase([at(handle, (0, 0.0, 0))], OPEN, 8),
                     Phase([at(handle, (0, 0.0, 0))], CLOSED, 2, 0.0),
                     Phase(arc, CLOSED, 3, 0.05)]
@@ -229,19 +234,6 @@ class KitchenExpert:
 
 def _dls(jac: np.ndarray, err: np.ndarray) -> np.ndarray:
     return jac.T @ np.linalg.solve(jac @ jac.T + DAMPING**2 * np.eye(jac.shape[0]), err)
-
-
-def make_expert(env: KitchenEnv) -> Callable[[np.ndarray], np.ndarray]:
-    """The expert as ``act(obs) -> action`` for the suite interface: it reads ``env``'s simulator and starts a
-    new plan whenever ``env`` was reset since its last call."""
-    state = {"episode": None, "expert": None}
-
-    def act(_obs: np.ndarray, *_ignored) -> np.ndarray:
-        if state["episode"] != env.episode:
-            state["episode"], state["expert"] = env.episode, KitchenExpert(env.task)
-        return state["expert"](env).astype(np.float32)
-
-    return act
 
 
 def run_expert(env: KitchenEnv, seed: int, horizon: int | None = None):
