@@ -8,8 +8,9 @@ based MPC planner) runs on episodes of the "eval" seed stream (the evaluation's;
 catalog's attempts). Success = the flag set on more than 5 of the 50 steps (Hu et al.), with the flag from Hu's
 test (mj_envs' `solved`: every object joint within 0.15 x its range of the goal) and from gymnasium-robotics'
 rule (the element within 0.3 of its goal); `any` = the flag set on some step. Planned episodes cost about a
-second of planning per step, so they get their own (smaller) episode count. Target: >= 90% per task under Hu's
-test. Prints seconds per episode, measured here.
+second of planning per step, so they get their own (smaller) episode count; `--cache` reuses (and stores)
+them in the demo builder's episode cache. Target: >= 90% per task under Hu's test. Prints seconds per episode
+(measured here; a cached episode costs nothing) and the median task-joint position at the last step.
 """
 
 from __future__ import annotations
@@ -24,7 +25,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 def main() -> None:
     import numpy as np
 
-    from slotmim_data.robots.kitchen import DEMONSTRATORS, TASKS, KitchenEnv, episode_seed, make_demonstrator
+    from slotmim_data.robots.kitchen import (
+        DEMONSTRATORS,
+        TASKS,
+        KitchenEnv,
+        default_episode_cache,
+        demonstrate,
+        episode_seed,
+    )
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=50, help="episodes per scripted task")
@@ -32,7 +40,11 @@ def main() -> None:
     parser.add_argument("--tasks", default=",".join(TASKS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--stream", default="eval", choices=["eval", "demo"])
+    parser.add_argument("--cache", action="store_true", help="read/store planned episodes in the demo builder's "
+                        "episode cache ($SLOTMIM_CACHE/kitchen-episodes): with --stream demo this plans the demo "
+                        "catalog's attempts ahead of `builders build kitchen-demos`")
     args = parser.parse_args()
+    cache = default_episode_cache() if args.cache else None
     print(f"{'task':11s} {'demonstrator':12s} {'hu >5':>6s} {'hu any':>6s} {'gym >5':>6s} {'gym any':>7s} "
           f"{'final joint':>11s} {'s/episode':>9s} {'episodes':>8s}", flush=True)
     rates = []
@@ -43,22 +55,17 @@ def main() -> None:
         with KitchenEnv(task) as env:
             t0 = time.perf_counter()
             for i in range(episodes):
-                seed = episode_seed(args.seed, args.stream, task, i)
-                env.reset(seed)
-                act = make_demonstrator(env, seed)
-                flags = np.zeros((TASKS[task].horizon, 2), dtype=bool)
-                for t in range(TASKS[task].horizon):
-                    env.step(act(env))
-                    flags[t] = env.flags["hu"], env.flags["gymnasium"]
-                hu.append(int(flags[:, 0].sum()))
-                gym.append(int(flags[:, 1].sum()))
-                final.append(env.task_joint())
+                episode = demonstrate(env, episode_seed(args.seed, args.stream, task, i), cache=cache)
+                hu.append(int(episode.success.sum()))
+                gym.append(int(episode.gymnasium.sum()))
+                final.append(float(episode.objects[-1][env.hu_success.task_index]))  # before the last action
             elapsed = (time.perf_counter() - t0) / episodes
         hu, gym = np.array(hu), np.array(gym)
         more = TASKS[task].success_steps
         rates.append(100 * np.mean(hu > more))
-        print(f"{task:11s} {kind:12s} {rates[-1]:5.0f}% {100 * np.mean(hu > 0):5.0f}% {100 * np.mean(gym > more):5.0f}% "
-              f"{100 * np.mean(gym > 0):6.0f}% {np.median(final):11.3f} {elapsed:9.1f} {episodes:8d}", flush=True)
+        print(f"{task:11s} {kind:12s} {rates[-1]:5.0f}% {100 * np.mean(hu > 0):5.0f}% "
+              f"{100 * np.mean(gym > more):5.0f}% {100 * np.mean(gym > 0):6.0f}% {np.median(final):11.3f} "
+              f"{elapsed:9.1f} {episodes:8d}", flush=True)
     print(f"{'mean':11s} {'':12s} {np.mean(rates):5.1f}%   (Hu's test, more than 5 steps; seed {args.seed}, "
           f"stream {args.stream})")
 

@@ -54,10 +54,11 @@ PROTOCOL_FIELDS: dict[str, tuple[str, ...]] = {
     "kbar": ("kbar_stage",),
     "knn": ("k", "pool", "temperature"),
     MANIPULATION_KIND: ("suite", "success_rule_setting", "success_rule", "preset", "pool_head", "mlp",
-                        "action_repeat", "frames", "steps", "num_demos", "num_episodes"),
+                        "action_repeat", "frames", "steps", "num_demos", "num_episodes", "input"),
 }
 # The manipulation mean over tasks spans suites, whose own rules, clocks and cameras differ by design.
-MEAN_PROTOCOL_FIELDS = ("success_rule_setting", "preset", "pool_head", "mlp", "steps", "num_demos", "num_episodes")
+MEAN_PROTOCOL_FIELDS = ("success_rule_setting", "preset", "pool_head", "mlp", "steps", "num_demos", "num_episodes",
+                        "input")
 METRIC_LABELS = {"jaccard": "jaccard (void-correct, ours)",
                  "jaccard_void_bug": "jaccard_void_bug (reference formula: void in the union; the paper's)",
                  "instance_jaccard": "instance_jaccard (void-correct, ours)",

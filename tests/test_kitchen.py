@@ -14,7 +14,9 @@ from slotmim_data.robots.kitchen import (
     TASKS,
     KitchenEnv,
     KitchenError,
+    Planner,
     RenderSettings,
+    demonstrate,
     run_expert,
 )
 from slotmim_data.robots.kitchen.env import _euler_xyz_to_quat, kettle_coordinates, rest_qpos
@@ -145,13 +147,49 @@ def test_arm_start_is_seeded_and_only_the_arm_moves():
         assert a.shape == b.shape == (59,)
 
 
-# The expert's rates over 50 episodes are in docs/kitchen.md (benchmarks/bench_kitchen_experts.py); it does not
-# solve ldoor_open (out of the arm's reach), so that task is not asserted here.
-@pytest.mark.parametrize("task", ["knob1_on", "light_on", "sdoor_open", "micro_open"])
-def test_expert_solves_the_task(task):
+# The demonstrators' rates are in docs/kitchen.md (benchmarks/bench_kitchen_experts.py); here one episode per
+# scripted task, under Hu's test (mj_envs' regions).
+@pytest.mark.parametrize("task", ["light_on", "sdoor_open"])
+def test_scripted_expert_solves_the_task_under_hu_rule(task):
     with KitchenEnv(task) as env:
         _, success = run_expert(env, seed=1000)
         assert success.sum() > TASKS[task].success_steps, f"{task}: solved on {success.sum()} steps"
+
+
+def test_planner_is_deterministic_and_its_actions_replay_exactly():
+    """The planner (guided by the script on knob1_on) gives the same actions for the same episode seed, and those
+    actions, as the catalog stores them, replay the very same states (what the demo builder relies on)."""
+    steps = 30  # the script's approach (20-26 steps) and a few planned steps
+    runs = []
+    with KitchenEnv("knob1_on") as env:
+        for _ in range(2):
+            actions = []
+            env.reset(1000)
+            planner = Planner(env, 1000)
+            for _ in range(steps):
+                actions.append(planner(env))
+                env.step(actions[-1])
+            runs.append((np.array(actions), env.data.qpos.copy()))
+        assert not planner.reaching, "the test should reach the planned part"
+        np.testing.assert_array_equal(runs[0][0], runs[1][0])
+        recorded = [[round(float(v), 6) for v in a] for a in runs[0][0]]
+        env.reset(1000)
+        for a in recorded:
+            env.step(np.asarray(a))
+        np.testing.assert_array_equal(env.data.qpos, runs[0][1])
+
+
+def test_planned_episodes_are_cached_by_code(tmp_path, monkeypatch):
+    from slotmim_data.robots.kitchen import planner as planner_module
+
+    with KitchenEnv("ldoor_open") as env:
+        first = demonstrate(env, 7, horizon=3, cache=tmp_path)  # the reach only: no planning, quick
+        files = list(tmp_path.glob("ldoor_open-*-7-3.npz"))
+        assert len(files) == 1 and first.demonstrator == "planner" and first.actions.shape == (3, 9)
+        monkeypatch.setattr(planner_module, "make_demonstrator", lambda *a: pytest.fail("re-planned a cached one"))
+        again = demonstrate(env, 7, horizon=3, cache=tmp_path)
+        np.testing.assert_array_equal(again.actions, first.actions)
+        np.testing.assert_array_equal(again.objects, first.objects)
 
 
 def test_unknown_task_and_camera_are_one_line_errors():

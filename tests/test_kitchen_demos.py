@@ -62,7 +62,8 @@ def test_demos_build_and_read_back(catalog_dir):
         assert row["id"] == f"kitchen/{TASK}/{meta['episode']:03d}/{meta['step']:03d}"
         assert row["width"] == row["height"] == SIZE
         assert len(meta["action"]) == 9 and all(-1 <= a <= 1 for a in meta["action"])
-        assert len(meta["state"]) == 9 and len(meta["element"]) == 2
+        assert len(meta["state"]) == 9 and len(meta["element"]) == 2 and len(meta["objects"]) == 15
+        assert meta["demonstrator"] == "script" and isinstance(meta["gymnasium_success"], bool)
         episodes.setdefault(meta["episode"], {})[meta["step"]] = meta
     assert sorted(episodes) == list(range(DEMOS))
     for steps in episodes.values():
@@ -70,6 +71,7 @@ def test_demos_build_and_read_back(catalog_dir):
         flags = [steps[t]["success"] for t in range(HORIZON)]
         assert sum(flags) > 5, "only demos solved on more than 5 steps are kept"
         assert steps[0]["first_success_step"] == flags.index(True) and steps[0]["success_steps"] == sum(flags)
+        assert steps[0]["gymnasium_success_steps"] == sum(steps[t]["gymnasium_success"] for t in range(HORIZON))
     shards = sorted(str(p) for p in (catalog_dir / "shards").glob("*.tar"))
     samples = list(wds.WebDataset(shards, shardshuffle=False).decode("pil"))
     assert len(samples) == len(table)
@@ -132,6 +134,9 @@ def test_bc_evaluation_and_robot_objectness_on_kitchen(catalog_dir, tmp_path):
         details = json.loads(files[0].read_text())["details"]
         assert [e["step"] for e in details["curve"]] == [20]
         assert details["expert_success"]["more_than_5"] == 100.0  # the demos' expert on the evaluation episodes
+        # gymnasium-robotics' rule is stored beside Hu's, for the expert and every evaluation
+        assert details["expert_success"]["gymnasium:more_than_5"] == 100.0
+        assert {"gymnasium:any", "gymnasium:more_than_5"} <= set(details["curve"][0]["by_rule"])
 
         masks = tmp_path / "robot.json"
         result = CliRunner().invoke(app, ["robot-objectness", "-e", encoder, "--catalog", str(catalog_dir),
@@ -142,3 +147,38 @@ def test_bc_evaluation_and_robot_objectness_on_kitchen(catalog_dir, tmp_path):
     assert {(r["kind"], r["metric"], r["task"]) for r in records} >= {
         ("robot-objectness", "jaccard", "kitchen-demos"), ("robot-objectness", "jaccard", TASK)}
     assert all(0.0 <= r["value"] <= 100.0 for r in records if r["metric"] == "jaccard")
+
+
+def test_state_oracle_on_kitchen(catalog_dir, tmp_path):
+    """`--input state`: BC on the demos' low-dim states (replayed physics-only from the catalog), evaluated in
+    physics-only workers; its results are their own row (encoder "state", input=state)."""
+    from typer.testing import CliRunner
+
+    from evals.cli import app
+    from evals.manipulation.demos import read_demos
+    from evals.manipulation.state import demo_states
+    from evals.results import read_records
+
+    demos = read_demos(catalog_dir)[TASK]
+    states, diverged = demo_states(demos)
+    assert states.shape == (DEMOS * HORIZON, 24) and diverged == 0  # the replays reproduce the catalog's flags
+    table = pq.read_table(catalog_dir / "catalog.parquet").to_pylist()
+    first = next(json.loads(r["meta"]) for r in table if json.loads(r["meta"])["step"] == 3)
+    row = int(next(i for i, (e, t) in enumerate(zip(demos.episodes, demos.steps)) if e == first["episode"]
+                   and t == 3))
+    assert abs(states[row][:9] - first["state"]).max() < 1e-5 and abs(states[row][9:] - first["objects"]).max() < 1e-5
+
+    out = tmp_path / "runs"
+    result = CliRunner().invoke(app, [
+        "manipulation", "--preset", "cpu-smoke", "--suite", "kitchen", "--catalog", str(catalog_dir), "--input",
+        "state", "--tasks", TASK, "--demos-per-task", str(DEMOS), "--steps", "300", "--eval-every", "150",
+        "--eval-episodes", "2", "--workers", "1", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "state oracle: mean success over 1 task(s) of kitchen" in result.output
+    files = sorted((out / "state").rglob("seed*.json"))
+    assert [f.parent.name for f in files] == [TASK]
+    best = next(r for r in read_records(files[0]) if r["metric"] == "success_rate")
+    assert best["encoder"] == "state" and best["method"] == "state-oracle" and best["input"] == "state"
+    assert 0.0 <= best["value"] <= 100.0
+    curve = json.loads(files[0].read_text())["details"]["curve"]
+    assert [e["step"] for e in curve] == [150, 300] and "gymnasium:more_than_5" in curve[0]["by_rule"]

@@ -17,6 +17,7 @@ Recipe options (see `builders/recipes/kitchen-demos.toml`)::
     tasks = [{name = "micro_open"}, ...]    # camera and horizon default to Hu's (left_cap2/right_cap2, 50)
     demos_per_task = 25, max_attempts = 100, width = 224, height = 224
     shadows = false, reflections = false, multisamples = 0
+    episode_cache = true    # planned episodes cached under $SLOTMIM_CACHE/kitchen-episodes (~/.cache/slotmim)
 
 A record per frame: id `kitchen/<task>/<episode>/<step>`, `label` = task, `video_uid` = the episode, and `meta` =
 {task, episode, step, action (9 joint velocities, clipped), state (the 9 arm and finger joint positions the
@@ -90,9 +91,19 @@ class Kitchen(Source):
         _config(self.options)
 
     def records(self, root: Path, splits: Iterable[str]) -> Iterator[Record]:
-        from slotmim_data.robots.kitchen import KitchenEnv, demonstrator_name, episode_seed, make_demonstrator, versions
+        from slotmim_data.robots.kitchen import (
+            KitchenEnv,
+            default_episode_cache,
+            demonstrate,
+            demonstrator_name,
+            episode_seed,
+            versions,
+        )
 
         tasks, demos_per_task, max_attempts, seed, render = _config(self.options)
+        # Planned episodes (about a second of planning a step) are cached physics-only, keyed by the code that
+        # planned them: a rebuild, or a build after the benchmark, plans nothing twice.
+        cache = default_episode_cache() if self.options.get("episode_cache", True) else None
         sim = versions()
         for task_index, spec in enumerate(tasks):
             kept = 0
@@ -100,15 +111,10 @@ class Kitchen(Source):
                 min_steps = env.spec.success_steps
                 for attempt in range(max_attempts):
                     ep_seed = episode_seed(seed, "demo", spec.name, attempt)
-                    env.reset(ep_seed)
-                    demonstrator = make_demonstrator(env, ep_seed)
-                    steps = []
-                    for _ in range(spec.horizon):
-                        state, objects = env.observed_qpos.copy(), env.object_state()
-                        action = demonstrator(env)
-                        _, solved = env.step(action)
-                        steps.append((state, objects, action, solved, env.flags["gymnasium"], env.element_state()))
-                    flags = np.array([s[3] for s in steps])
+                    episode = demonstrate(env, ep_seed, spec.horizon, cache)
+                    steps = list(zip(episode.states, episode.objects, episode.actions, episode.success,
+                                     episode.gymnasium, episode.elements))
+                    flags = np.asarray(episode.success)
                     if flags.sum() <= min_steps:
                         continue
                     first = int(np.flatnonzero(flags)[0])

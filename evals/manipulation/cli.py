@@ -66,6 +66,9 @@ def manipulation_command(
                                             "nn.MultiheadAttention)"),
     mlp: Optional[str] = typer.Option(None, help="hu (LayerNorm, tanh, orthogonal init) | plain"),
     img_size: Optional[int] = typer.Option(None, min=16, help="encoder input size (frames are resized to it)"),
+    input: Optional[str] = typer.Option(None, "--input", help="frames (an encoder's tokens) | state (the "
+                                        "state-based oracle: the same BC on the simulator's low-dim state, no "
+                                        "encoder) [default: the preset's, frames]"),
     workers: int = typer.Option(0, min=0, help="rollout worker processes [0: one per core]"),
     envs_per_worker: int = typer.Option(0, min=0, help="environments per worker [0: enough for one wave]"),
     demo_seed: int = typer.Option(0, help="seed of the demo catalog when it has to be built"),
@@ -92,7 +95,7 @@ def manipulation_command(
     config = load_preset(preset)
     overrides = dict(suite=suite, demos_per_task=demos_per_task, steps=steps, batch_size=batch_size, lr=lr,
                      eval_every=eval_every, eval_episodes=eval_episodes, seeds=split_list(seeds, int),
-                     success_rule=success_rule, img_size=img_size, pool_head=pool_head, mlp=mlp)
+                     success_rule=success_rule, img_size=img_size, pool_head=pool_head, mlp=mlp, input=input)
     for key, value in overrides.items():
         if value is not None:
             setattr(config, key, value)
@@ -101,7 +104,7 @@ def manipulation_command(
     except ValueError as exc:
         raise EvalInputError(str(exc)) from None
     encoder = encoder or config.encoder
-    if not encoder:
+    if not encoder and config.input == "frames":
         raise EvalInputError(f"preset {config.preset!r} names no encoder; pass --encoder SPEC")
     suites = selected_suites(config.suite)
     if tasks is not None:
@@ -114,9 +117,21 @@ def manipulation_command(
     demo_sets = load_suite_demos(suites, config.tasks, config.demos_per_task, catalogs=catalog,
                                  catalog_names=config.demos_catalogs, recipes=config.demos_recipes, build=build_demos,
                                  seed=demo_seed, workers=workers, strict=tasks is not None)
+    out = out or default_results_dir() / "manipulation"
+    if config.input == "state":
+        from evals.manipulation.state import ENCODER, evaluate_state_oracle, summary_lines
+
+        summary = evaluate_state_oracle(demo_sets, config, out, workers=workers, envs_per_worker=envs_per_worker,
+                                        device=device)
+        summary_path = out / ENCODER / "summary.json"
+        summary_path.parent.mkdir(parents=True, exist_ok=True)
+        summary_path.write_text(json.dumps({"schema": "slotmim-eval/manipulation-summary/v1", "encoder": ENCODER,
+                                            "preset": config.preset, **summary}, indent=1) + "\n")
+        for line in summary_lines(summary, out / ENCODER):
+            typer.echo(line)
+        return
     enc = load_encoder(encoder, config.img_size, device, threads or config.threads or None)
     method, pretrain_dataset = labels(enc, method, pretrain_dataset)
-    out = out or default_results_dir() / "manipulation"
     encoder_slug = slug(encoder)
     from evals.manipulation.rollout import RolloutError
 

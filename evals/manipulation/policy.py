@@ -162,6 +162,45 @@ def orthogonal_init(module: nn.Module) -> None:
             nn.init.zeros_(module.bias)
 
 
+def action_mlp(in_dim: int, action_dim: int, hidden: Sequence[int], mlp: str) -> nn.Sequential:
+    """hu2023pre's ``Actor`` (``hu``: LayerNorm -> hidden ReLU layers -> action, tanh, orthogonal init) or the
+    ``plain`` MLP (no LayerNorm, no tanh, default init)."""
+    if mlp not in MLPS:
+        raise ValueError(f"mlp {mlp!r}: expected one of {', '.join(MLPS)}")
+    layers: list[nn.Module] = [nn.LayerNorm(in_dim)] if mlp == "hu" else []
+    width = in_dim
+    for size in hidden:
+        layers += [nn.Linear(width, size), nn.ReLU()]
+        width = size
+    layers.append(nn.Linear(width, action_dim))
+    if mlp == "hu":
+        layers.append(nn.Tanh())
+    out = nn.Sequential(*layers)
+    if mlp == "hu":
+        out.apply(orthogonal_init)
+    return out
+
+
+class StatePolicy(nn.Module):
+    """The state-based oracle: low-dimensional simulator states B x D (standardised by the demos' mean and
+    standard deviation, kept as buffers) -> the same action MLP as :class:`AttentivePolicy`, no pooling."""
+
+    def __init__(self, mean: torch.Tensor, std: torch.Tensor, action_dim: int,
+                 hidden: Sequence[int] = (512, 256, 128), mlp: str = "hu"):
+        super().__init__()
+        self.register_buffer("mean", mean.float().clone())
+        self.register_buffer("std", std.float().clamp_min(1e-6).clone())
+        self.mlp = action_mlp(mean.numel(), action_dim, hidden, mlp)
+        self.state_dim, self.action_dim, self.hidden, self.mlp_kind = mean.numel(), action_dim, tuple(hidden), mlp
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        return self.mlp((states.float() - self.mean) / self.std)
+
+    def act(self, states: torch.Tensor) -> torch.Tensor:
+        """Actions as executed: clipped to the action space."""
+        return self.forward(states).clamp(-1.0, 1.0)
+
+
 class AttentivePolicy(nn.Module):
     """tokens B x T x D (frozen encoder output) -> actions B x action_dim."""
 
@@ -173,17 +212,7 @@ class AttentivePolicy(nn.Module):
         if mlp not in MLPS:
             raise ValueError(f"mlp {mlp!r}: expected one of {', '.join(MLPS)}")
         self.pool = MAPPooling(embed_dim, num_heads) if pool_head == "map" else AttentivePooling(embed_dim, num_heads)
-        layers: list[nn.Module] = [nn.LayerNorm(embed_dim)] if mlp == "hu" else []
-        width = embed_dim
-        for size in hidden:
-            layers += [nn.Linear(width, size), nn.ReLU()]
-            width = size
-        layers.append(nn.Linear(width, action_dim))
-        if mlp == "hu":
-            layers.append(nn.Tanh())
-        self.mlp = nn.Sequential(*layers)
-        if mlp == "hu":
-            self.mlp.apply(orthogonal_init)
+        self.mlp = action_mlp(embed_dim, action_dim, hidden, mlp)
         self.embed_dim, self.action_dim, self.num_heads, self.hidden = embed_dim, action_dim, num_heads, tuple(hidden)
         self.pool_head, self.mlp_kind = pool_head, mlp
 

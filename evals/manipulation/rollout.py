@@ -45,7 +45,7 @@ from evals.manipulation.frames import FrameCodec
 from slotmim_data.robots import TaskSpec, episode_seed
 from slotmim_data.robots.rendering import RenderSettings
 
-ActFn = Callable[[np.ndarray], np.ndarray]  # frames B x S x S x 3 uint8 -> actions B x A
+ActFn = Callable[[np.ndarray], np.ndarray]  # frames B x S x S x 3 uint8 (or states B x D) -> actions B x A
 
 
 @dataclass(frozen=True)
@@ -115,7 +115,8 @@ def default_workers() -> int:
 
 # ------------------------------------------------------------------------------------------ workers
 
-def _worker(conn, spec: dict, render: dict, codec: tuple[int, int], img_size: int, num_envs: int) -> None:
+def _worker(conn, spec: dict, render: dict, codec: tuple[int, int], img_size: int, num_envs: int,
+            inputs: str = "frames") -> None:
     # One llvmpipe thread per worker: the parallelism comes from the processes.
     os.environ.setdefault("LP_NUM_THREADS", "1")
     from slotmim_data.robots import TaskSpec, get_suite, policy_step, run_policy_episode, variant_flags
@@ -128,11 +129,15 @@ def _worker(conn, spec: dict, render: dict, codec: tuple[int, int], img_size: in
         suite = get_suite(task.suite)
         settings = RenderSettings.from_dict(render)
         frame_codec = FrameCodec(*codec)
-        envs = [suite.make_env(task.name, task.camera, settings) for _ in range(num_envs)]
+        # A state-based policy needs no frames: its environments are physics only.
+        camera = task.camera if inputs == "frames" else None
+        envs = [suite.make_env(task.name, camera, settings) for _ in range(num_envs)]
         conn.send(("ready", os.getpid()))
         active = envs
 
         def frames() -> np.ndarray:
+            if inputs == "state":
+                return np.stack([env.policy_state() for env in active])
             return np.stack([frame_codec.roundtrip(env.render(), img_size) for env in active])
 
         while True:
@@ -183,8 +188,10 @@ class RolloutPool:
     """Worker processes stepping environments of one task; see the module docstring."""
 
     def __init__(self, spec: TaskSpec, render: RenderSettings, codec: FrameCodec, img_size: int,
-                 workers: int = 0, envs_per_worker: int = 1):
-        self.spec, self.render, self.codec, self.img_size = spec, render, codec, img_size
+                 workers: int = 0, envs_per_worker: int = 1, inputs: str = "frames"):
+        if inputs not in ("frames", "state"):
+            raise ValueError(f"inputs {inputs!r}: expected frames or state")
+        self.spec, self.render, self.codec, self.img_size, self.inputs = spec, render, codec, img_size, inputs
         self.task, self.camera = spec.name, spec.camera
         self.num_workers = workers or default_workers()
         self.envs_per_worker = max(1, envs_per_worker)
@@ -196,7 +203,7 @@ class RolloutPool:
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker, daemon=True,
                                args=(child, spec.to_dict(), render.to_dict(), (codec.max_side, codec.quality),
-                                     img_size, self.envs_per_worker))
+                                     img_size, self.envs_per_worker, inputs))
             proc.start()
             child.close()
             self._procs.append(proc)
@@ -256,7 +263,7 @@ class RolloutPool:
 
     def run(self, act: ActFn, seeds: list[int]) -> np.ndarray:
         """Success flags (episodes x policy steps, bool) of one episode per seed; ``act`` maps the frames of
-        all running episodes to their actions."""
+        all running episodes (their ``policy_state()`` vectors with ``inputs="state"``) to their actions."""
         spec = self.spec
         steps = spec.policy_steps
         flags = np.zeros((len(seeds), steps), dtype=bool)

@@ -74,6 +74,7 @@ class ManipulationConfig:
     demos_recipes: dict[str, str] = field(default_factory=lambda: dict(DEFAULT_CATALOGS))  # suite -> recipe
     amp: bool = True  # bfloat16 autocast of the encoder on CUDA (demo tokens and rollouts alike)
     threads: int = 0  # torch intra-op threads of the main process (0: torch's default; --threads overrides)
+    input: str = "frames"  # frames (an encoder's tokens) or state (the state-based oracle, evals.manipulation.state)
 
     def validate(self) -> None:
         from slotmim_data.robots import SUITES
@@ -89,6 +90,8 @@ class ManipulationConfig:
             unknown = sorted(set(getattr(self, name)) - set(SUITES))
             if unknown:
                 raise ValueError(f"{name}: unknown suite {unknown[0]!r}; expected keys among {', '.join(SUITES)}")
+        if self.input not in ("frames", "state"):
+            raise ValueError(f"input {self.input!r}: expected frames (an encoder's tokens) or state (the oracle)")
         if self.threads < 0:
             raise ValueError(f"threads must be 0 (torch's default) or positive, got {self.threads}")
         for name in ("demos_per_task", "steps", "batch_size", "eval_every", "eval_episodes", "img_size"):

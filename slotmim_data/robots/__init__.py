@@ -30,6 +30,8 @@ step) and:
 * ``role_mask() -> H x W uint8``: 1 where the manipulated object is visible, 2 the target, 0 elsewhere (the
   same pixels as ``render()``);
 * ``close()``; environments are context managers;
+* ``policy_state() -> float32 vector``: the low-dimensional state (proprioception + object state) a
+  state-based policy sees, before the next action (``slotmim-eval manipulation --input state``);
 * optionally ``variant_flags() -> {name: bool}``: the flags of named other success rules after the last step
   (Kitchen: "gymnasium", gymnasium-robotics' rule beside Hu's); rollouts store their rates beside the default.
 

@@ -24,7 +24,17 @@ from .env import (
     versions,
 )
 from .expert import KitchenExpert, run_expert
-from .planner import DEMONSTRATORS, Planner, demonstrator_name, make_demonstrator, make_expert, run_planner
+from .planner import (
+    DEMONSTRATORS,
+    Episode,
+    Planner,
+    default_episode_cache,
+    demonstrate,
+    demonstrator_name,
+    make_demonstrator,
+    make_expert,
+    run_planner,
+)
 
 NAME = "kitchen"
 ACTION_DIM = 9  # joint velocities of the 7 arm joints and the 2 fingers
@@ -36,5 +46,6 @@ def make_env(task: str, camera: str | None = None, render: RenderSettings | None
 
 __all__ = ["ACTION_DIM", "DEMONSTRATORS", "EXTRA_CAMERAS", "HU_TOLERANCE", "NAME", "REST_QPOS", "SUCCESS_THRESHOLD",
            "SUCCESS_VARIANT", "TASKS", "HuSuccess", "KitchenEnv", "KitchenError", "KitchenExpert", "KitchenTask",
-           "Planner", "RenderSettings", "clip_action", "demonstrator_name", "episode_seed", "get_task",
+           "Episode", "Planner", "RenderSettings", "clip_action", "default_episode_cache", "demonstrate",
+           "demonstrator_name", "episode_seed", "get_task",
            "make_demonstrator", "make_env", "make_expert", "run_expert", "run_planner", "versions"]

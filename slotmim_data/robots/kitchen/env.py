@@ -316,6 +316,11 @@ class KitchenEnv:
     def element_state(self) -> np.ndarray:
         return self.data.qpos[self.qpos_index].copy()
 
+    def policy_state(self) -> np.ndarray:
+        """The low-dimensional state a state-based policy sees: the 9 observed (noisy) arm and finger joint
+        positions and mj_envs' 15 object joint values (``hand_jnt``, ``objs_jnt``)."""
+        return np.concatenate([self.observed_qpos, self.object_state()]).astype(np.float32)
+
     def object_state(self) -> np.ndarray:
         """The 15 object joint values mj_envs observes (``objs_jnt``): appliances and the kettle's six."""
         return self.hu_success.joints(self.data.qpos)

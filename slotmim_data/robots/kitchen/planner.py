@@ -25,12 +25,18 @@ episode is replayed from those actions, never by planning again.
 
 from __future__ import annotations
 
+import ast
 import copy
+import hashlib
+import json
+import os
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from .env import ROBOT_DOFS, KitchenEnv
+from .env import ROBOT_DOFS, KitchenEnv, versions
 from .expert import FORWARD, MICRO_GRIP, OPEN, KitchenExpert, solve_ik
 
 ARM = 7
@@ -41,7 +47,7 @@ GOAL_WEIGHT = 4.0
 HU_FRACTION = 0.15  # mj_envs' tolerance (x range): the other objects are kept well inside it
 # Tasks whose planner is guided by the scripted expert (its continuation the first candidate): the script gets
 # the part there and stalls short of Hu's region; ldoor_open's script does not, so it is planned from scratch.
-GUIDED = {"knob1_on": True, "micro_open": True, "ldoor_open": False}
+GUIDED = {"knob1_on": True, "micro_open": False, "ldoor_open": False}
 GUIDED_SIGMA = 0.25
 GUIDED_SAMPLES = 12
 GUIDE_NEAR = 0.06  # m: the guided planner starts planning when the hand is this close to the interaction point
@@ -56,7 +62,7 @@ SIGMA = 0.6  # initial spread of the arm's actions (action units, [-1, 1])
 # whose origin is on the hinge axis). Past the switch the handle is out of the arm's reach, the back face is not.
 DOORS = {
     "ldoor_open": ("hingeleftdoor", -0.55, (0.0, 0.0, -0.13), (0.33, 0.06, -0.13)),
-    "micro_open": ("microdoorroot", -np.inf, (0.0, 0.0, MICRO_GRIP), (0.42, 0.05, 0.0)),  # never: pulled all the way
+    "micro_open": ("microdoorroot", -0.5, (0.0, 0.0, MICRO_GRIP), (0.42, 0.05, 0.0)),
 }
 EFFORT = 0.002
 OTHERS = 5.0  # weight of the other object joints' approach to the edge of their tolerance
@@ -247,7 +253,7 @@ def run_planner(env: KitchenEnv, seed: int, horizon: int | None = None, **kwargs
 
 # The demonstrator of each task (docs/kitchen.md): the scripted IK expert where it reaches Hu's region within the
 # horizon, the planner where it does not.
-DEMONSTRATORS = {"knob1_on": "script", "light_on": "script", "sdoor_open": "script", "ldoor_open": "planner",
+DEMONSTRATORS = {"knob1_on": "planner", "light_on": "script", "sdoor_open": "script", "ldoor_open": "planner",
                  "micro_open": "planner"}
 
 
@@ -275,3 +281,76 @@ def make_expert(env: KitchenEnv) -> Callable[[np.ndarray], np.ndarray]:
         return np.asarray(state["expert"](env), dtype=np.float32)
 
     return act
+
+
+# ------------------------------------------------------------------------------------------ episodes, cached
+
+@dataclass
+class Episode:
+    """One demonstrator episode, physics only: per step the state before the action, the action, the flags
+    after it."""
+
+    seed: int
+    demonstrator: str
+    actions: np.ndarray  # steps x 9, as executed
+    success: np.ndarray  # steps, Hu's test
+    gymnasium: np.ndarray  # steps, gymnasium-robotics' rule
+    states: np.ndarray  # steps x 9, the observed arm and finger joints before the action
+    objects: np.ndarray  # steps x 15, mj_envs' object joints before the action
+    elements: np.ndarray  # steps x k, gymnasium-robotics' element joints after the action
+
+
+def _code(path: Path) -> str:
+    """The code of a module without its comments and docstrings (an edit of the prose keeps the cache)."""
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(body, list) and body and isinstance(body[0], ast.Expr) and \
+                isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree)
+
+
+def code_digest() -> str:
+    """Digest of the code an episode depends on (environment, script, planner: their code, not their prose) and
+    the simulator versions: a cached episode is reused only by the code that produced it."""
+    digest = hashlib.blake2b(digest_size=8)
+    for name in ("env.py", "expert.py", "planner.py"):
+        digest.update(_code(Path(__file__).parent / name).encode())
+    digest.update(json.dumps(versions(), sort_keys=True).encode())
+    return digest.hexdigest()
+
+
+def default_episode_cache() -> Path:
+    return Path(os.environ.get("SLOTMIM_CACHE", Path.home() / ".cache" / "slotmim")) / "kitchen-episodes"
+
+
+def demonstrate(env: KitchenEnv, seed: int, horizon: int | None = None, cache: Path | None = None) -> Episode:
+    """``env``'s task demonstrated from ``env.reset(seed)`` for ``horizon`` steps; with ``cache`` (a folder), a
+    planned episode is read from there when this code already produced it, and stored there otherwise (planning
+    costs about a second a step; a script's episode is cheaper to run again than to read, so it is not cached)."""
+    horizon = horizon or env.spec.horizon
+    name = DEMONSTRATORS[env.task]
+    path = None
+    if cache is not None and name == "planner":
+        path = Path(cache) / f"{env.task}-{code_digest()}-{int(seed)}-{horizon}.npz"
+        if path.is_file():
+            with np.load(path, allow_pickle=False) as z:
+                return Episode(int(seed), name, **{k: z[k] for k in z.files})
+    env.reset(seed)
+    act = make_demonstrator(env, seed)
+    rows = []
+    for _ in range(horizon):
+        state, objects = env.observed_qpos.copy(), env.object_state()
+        action = np.asarray(act(env), dtype=np.float64)
+        env.step(action)
+        rows.append((action, env.flags["hu"], env.flags["gymnasium"], state, objects, env.element_state()))
+    columns = [np.stack([r[i] for r in rows]) for i in range(6)]
+    episode = Episode(int(seed), name, *columns)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+        np.savez(tmp, **{k: getattr(episode, k) for k in ("actions", "success", "gymnasium", "states", "objects",
+                                                          "elements")})
+        os.replace(tmp, path)  # whole or not at all: a later run never reads a half-written episode
+    return episode

@@ -93,6 +93,11 @@ class MetaWorldEnv:
         self.obs, _, _, _, info = self.env.step(clip_action(action))
         return self.obs, bool(info["success"])
 
+    def policy_state(self) -> np.ndarray:
+        """The low-dimensional state a state-based policy sees: Meta-World's 39-d observation (hand, gripper,
+        objects, the previous frame's, the goal)."""
+        return np.asarray(self.obs, dtype=np.float32)
+
     # -- pixels
     def _camera(self) -> Camera:
         if self.view is None:
