@@ -35,10 +35,12 @@ KNOB_PITCH = -0.3
 KNOB_GRIP_HEIGHT = 0.025
 SLIDE_PUSH = 0.5  # m the fingertips push the sliding door's handle (Hu's goal needs > 0.374)
 LDOOR_GRIP = -0.13  # m below the handle site: the lower end of the bar is within reach, its middle is not
-# The microwave's handle is carried along the door's arc with the hand turning the other way (-0.3 rad per rad
-# of door): turning with the door, the handle leaves the arm's reach past 0.45 rad; this way it stays within
-# 2 mm of the IK target to 1.0 rad (the grip 12 cm above the handle site, nearer the shoulder).
-MICRO_OPENED, MICRO_GRIP, MICRO_YAW = -1.2, 0.12, -0.3
+# The microwave's handle is carried along the door's arc with the hand turning the other way (-0.6 rad per rad
+# of door): turning with the door, the handle leaves the arm's reach past 0.45 rad; this way (the grip 12 cm
+# above the handle site, nearer the shoulder, held by the fingertips) it stays within 3 mm of the IK target to
+# 1.2 rad.
+MICRO_OPENED, MICRO_GRIP, MICRO_YAW = -1.2, 0.12, -0.6
+MICRO_BACK = 0.035  # m: along the arc the fingertips, not the palm, hold the bar (3.5 cm more reach)
 KNOB_TURN = 2.4  # rad the hand turns about the knob's axis (the knob lags it: Hu's goal needs < -1.335)
 SEGMENT, SEGMENT_ROT = 0.03, 0.2  # longest straight piece between two IK waypoints (m, rad)
 ORIENTATION_WEIGHT = 0.3  # metres per radian in the IK error: position first
@@ -172,8 +174,10 @@ class KitchenExpert:
             handle = data.site(site).xpos + np.array([0.0, 0.0, grip_height])
             anchor, axis = data.joint(joint).xanchor.copy(), data.joint(joint).xaxis.copy()
             arc = []
+            back = MICRO_BACK if task == "micro_open" else 0.0
             for angle in np.linspace(0, opened, count + 1)[1:]:
-                arc.append((anchor + _rot(axis, angle) @ (handle - anchor), _rot(axis, yaw * angle) @ FORWARD))
+                rot = _rot(axis, yaw * angle) @ FORWARD
+                arc.append((anchor + _rot(axis, angle) @ (handle - anchor) - back * rot[:, 2], rot))
             return [Phase([at(handle, (0, -0.10, 0))], OPEN, 25, 0.1 if task == "micro_open" else 0.05),
                     Phase([at(handle, (0, 0.0, 0))], OPEN, 8),
                     Phase([at(handle, (0, 0.0, 0))], CLOSED, 2, 0.0),

@@ -47,7 +47,7 @@ GOAL_WEIGHT = 4.0
 HU_FRACTION = 0.15  # mj_envs' tolerance (x range): the other objects are kept well inside it
 # Tasks whose planner is guided by the scripted expert (its continuation the first candidate): the script gets
 # the part there and stalls short of Hu's region; ldoor_open's script does not, so it is planned from scratch.
-GUIDED = {"knob1_on": True, "micro_open": False, "ldoor_open": False}
+GUIDED = {"knob1_on": True, "micro_open": True, "ldoor_open": False}
 GUIDED_SIGMA = 0.25
 GUIDED_SAMPLES = 12
 GUIDE_NEAR = 0.06  # m: the guided planner starts planning when the hand is this close to the interaction point
@@ -62,7 +62,7 @@ SIGMA = 0.6  # initial spread of the arm's actions (action units, [-1, 1])
 # whose origin is on the hinge axis). Past the switch the handle is out of the arm's reach, the back face is not.
 DOORS = {
     "ldoor_open": ("hingeleftdoor", -0.55, (0.0, 0.0, -0.13), (0.33, 0.06, -0.13)),
-    "micro_open": ("microdoorroot", -0.5, (0.0, 0.0, MICRO_GRIP), (0.42, 0.05, 0.0)),
+    "micro_open": ("microdoorroot", -np.inf, (0.0, 0.0, MICRO_GRIP), (0.42, 0.05, 0.0)),  # never: pulled all the way
 }
 EFFORT = 0.002
 OTHERS = 5.0  # weight of the other object joints' approach to the edge of their tolerance
