@@ -129,7 +129,8 @@ def test_presets_load_and_reject_unknown_keys(tmp_path):
     assert (paper.suite, paper.success_rule, paper.pool_head, paper.mlp) == ("all", "hu", "map", "hu")
     assert set(paper.demos_catalogs) == {"metaworld", "kitchen"}
     smoke = load_preset("cpu-smoke")
-    assert smoke.tasks == {"metaworld": ["button-press-topdown-v3"], "kitchen": ["light_on"]} and smoke.tasks_per_suite == 1
+    assert smoke.tasks == {"metaworld": ["button-press-topdown-v3"], "kitchen": ["light_on"]}
+    assert smoke.tasks_per_suite == 1
     assert smoke.encoder == ENCODER and smoke.lr == paper.lr
     bad = tmp_path / "bad.toml"
     bad.write_text('stepz = 3\n')
