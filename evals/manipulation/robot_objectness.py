@@ -50,6 +50,9 @@ def render_role_masks(demos: DemoSet, rows: list[int]) -> dict[int, np.ndarray]:
         by_episode[int(demos.episodes[row])][int(demos.steps[row])] = row
     masks = {}
     suite = get_suite(demos.suite)
+    # A planned demo is replayed from its recorded actions (planning it again would give the same ones, slowly).
+    recorded = getattr(suite, "replay_from_actions", lambda _task: False)(demos.task)
+    all_rows = {(int(e), int(t)): i for i, (e, t) in enumerate(zip(demos.episodes, demos.steps))}
     with suite.make_env(demos.task, demos.camera, demos.render) as env:
         for episode in sorted(by_episode):
             wanted = by_episode[episode]
@@ -57,7 +60,7 @@ def render_role_masks(demos: DemoSet, rows: list[int]) -> dict[int, np.ndarray]:
             obs = env.reset(demos.episode_seeds[episode])
             left = demos.horizon
             for step in range(max(wanted) + 1):
-                action = expert(obs)
+                action = demos.actions[all_rows[episode, step]] if recorded else expert(obs)
                 row = wanted.get(step)
                 if row is not None:
                     if not np.allclose(action, demos.actions[row], atol=1e-5):

@@ -51,6 +51,9 @@ step's last environment step), ``camera``, ``horizon`` (environment steps), ``ac
 with ``make_env(task, camera, RenderSettings.from_dict(render))`` and ``make_expert``, so those must
 reproduce the stored frames.
 
+A suite may also expose ``replay_from_actions(task) -> bool``: True where a demo is replayed from its recorded
+actions instead of by its expert (Kitchen's planned tasks).
+
 **Registering a suite**: add a sub-package exposing the attributes above and its name to :data:`SUITES`.
 """
 

@@ -44,8 +44,14 @@ def make_env(task: str, camera: str | None = None, render: RenderSettings | None
     return KitchenEnv(task, camera, render)
 
 
+def replay_from_actions(task: str) -> bool:
+    """Whether a demo of ``task`` is replayed from its recorded actions (a planned one: the planner would give
+    the same actions, at about a second of CPU a step) rather than by running its demonstrator again."""
+    return DEMONSTRATORS[task] == "planner"
+
+
 __all__ = ["ACTION_DIM", "DEMONSTRATORS", "EXTRA_CAMERAS", "HU_TOLERANCE", "NAME", "REST_QPOS", "SUCCESS_THRESHOLD",
            "SUCCESS_VARIANT", "TASKS", "HuSuccess", "KitchenEnv", "KitchenError", "KitchenExpert", "KitchenTask",
            "Episode", "Planner", "RenderSettings", "clip_action", "default_episode_cache", "demonstrate",
-           "demonstrator_name", "episode_seed", "get_task",
-           "make_demonstrator", "make_env", "make_expert", "run_expert", "run_planner", "versions"]
+           "demonstrator_name", "episode_seed", "get_task", "make_demonstrator", "make_env", "make_expert",
+           "replay_from_actions", "run_expert", "run_planner", "versions"]
