@@ -1,8 +1,6 @@
 """A sampling-based model-predictive demonstrator for the Franka Kitchen tasks (physics only, no rendering).
 
-The hand first travels to a pose 5 cm in front of the task's interaction point (inverse kinematics once, then
-straight joint-space motion at full speed, fingers open: no planning while nothing can be touched). From then on,
-at every policy step the planner copies the simulator's true state into scratch ``MjData`` and scores sampled
+At every policy step the planner copies the simulator's true state into scratch ``MjData`` and scores sampled
 action sequences by simulating them (the cross-entropy method over a short horizon, the mean warm-started from
 the last plan shifted by one step); the first action of the best sequence is sent to the real environment, and the
 next step plans again from the state that resulted. Simulated steps apply an action exactly as the environment
@@ -10,17 +8,23 @@ does (``FrankaRobot.step``: velocity x 2, integrated from the joint positions ov
 40 physics steps), except that they start from the true joint positions where the environment starts from its
 noisy observation of them; re-planning every step absorbs the difference.
 
+Nothing is planned while the hand travels to the task. Unguided (``ldoor_open``), the hand goes to a pose 5 cm in
+front of the interaction point (inverse kinematics once, then straight joint-space motion at full speed, fingers
+open). Guided (:data:`GUIDED`: ``knob1_on``, ``micro_open``), the scripted expert does the approach, and while
+planning its own continuation over the horizon (simulated closed-loop on the scratch state) is one candidate and
+the centre of the samples: the planner keeps what the script does well and speeds it up where it stalls.
+
 The score of a simulated state is mj_envs' own dense reward made a cost (``kitchen_multitask_v2.py``: the goal
-error of the task joint, and the distance from the end effector to the task's interaction site) plus a
-penalty for moving any other object joint towards the edge of its tolerance (Hu's all-joints clause), and a
-small effort term. For the two hinged doors (``ldoor_open``, ``micro_open``) the interaction point moves: the
-handle while the door is nearly closed; once the door is open past a switch angle (:data:`DOORS`), a point
-behind the door near its free edge (the handle is out of the arm's reach there, the back face is not), so the
-arm pushes the door on from behind.
+error of the task joint, and the distance from the end effector to the task's interaction point) plus a penalty
+for moving any other object joint past half its tolerance (Hu's all-joints clause), and a small effort term. For
+``ldoor_open`` the interaction point moves (:data:`DOORS`): the handle bar's lower end while the door is nearly
+closed; once it is open past -0.55 rad, a point behind the door near its free edge (the handle is out of the
+arm's reach there, the back face is not), so the arm pushes the door on from behind.
 
 Planning is deterministic: the samples come from a generator seeded by (seed, step), so the same episode seed
-gives the same actions, which the demo catalog stores (rounded to 6 decimals, as it stores every action); an
-episode is replayed from those actions, never by planning again.
+gives the same actions, which the demo catalog stores (rounded to 6 decimals before they are sent, as the catalog
+stores every action); a demo is replayed from those actions, never by planning again. :func:`demonstrate` runs
+one episode and caches planned ones.
 """
 
 from __future__ import annotations
