@@ -40,6 +40,8 @@ def main() -> None:
     parser.add_argument("--tasks", default=",".join(TASKS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--stream", default="eval", choices=["eval", "demo"])
+    parser.add_argument("--env-seeds", default="", help="comma-separated environment seeds to run instead of the "
+                        "seed stream (e.g. 1000,1001: the episodes docs/kitchen.md quotes)")
     parser.add_argument("--cache", action="store_true", help="read/store planned episodes in the demo builder's "
                         "episode cache ($SLOTMIM_CACHE/kitchen-episodes): with --stream demo this plans the demo "
                         "catalog's attempts ahead of `builders build kitchen-demos`")
@@ -51,11 +53,17 @@ def main() -> None:
     for task in args.tasks.split(","):
         kind = DEMONSTRATORS[task]
         episodes = args.planner_episodes if kind == "planner" else args.episodes
+        seeds = ([int(x) for x in args.env_seeds.split(",")] if args.env_seeds else
+                 [episode_seed(args.seed, args.stream, task, i) for i in range(episodes)])
+        episodes = len(seeds)
         hu, gym, final = [], [], []
         with KitchenEnv(task) as env:
             t0 = time.perf_counter()
-            for i in range(episodes):
-                episode = demonstrate(env, episode_seed(args.seed, args.stream, task, i), cache=cache)
+            for seed in seeds:
+                episode = demonstrate(env, seed, cache=cache)
+                if args.env_seeds:
+                    print(f"  {task} seed {seed}: solved on {int(episode.success.sum())} steps (Hu), "
+                          f"{int(episode.gymnasium.sum())} (gymnasium)", flush=True)
                 hu.append(int(episode.success.sum()))
                 gym.append(int(episode.gymnasium.sum()))
                 final.append(float(episode.objects[-1][env.hu_success.task_index]))  # before the last action
