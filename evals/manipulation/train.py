@@ -188,7 +188,7 @@ def run_task(encoder: Encoder, demos: DemoSet, config: ManipulationConfig, pool:
         t0 = time.perf_counter()
         with torch_threads(rollout_threads(device, pool.num_workers)):
             flags = pool.run(make_policy_act(encoder, policy, config.amp), eval_seeds)
-        rates = success_rates(flags, reported_rules(demos.spec, rule), pool.variant_flags)
+        rates = success_rates(flags, reported_rules(demos.spec, rule), getattr(pool, "variant_flags", None))
         entry = {"step": step, "train_loss": loss, "success_rate": rates[rule.name], "by_rule": rates}
         curve.append(entry)
         timer["eval_s"] += time.perf_counter() - t0
@@ -207,7 +207,7 @@ def expert_baseline(pool: RolloutPool, demos: DemoSet, config: ManipulationConfi
     seeds = evaluation_seeds(demos.task, config.eval_episodes, config.eval_seed)
     flags = pool.run_expert(seeds)
     return success_rates(flags, reported_rules(demos.spec, SuccessRule.parse(config.success_rule, demos.spec)),
-                         pool.variant_flags)
+                         getattr(pool, "variant_flags", None))
 
 
 def protocol_fields(demos: DemoSet, config: ManipulationConfig) -> dict:

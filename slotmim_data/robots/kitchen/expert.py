@@ -178,7 +178,12 @@ class KitchenExpert:
             for angle in np.linspace(0, opened, count + 1)[1:]:
                 rot = _rot(axis, yaw * angle) @ FORWARD
                 arc.append((anchor + _rot(axis, angle) @ (handle - anchor) - back * rot[:, 2], rot))
-            return [Phase([at(handle, (0, -0.10, 0))], OPEN, 25, 0.1 if task == "micro_open" else 0.05),
+            if task == "micro_open":  # looser tolerances: the door must be at -0.94 by step 44
+                return [Phase([at(handle, (0, -0.10, 0))], OPEN, 25, 0.15),
+                        Phase([at(handle, (0, 0.0, 0))], OPEN, 8, 0.08),
+                        Phase([at(handle, (0, 0.0, 0))], CLOSED, 1, 0.0),
+                        Phase(arc, CLOSED, 3, 0.05)]
+            return [Phase([at(handle, (0, -0.10, 0))], OPEN, 25, 0.05),
                     Phase([at(handle, (0, 0.0, 0))], OPEN, 8),
                     Phase([at(handle, (0, 0.0, 0))], CLOSED, 2, 0.0),
                     Phase(arc, CLOSED, 3, 0.05)]
