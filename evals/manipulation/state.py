@@ -104,7 +104,7 @@ def run_state_task(demos: DemoSet, states: np.ndarray, config: ManipulationConfi
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        running, count = running + float(loss), count + 1
+        running, count = running + float(loss.detach()), count + 1
         if step in points:
             t0 = time.perf_counter()
             policy.eval()
