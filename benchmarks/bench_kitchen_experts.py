@@ -1,7 +1,8 @@
 """The Franka Kitchen demonstrators' success rate per task (physics only, no rendering), under both rules.
 
     python benchmarks/bench_kitchen_experts.py [--episodes 50] [--planner-episodes 10] [--tasks micro_open,...]
-                                               [--seed 0] [--stream eval]
+                                               [--seed 0] [--stream eval] [--env-seeds 1000,1001] [--cache]
+    python benchmarks/bench_kitchen_experts.py --joint-speed     # the arm's top speeds under both action scales
 
 Each task's demonstrator (`slotmim_data.robots.kitchen.DEMONSTRATORS`: the scripted IK expert, or the sampling-
 based MPC planner) runs on episodes of the "eval" seed stream (the evaluation's; `--stream demo` gives the demo
@@ -20,6 +21,30 @@ import os
 import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def joint_speed() -> None:
+    """Each arm joint driven at action +-1 (towards the middle of its range) for 6 steps from the start of seed 0:
+    the mean |dq| per 80 ms step over steps 2-6, with gymnasium-robotics' action scale (2 rad/s) and Hu's (2 pi)."""
+    import numpy as np
+
+    from slotmim_data.robots.kitchen import KitchenEnv
+
+    with KitchenEnv("micro_open") as env:
+        for scale in (2.0, 2 * np.pi):
+            speeds = []
+            for j in range(7):
+                env.reset(0)
+                env.robot.act_rng = np.full(9, scale)  # the environment's velocity scale of an action of 1
+                action = np.zeros(9)
+                action[j] = 1.0 if env.data.qpos[j] < np.mean(env.model.jnt_range[j]) else -1.0
+                steps = []
+                for _ in range(6):
+                    before = env.data.qpos[j]
+                    env.step(action)
+                    steps.append(abs(env.data.qpos[j] - before))
+                speeds.append(np.mean(steps[1:]))
+            print(f"scale {scale:.2f} rad/s: rad per step, joints 1-7: " + " ".join(f"{v:.3f}" for v in speeds))
 
 
 def main() -> None:
@@ -42,10 +67,15 @@ def main() -> None:
     parser.add_argument("--stream", default="eval", choices=["eval", "demo"])
     parser.add_argument("--env-seeds", default="", help="comma-separated environment seeds to run instead of the "
                         "seed stream (e.g. 1000,1001: the episodes docs/kitchen.md quotes)")
+    parser.add_argument("--joint-speed", action="store_true", help="only measure the arm's top joint speeds under "
+                        "both action scales (docs/kitchen.md, 'Action scale')")
     parser.add_argument("--cache", action="store_true", help="read/store planned episodes in the demo builder's "
                         "episode cache ($SLOTMIM_CACHE/kitchen-episodes): with --stream demo this plans the demo "
                         "catalog's attempts ahead of `builders build kitchen-demos`")
     args = parser.parse_args()
+    if args.joint_speed:
+        joint_speed()
+        return
     cache = default_episode_cache() if args.cache else None
     print(f"{'task':11s} {'demonstrator':12s} {'hu >5':>6s} {'hu any':>6s} {'gym >5':>6s} {'gym any':>7s} "
           f"{'final joint':>11s} {'s/episode':>9s} {'episodes':>8s}", flush=True)
