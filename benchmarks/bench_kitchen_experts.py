@@ -1,9 +1,17 @@
-"""The Franka Kitchen scripted expert's success rate per task (physics only, no rendering).
+"""The Franka Kitchen demonstrators' success rate per task (physics only, no rendering), under both rules.
 
-    python benchmarks/bench_kitchen_experts.py [--episodes 50] [--tasks micro_open,...] [--seed 0]
+    python benchmarks/bench_kitchen_experts.py [--episodes 50] [--planner-episodes 10] [--tasks micro_open,...]
+                                               [--seed 0] [--stream eval] [--env-seeds 1000,1001] [--cache]
+    python benchmarks/bench_kitchen_experts.py --joint-speed     # the arm's top speeds under both action scales
 
-Episodes come from the "eval" seed stream (the evaluation's), success = solved on more than 5 of 50 steps
-(Hu et al.); the rate is also printed under the `any` rule. Target: >= 90% per task.
+Each task's demonstrator (`slotmim_data.robots.kitchen.DEMONSTRATORS`: the scripted IK expert, or the sampling-
+based MPC planner) runs on episodes of the "eval" seed stream (the evaluation's; `--stream demo` gives the demo
+catalog's attempts). Success = the flag set on more than 5 of the 50 steps (Hu et al.), with the flag from Hu's
+test (mj_envs' `solved`: every object joint within 0.15 x its range of the goal) and from gymnasium-robotics'
+rule (the element within 0.3 of its goal); `any` = the flag set on some step. Planned episodes cost about a
+second of planning per step, so they get their own (smaller) episode count; `--cache` reuses (and stores)
+them in the demo builder's episode cache. Target: >= 90% per task under Hu's test. Prints seconds per episode
+(measured here; a cached episode costs nothing) and the median task-joint position at the last step.
 """
 
 from __future__ import annotations
@@ -15,31 +23,89 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+def joint_speed() -> None:
+    """Each arm joint driven at action +-1 (towards the middle of its range) for 6 steps from the start of seed 0:
+    the mean |dq| per 80 ms step over steps 2-6, with gymnasium-robotics' action scale (2 rad/s) and Hu's (2 pi)."""
+    import numpy as np
+
+    from slotmim_data.robots.kitchen import KitchenEnv
+
+    with KitchenEnv("micro_open") as env:
+        for scale in (2.0, 2 * np.pi):
+            speeds = []
+            for j in range(7):
+                env.reset(0)
+                env.robot.act_rng = np.full(9, scale)  # the environment's velocity scale of an action of 1
+                action = np.zeros(9)
+                action[j] = 1.0 if env.data.qpos[j] < np.mean(env.model.jnt_range[j]) else -1.0
+                steps = []
+                for _ in range(6):
+                    before = env.data.qpos[j]
+                    env.step(action)
+                    steps.append(abs(env.data.qpos[j] - before))
+                speeds.append(np.mean(steps[1:]))
+            print(f"scale {scale:.2f} rad/s: rad per step, joints 1-7: " + " ".join(f"{v:.3f}" for v in speeds))
+
+
 def main() -> None:
     import numpy as np
 
-    from slotmim_data.robots.kitchen import TASKS, KitchenEnv, episode_seed, run_expert
+    from slotmim_data.robots.kitchen import (
+        DEMONSTRATORS,
+        TASKS,
+        KitchenEnv,
+        default_episode_cache,
+        demonstrate,
+        episode_seed,
+    )
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--episodes", type=int, default=50, help="episodes per scripted task")
+    parser.add_argument("--planner-episodes", type=int, default=10, help="episodes per planned task")
     parser.add_argument("--tasks", default=",".join(TASKS))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--stream", default="eval", choices=["eval", "demo"])
+    parser.add_argument("--env-seeds", default="", help="comma-separated environment seeds to run instead of the "
+                        "seed stream (e.g. 1000,1001: the episodes docs/kitchen.md quotes)")
+    parser.add_argument("--joint-speed", action="store_true", help="only measure the arm's top joint speeds under "
+                        "both action scales (docs/kitchen.md, 'Action scale')")
+    parser.add_argument("--cache", action="store_true", help="read/store planned episodes in the demo builder's "
+                        "episode cache ($SLOTMIM_CACHE/kitchen-episodes): with --stream demo this plans the demo "
+                        "catalog's attempts ahead of `builders build kitchen-demos`")
     args = parser.parse_args()
-    print(f"{'task':12s} {'more_than_5':>11s} {'any':>6s} {'mean solved steps':>18s} {'s/episode':>10s}")
+    if args.joint_speed:
+        joint_speed()
+        return
+    cache = default_episode_cache() if args.cache else None
+    print(f"{'task':11s} {'demonstrator':12s} {'hu >5':>6s} {'hu any':>6s} {'gym >5':>6s} {'gym any':>7s} "
+          f"{'final joint':>11s} {'s/episode':>9s} {'episodes':>8s}", flush=True)
     rates = []
     for task in args.tasks.split(","):
+        kind = DEMONSTRATORS[task]
+        episodes = args.planner_episodes if kind == "planner" else args.episodes
+        seeds = ([int(x) for x in args.env_seeds.split(",")] if args.env_seeds else
+                 [episode_seed(args.seed, args.stream, task, i) for i in range(episodes)])
+        episodes = len(seeds)
+        hu, gym, final = [], [], []
         with KitchenEnv(task) as env:
             t0 = time.perf_counter()
-            counts = []
-            for i in range(args.episodes):
-                _, success = run_expert(env, episode_seed(args.seed, "eval", task, i))
-                counts.append(int(success.sum()))
-            elapsed = (time.perf_counter() - t0) / args.episodes
-        counts = np.array(counts)
-        rate = 100 * np.mean(counts > TASKS[task].success_steps)
-        rates.append(rate)
-        print(f"{task:12s} {rate:10.0f}% {100 * np.mean(counts > 0):5.0f}% {counts.mean():18.1f} {elapsed:10.2f}")
-    print(f"{'mean':12s} {np.mean(rates):10.1f}%   ({args.episodes} episodes per task, seed {args.seed})")
+            for seed in seeds:
+                episode = demonstrate(env, seed, cache=cache)
+                if args.env_seeds:
+                    print(f"  {task} seed {seed}: solved on {int(episode.success.sum())} steps (Hu), "
+                          f"{int(episode.gymnasium.sum())} (gymnasium)", flush=True)
+                hu.append(int(episode.success.sum()))
+                gym.append(int(episode.gymnasium.sum()))
+                final.append(float(episode.objects[-1][env.hu_success.task_index]))  # before the last action
+            elapsed = (time.perf_counter() - t0) / episodes
+        hu, gym = np.array(hu), np.array(gym)
+        more = TASKS[task].success_steps
+        rates.append(100 * np.mean(hu > more))
+        print(f"{task:11s} {kind:12s} {rates[-1]:5.0f}% {100 * np.mean(hu > 0):5.0f}% "
+              f"{100 * np.mean(gym > more):5.0f}% {100 * np.mean(gym > 0):6.0f}% {np.median(final):11.3f} "
+              f"{elapsed:9.1f} {episodes:8d}", flush=True)
+    print(f"{'mean':11s} {'':12s} {np.mean(rates):5.1f}%   (Hu's test, more than 5 steps; seed {args.seed}, "
+          f"stream {args.stream})")
 
 
 if __name__ == "__main__":

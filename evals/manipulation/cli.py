@@ -67,6 +67,9 @@ def manipulation_command(
                                             "nn.MultiheadAttention)"),
     mlp: Optional[Literal["hu", "plain"]] = typer.Option(None, help="hu (LayerNorm, tanh, orthogonal init) | plain"),
     img_size: Optional[int] = typer.Option(None, min=16, help="encoder input size (frames are resized to it)"),
+    input: Optional[str] = typer.Option(None, "--input", help="frames (an encoder's tokens) | state (the "
+                                        "state-based oracle: the same BC on the simulator's low-dim state, no "
+                                        "encoder) [default: the preset's, frames]"),
     workers: int = typer.Option(0, min=0, help="rollout worker processes [0: one per core]"),
     envs_per_worker: int = typer.Option(0, min=0, help="environments per worker [0: enough for one wave]"),
     demo_seed: int = typer.Option(0, help="seed of the demo catalog when it has to be built"),
@@ -93,7 +96,7 @@ def manipulation_command(
     config = load_preset(preset)
     overrides = dict(suite=suite, demos_per_task=demos_per_task, steps=steps, batch_size=batch_size, lr=lr,
                      eval_every=eval_every, eval_episodes=eval_episodes, seeds=split_list(seeds, int),
-                     success_rule=success_rule, img_size=img_size, pool_head=pool_head, mlp=mlp)
+                     success_rule=success_rule, img_size=img_size, pool_head=pool_head, mlp=mlp, input=input)
     for key, value in overrides.items():
         if value is not None:
             setattr(config, key, value)
@@ -102,7 +105,7 @@ def manipulation_command(
     except ValueError as exc:
         raise EvalInputError(str(exc)) from None
     encoder = encoder or config.encoder
-    if not encoder:
+    if not encoder and config.input == "frames":
         raise EvalInputError(f"preset {config.preset!r} names no encoder; pass --encoder SPEC")
     suites = selected_suites(config.suite)
     if tasks is not None:
@@ -115,9 +118,21 @@ def manipulation_command(
     demo_sets = load_suite_demos(suites, config.tasks, config.demos_per_task, catalogs=catalog,
                                  catalog_names=config.demos_catalogs, recipes=config.demos_recipes, build=build_demos,
                                  seed=demo_seed, workers=workers, strict=tasks is not None)
+    out = out or default_results_dir() / "manipulation"
+    if config.input == "state":
+        from evals.manipulation.state import ENCODER, evaluate_state_oracle, summary_lines
+
+        summary = evaluate_state_oracle(demo_sets, config, out, workers=workers, envs_per_worker=envs_per_worker,
+                                        device=device)
+        summary_path = out / ENCODER / "summary.json"
+        summary_path.parent.mkdir(parents=True, exist_ok=True)
+        summary_path.write_text(json.dumps({"schema": "slotmim-eval/manipulation-summary/v1", "encoder": ENCODER,
+                                            "preset": config.preset, **summary}, indent=1) + "\n")
+        for line in summary_lines(summary, out / ENCODER):
+            typer.echo(line)
+        return
     enc = load_encoder(encoder, config.img_size, device, threads or config.threads or None)
     method, pretrain_dataset = labels(enc, method, pretrain_dataset)
-    out = out or default_results_dir() / "manipulation"
     encoder_slug = slug(encoder)
     from evals.manipulation.rollout import RolloutError
 
@@ -214,9 +229,12 @@ def experts_command(
     specs = [as_spec(spec) for name in suites for task, spec in get_suite(name).TASKS.items()
              if not wanted or task in wanted.get(name, [])]
     rates = expert_success(specs, episodes, eval_seed, workers or os.cpu_count() or 1)
-    typer.echo(f"{'task':26s} {'suite':9s} {'rule':>13s} {'hu':>5s} {'any':>5s} {'final':>5s}   ({episodes} episodes)")
+    typer.echo(f"{'task':26s} {'suite':9s} {'rule':>13s} {'hu':>5s} {'any':>5s} {'final':>5s}   ({episodes} episodes; "
+               "variant: another success test, same rule)")
     for spec in specs:
         r = rates[spec.name]
+        others = "".join(f"  {k.split(':')[0]} {v:.0f}" for k, v in r.items() if k == k.split(":")[0] + ":"
+                         + spec.success_rule)
         typer.echo(f"{spec.name:26s} {spec.suite:9s} {spec.success_rule:>13s} {r['hu']:5.0f} {r['any']:5.0f} "
-                   f"{r['final']:5.0f}   {r['seconds']:.0f} s")
+                   f"{r['final']:5.0f}   {r['seconds']:.0f} s{others}")
     typer.echo(f"mean over {len(specs)} task(s): {np.mean([rates[s.name]['hu'] for s in specs]):.1f}% (hu rule)")

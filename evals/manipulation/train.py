@@ -74,6 +74,7 @@ class ManipulationConfig:
     demos_recipes: dict[str, str] = field(default_factory=lambda: dict(DEFAULT_CATALOGS))  # suite -> recipe
     amp: bool = True  # bfloat16 autocast of the encoder on CUDA (demo tokens and rollouts alike)
     threads: int = 0  # torch intra-op threads of the main process (0: torch's default; --threads overrides)
+    input: str = "frames"  # frames (an encoder's tokens) or state (the state-based oracle, evals.manipulation.state)
 
     def validate(self) -> None:
         from slotmim_data.robots import SUITES
@@ -89,6 +90,8 @@ class ManipulationConfig:
             unknown = sorted(set(getattr(self, name)) - set(SUITES))
             if unknown:
                 raise ValueError(f"{name}: unknown suite {unknown[0]!r}; expected keys among {', '.join(SUITES)}")
+        if self.input not in ("frames", "state"):
+            raise ValueError(f"input {self.input!r}: expected frames (an encoder's tokens) or state (the oracle)")
         if self.threads < 0:
             raise ValueError(f"threads must be 0 (torch's default) or positive, got {self.threads}")
         for name in ("demos_per_task", "steps", "batch_size", "eval_every", "eval_episodes", "img_size"):
@@ -185,7 +188,7 @@ def run_task(encoder: Encoder, demos: DemoSet, config: ManipulationConfig, pool:
         t0 = time.perf_counter()
         with torch_threads(rollout_threads(device, pool.num_workers)):
             flags = pool.run(make_policy_act(encoder, policy, config.amp), eval_seeds)
-        rates = success_rates(flags, reported_rules(demos.spec, rule))
+        rates = success_rates(flags, reported_rules(demos.spec, rule), getattr(pool, "variant_flags", None))
         entry = {"step": step, "train_loss": loss, "success_rate": rates[rule.name], "by_rule": rates}
         curve.append(entry)
         timer["eval_s"] += time.perf_counter() - t0
@@ -203,7 +206,8 @@ def expert_baseline(pool: RolloutPool, demos: DemoSet, config: ManipulationConfi
     """The scripted expert's success on the evaluation episodes (physics only, same loop and seeds)."""
     seeds = evaluation_seeds(demos.task, config.eval_episodes, config.eval_seed)
     flags = pool.run_expert(seeds)
-    return success_rates(flags, reported_rules(demos.spec, SuccessRule.parse(config.success_rule, demos.spec)))
+    return success_rates(flags, reported_rules(demos.spec, SuccessRule.parse(config.success_rule, demos.spec)),
+                         getattr(pool, "variant_flags", None))
 
 
 def protocol_fields(demos: DemoSet, config: ManipulationConfig) -> dict:
