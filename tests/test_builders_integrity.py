@@ -160,19 +160,22 @@ def test_rerun_after_an_input_changed_never_rewrites_the_live_build(sample_root,
     first_ino = (live / "shards" / shards[0]).stat().st_ino
     proc = subprocess.Popen(_cmd(data, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
+    try:  # a failed assertion must not leave the rerun frozen (SIGSTOP) for ever
 
-    def rewritten():  # a new tar of the first shard exists, wherever the rerun writes it
-        return any(p.stat().st_ino != first_ino for p in out.glob(f"*demo*/shards/{shards[0]}"))
+        def rewritten():  # a new tar of the first shard exists, wherever the rerun writes it
+            return any(p.stat().st_ino != first_ino for p in out.glob(f"*demo*/shards/{shards[0]}"))
 
-    assert _wait_for(rewritten), "the rerun redoes the changed shard"
-    os.killpg(proc.pid, sig)  # in the window: the first shard is rewritten, the last one not yet
-    if sig == signal.SIGSTOP:
-        assert proc.poll() is None, "the rerun had not finished yet"
-    assert _tree_digest(live) == before, "the live build was partly rewritten"
-    assert _count(out) == 360
-    assert run_cli("verify", "demo", "--out", str(out), check=False).returncode == 0
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+        assert _wait_for(rewritten), "the rerun redoes the changed shard"
+        os.killpg(proc.pid, sig)  # in the window: the first shard is rewritten, the last one not yet
+        if sig == signal.SIGSTOP:
+            assert proc.poll() is None, "the rerun had not finished yet"
+        assert _tree_digest(live) == before, "the live build was partly rewritten"
+        assert _count(out) == 360
+        assert run_cli("verify", "demo", "--out", str(out), check=False).returncode == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
     assert _tree_digest(live) == before
     rerun = run_cli(*_cmd(data, out)[1:])
     assert "resuming" in rerun.stderr
