@@ -173,8 +173,6 @@ def run_command(
 def _summary(outcome: Outcome, seconds: float, study_dir: Path) -> None:
     err.print(f"{len(outcome.done)} done, {len(outcome.failed)} failed, {len(outcome.blocked)} not run "
               f"in {seconds:.0f} s; state: {study_dir / 'study.json'}", highlight=False)
-    for key, line in outcome.failed.items():
-        err.print(f"[bold red]failed[/] {escape(key)}: {escape(line)}", highlight=False, soft_wrap=True)
 
 
 @app.command("status")

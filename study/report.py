@@ -101,7 +101,8 @@ def make_report(study_dir: Path, graph: Graph) -> dict:
         if points:
             summary["scaling"] = plot_scaling(points, out / "success_vs_scale.png")
             with open(out / "success_vs_scale.md", "w") as f:
-                f.write("| method | type | images | success (mean over tasks) | ± std | n |\n|---|---|---|---|---|---|\n")
+                f.write("| method | type | images | success (mean over tasks) | ± std | n |\n"
+                        "|---|---|---|---|---|---|\n")
                 for p in points:
                     f.write(f"| {p['method']} | {p['type']} | {p['images']:,} | {p['success']:.1f} | {p['std']:.1f} "
                             f"| {p['n']} |\n")
