@@ -28,6 +28,7 @@ EXTRA_OF = {
     "uvicorn": "serve",
     "jinja2": "serve",
     "ray": "ray",
+    "submitit": "slurm",
 }
 
 

@@ -21,6 +21,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
+from slotmim_data.extras import require
+
 from .cells import Cell, Graph, cpu_count, data_root_of
 from .config import RunSettings, StudyError
 from .state import log_path, read_marker
@@ -198,11 +200,7 @@ def slurm_main(study_dir: str, cell: dict, threads: int, device: str, data_root:
 
 
 def _submitit():
-    try:
-        import submitit  # an optional extra: only the slurm executor needs it
-    except ImportError:
-        raise StudyError("the slurm executor needs submitit: pip install 'slotmim-data[slurm]'") from None
-    return submitit
+    return require("submitit", "the slurm executor")  # an optional extra: only this executor needs it
 
 
 def _queued() -> set[str]:
