@@ -110,7 +110,7 @@ def graph(roots: tuple[str, ...] = ("builders",)) -> dict[str, set[str]]:
     return {module_name(f): imports_of(f, modules, roots) for f in files}
 
 
-ALL_PACKAGES = ("builders", "slotmim", "evals", "slotmim_data")
+ALL_PACKAGES = ("builders", "slotmim", "evals", "slotmim_data", "study")
 
 
 def test_builders_import_graph_has_no_circle():
@@ -201,7 +201,17 @@ SECTIONS = {  # package -> the README sentence its module table starts with
     "slotmim": "The training package's modules",
     "evals": "The evaluation package's modules",
     "slotmim_data": "The shared layer's modules",
+    "study": "The study package's modules",
 }
+
+
+def test_nothing_imports_the_study():
+    """`study` is the top of the stack: it imports the other packages, none of them imports it."""
+    g = graph(ALL_PACKAGES)
+    bad = sorted(f"{m} imports {t}" for m, targets in g.items() if not m.startswith("study")
+                 for t in targets if t == "study" or t.startswith("study."))
+    assert not bad, "imports of the study package from below it: " + ", ".join(bad)
+    assert any(t.startswith("evals") for t in g["study.work"])  # the checker sees the study's own imports
 
 
 def test_readme_names_every_module_of_the_other_packages():
