@@ -12,6 +12,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -243,9 +244,15 @@ def slurm(tmp_path_factory):
         pytest.skip(f"SLURM binaries not installed ({', '.join(missing)}): "
                     "apt-get install -y --no-install-recommends slurm-wlm munge")
     pytest.importorskip("submitit", reason="the slurm executor needs submitit (pip install 'slotmim-data[slurm]')")
-    cluster = Cluster(tmp_path_factory.mktemp("slurm")).start()
-    yield cluster
-    cluster.stop()
+    # munged runs as the munge user: its folder must be reachable, and pytest's temp root is private to root
+    root = Path(tempfile.mkdtemp(prefix="study-slurm-"))
+    root.chmod(0o755)
+    cluster = Cluster(root / "cluster")
+    try:
+        yield cluster.start()
+    finally:
+        cluster.stop()
+        shutil.rmtree(root, ignore_errors=True)
 
 
 @pytest.mark.slow
