@@ -459,7 +459,8 @@ EXPORT_KWARGS = ("img_size", "patch_size", "depth")
 def export_weights_file(path: str | Path) -> Path:
     """The backbone file of an export given as its folder or as the file itself."""
     path = Path(path)
-    return path / EXPORT_WEIGHTS if path.is_dir() else path
+    # A folder without the weights file stays as it is, so the error names the folder ("is a folder").
+    return path / EXPORT_WEIGHTS if path.is_dir() and (path / EXPORT_WEIGHTS).exists() else path
 
 
 def is_export_folder(path: str | Path) -> bool:

@@ -209,7 +209,17 @@ SECTIONS = {  # package -> the README sentence its module table starts with
     "evals": "The evaluation package's modules",
     "slotmim_data": "The shared layer's modules",
     "viewer": "The viewer's modules",
+    "study": "The study package's modules",
 }
+
+
+def test_nothing_imports_the_study():
+    """`study` is the top of the stack: it imports the other packages, none of them imports it."""
+    g = graph(ALL_PACKAGES)
+    bad = sorted(f"{m} imports {t}" for m, targets in g.items() if not m.startswith("study")
+                 for t in targets if t == "study" or t.startswith("study."))
+    assert not bad, "imports of the study package from below it: " + ", ".join(bad)
+    assert any(t.startswith("evals") for t in g["study.work"])  # the checker sees the study's own imports
 
 
 def test_readme_names_every_module_of_the_other_packages():

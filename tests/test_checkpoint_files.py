@@ -15,6 +15,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from evals.encoders import Encoder, load_encoder, load_timm_weights, read_state_dict, torch_threads, unwrap_state_dict
@@ -168,8 +169,10 @@ def test_create_timm_backbone_errors(files, tmp_path, images):
 def _export_copy(files, tmp_path, heads: dict | None = None, heads_meta: dict | None = None):
     out = tmp_path / "copy.safetensors"
     out.write_bytes(files["export"].read_bytes())
-    if heads is not None:
-        save_file(heads, str(heads_path(out)), metadata=heads_meta)
+    if heads is not None:  # the copy's heads belong to its backbone (same pair id): only their content is damaged
+        with safe_open(str(out), framework="pt") as handle:
+            pair = (handle.metadata() or {}).get("pair")
+        save_file(heads, str(heads_path(out)), metadata={**({"pair": pair} if pair else {}), **(heads_meta or {})})
     return out
 
 
