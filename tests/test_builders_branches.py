@@ -1229,10 +1229,10 @@ def test_kitchen_expert_failure_and_a_replay_that_diverges(tmp_path):
     from builders.records import LayoutError
     from builders.sources import get_source
 
-    with pytest.raises(LayoutError, match="the micro_open expert succeeded in only 0 of 1 episodes, 1 are needed"):
-        list(get_source("kitchen", {"tasks": [{"name": "micro_open", "horizon": 1}], "demos_per_task": 1,
+    with pytest.raises(LayoutError, match="the light_on demonstrator succeeded in only 0 of 1 episodes, 1 are needed"):
+        list(get_source("kitchen", {"tasks": [{"name": "light_on", "horizon": 1}], "demos_per_task": 1,
                                     "max_attempts": 1}).records(tmp_path, ["train"]))
-    opts = {"tasks": [{"name": "micro_open", "horizon": 50}], "demos_per_task": 1, "max_attempts": 3,
+    opts = {"tasks": [{"name": "light_on", "horizon": 50}], "demos_per_task": 1, "max_attempts": 3,
             "width": 32, "height": 32, "resize": 32, "shadows": False, "reflections": False, "multisamples": 0}
     src = get_source("kitchen", opts)
     recs = list(src.records(tmp_path, ["train"]))
@@ -1292,7 +1292,7 @@ def test_write_sample_tree_fills_an_existing_empty_folder(tmp_path, monkeypatch)
     from builders import sample_data
 
     def fake_writer(name):  # the generators themselves are tested by the demo build; this is the wrapper
-        def write(root, rng):
+        def write(root, rng, **progress):
             (root / name).mkdir()
             (root / name / "one.jpg").write_bytes(b"x")
             return 1
