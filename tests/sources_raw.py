@@ -226,6 +226,8 @@ def write_openimages(root: Path, p: Painter, facts: dict, count: int = 10, boxed
         w = csv.writer(f)
         w.writerow(BBOX_HEADER)
         w.writerows(rows)
+    with open(root / "openimages" / "oidv7-class-descriptions-boxable.csv", "w", newline="") as f:
+        csv.writer(f).writerows([["LabelName", "DisplayName"], ["/m/01g317", "Person"], ["/m/0k4j", "Car"]])
 
 
 def write_cc12m(root: Path, p: Painter, facts: dict, shards=((8, 3), (5, 1)), incomplete: int = 2,

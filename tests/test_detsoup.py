@@ -295,3 +295,30 @@ def test_build_command_prints_the_leakage_warning(world, soup, monkeypatch):
     assert seen == [("detsoup", True)]
     lines = [ln for ln in result.output.splitlines() if ln.startswith("warning:")]
     assert len(lines) == len(info["warnings"]) and any("coco-val2017" in ln for ln in lines), result.output
+
+
+def test_image_page_shows_open_images_boxes_with_class_names(world, soup):
+    """Open Images rows: boxes from the split's box CSV (fractions of the image size -> pixels of the stored
+    image), named by the class-descriptions file beside it."""
+    import re
+
+    from starlette.testclient import TestClient
+
+    from viewer.app import create_app
+
+    out, _ = soup
+    rows = [r for r in pq.read_table(out / "detsoup" / "catalog.parquet").to_pylist() if r["source"] == "openimages"]
+    c = TestClient(create_app(out))
+    boxed = [r for r in rows if r["num_objects"]]
+    assert boxed
+    for row in boxed:
+        page = c.get("/image/detsoup", params={"id": row["id"]}).text
+        rects = re.findall(r'<rect x="([\d.]+)" y="([\d.]+)" width="([\d.]+)" height="([\d.]+)" stroke', page)
+        assert len(rects) == row["num_objects"], row["id"]
+        sx, sy = row["width"] / row["orig_width"], row["height"] / row["orig_height"]
+        x, y, w, h = map(float, rects[0])
+        want = (0.1 * row["orig_width"] * sx, 0.2 * row["orig_height"] * sy, 0.4 * row["orig_width"] * sx,
+                0.4 * row["orig_height"] * sy)  # the CSV's XMin 0.1, XMax 0.5, YMin 0.2, YMax 0.6
+        assert all(abs(a - b) < 0.06 for a, b in zip((x, y, w, h), want)), ((x, y, w, h), want)
+        assert re.findall(r'class="boxlabel">([^<]+)<', page) == ["Person"] * row["num_objects"]
+        assert "oidv6-train-annotations-bbox.csv" in page

@@ -7,6 +7,11 @@
 - COCO-format sources (COCO, LVIS, Objects365): category names and the boxes of each image from the
   annotation file of the row's split, read once as a stream (`_cocoformat.iter_top_level`) and kept as
   arrays sorted by image id (about 20 bytes a box: COCO train2017's 860k boxes in ~17 MB).
+- Open Images: the boxes of the split's `*<split>-annotations-bbox.csv` (the file the builder counts objects
+  from; coordinates are fractions of the image size, turned into original-image pixels with the row's
+  `orig_width`/`orig_height`), named by the class-descriptions file beside it (`LabelName,DisplayName`,
+  e.g. `/m/01g317,Person`). Kept as sorted arrays, about 36 bytes a box (the 14.6M train boxes in ~0.5 GB,
+  read on the first image page that needs them).
 
 A raw tree that is gone, moved or unreadable gives no names (the pages show the bare labels); a file that
 does not parse is one warning in the log.
@@ -14,11 +19,13 @@ does not parse is one warning in the log.
 
 from __future__ import annotations
 
+import csv
 import logging
 import threading
 from pathlib import Path
 
 import numpy as np
+import pyarrow.csv as pacsv
 
 from builders.records import LayoutError
 from builders.sources._cocoformat import iter_top_level
@@ -26,10 +33,14 @@ from builders.sources.coco import ANNOTATION_FILES as COCO_FILES
 from builders.sources.lvis import ANNOTATION_FILES as LVIS_FILES
 from builders.sources.objects365 import ANNOTATIONS as O365_FILES
 from builders.sources.objects365 import find_annotation
+from builders.sources.openimages import box_files
 
 log = logging.getLogger(__name__)
 
 SYNSET_FILES = ("LOC_synset_mapping.txt", "synset_words.txt", "words.txt")
+OI_CLASS_FILES = ("oidv7-class-descriptions-boxable.csv", "class-descriptions-boxable.csv",
+                  "oidv7-class-descriptions.csv", "oidv6-class-descriptions.csv")
+OI_COLUMNS = ["ImageID", "LabelName", "XMin", "XMax", "YMin", "YMax"]
 MAX_SYNSET_FILE = 64 << 20
 
 
@@ -86,13 +97,51 @@ class Boxes:
                 for c, b in zip(self.cat_ids[lo:hi], self.xywh[lo:hi])]
 
 
+def read_oi_classes(path: Path) -> dict[str, str]:
+    """Open Images LabelName -> DisplayName (with or without the v6/v7 header line)."""
+    names = {}
+    with open(path, encoding="utf-8", errors="replace", newline="") as f:
+        for line in csv.reader(f):
+            if len(line) >= 2 and line[0].startswith(("/m/", "/g/")):  # the v6/v7 header line is skipped
+                names[line[0]] = line[1]
+    return names
+
+
+class OpenImagesBoxes:
+    """The boxes of one Open Images box CSV: ImageID -> [(class name, x, y, w, h)] in original pixels."""
+
+    def __init__(self, path: Path, names: dict[str, str]):
+        try:
+            tbl = pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(include_columns=OI_COLUMNS))
+        except Exception as exc:  # pyarrow's ArrowInvalid / KeyError variants for a bad header
+            raise LayoutError(f"{path} is not an Open Images box CSV with columns {', '.join(OI_COLUMNS)} "
+                              f"({str(exc).splitlines()[0]})") from None
+        tbl = tbl.sort_by("ImageID")
+        self.image_ids = tbl.column("ImageID").to_numpy(zero_copy_only=False).astype("S")
+        labels = tbl.column("LabelName").dictionary_encode().combine_chunks()
+        self.label_index = labels.indices.to_numpy(zero_copy_only=False)
+        self.label_names = [names.get(v, v) for v in labels.dictionary.to_pylist()]
+        self.frac = np.stack([tbl.column(c).to_numpy().astype(np.float32) for c in OI_COLUMNS[2:]], axis=1)
+
+    def of(self, image_id: str, width: int, height: int) -> list[tuple[str, float, float, float, float]]:
+        key = image_id.encode()
+        lo = int(np.searchsorted(self.image_ids, key, side="left"))
+        hi = int(np.searchsorted(self.image_ids, key, side="right"))
+        out = []
+        for i in range(lo, hi):
+            x0, x1, y0, y1 = (float(v) for v in self.frac[i])
+            out.append((self.label_names[self.label_index[i]], x0 * width, y0 * height,
+                        (x1 - x0) * width, (y1 - y0) * height))
+        return out
+
+
 class Labels:
     """Names and boxes per raw tree, loaded on first use and kept (keyed on the file's identity)."""
 
     def __init__(self):
         self._lock = threading.Lock()
         self._synsets: dict[tuple, dict[str, str]] = {}
-        self._boxes: dict[tuple, Boxes | None] = {}
+        self._boxes: dict[tuple, Boxes | OpenImagesBoxes | None] = {}
 
     @staticmethod
     def _key(path: Path) -> tuple | None:
@@ -125,6 +174,8 @@ class Labels:
 
     def boxes(self, data_root: Path | None, row: dict, meta: dict | None) -> tuple[list, str | None]:
         """(boxes of this row's image in original-image pixels, the annotation file) or ([], None)."""
+        if data_root is not None and row.get("source") == "openimages":
+            return self._oi_boxes(data_root, row)
         if data_root is None or not isinstance(meta, dict):
             return [], None
         id_key = IMAGE_ID_KEYS.get(row.get("source"))
@@ -144,3 +195,23 @@ class Labels:
                     self._boxes[key] = None
             got = self._boxes[key]
         return (got.of(image_id) if got is not None else []), str(path)
+
+    def _oi_boxes(self, data_root: Path, row: dict) -> tuple[list, str | None]:
+        width, height = row.get("orig_width"), row.get("orig_height")
+        found = box_files(data_root / "openimages", str(row.get("source_split") or ""))
+        key = self._key(found[0]) if found and isinstance(width, int) and isinstance(height, int) else None
+        if key is None:
+            return [], None
+        names_file = next((p for p in (data_root / "openimages" / n for n in OI_CLASS_FILES) if p.is_file()), None)
+        with self._lock:
+            if key not in self._boxes:
+                try:
+                    names = read_oi_classes(names_file) if names_file is not None else {}
+                    self._boxes[key] = OpenImagesBoxes(found[0], names)
+                except (OSError, LayoutError, ValueError) as exc:
+                    log.warning("%s: does not read (%s)", found[0], exc)
+                    self._boxes[key] = None
+            got = self._boxes[key]
+        if not isinstance(got, OpenImagesBoxes):
+            return [], None
+        return got.of(str(row["id"]).rsplit("/", 1)[-1], width, height), str(found[0])
