@@ -1,8 +1,9 @@
 """`builders serve` in a real browser: Debian's chromium driven by Playwright's Python API, against a server
 this test starts with the real CLI on the demo catalog (plus a copy with hostile labels).
 
-Screenshots of the explorer go to docs/img/ (serve-explore-facets.png, serve-charts.png, serve-boxes.png,
-serve-similar.png: they are part of docs/serve.md); the others to runs/screenshots/ (ignored by git):
+Screenshots go to runs/screenshots/ (ignored by git); with SLOTMIM_DOC_SCREENSHOTS=1 those of the explorer
+(serve-explore-facets.png, serve-charts.png, serve-boxes.png, serve-similar.png, shown in docs/serve.md)
+go to docs/img/ instead:
 serve-sql-grid.png (a query's thumbnail grid), serve-image.png (an image page), serve-hostile.png (a label
 holding markup, shown as text) and serve-results.png (evaluation results: tables, the scatter, a picture).
 """
@@ -10,6 +11,7 @@ holding markup, shown as text) and serve-results.png (evaluation results: tables
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 import shutil
 import subprocess
@@ -179,7 +181,9 @@ def test_results_page_renders(served, page):
 
 
 # -- the explorer (issue 25) ----------------------------------------------------------------------------------
-DOC_SHOTS = REPO / "docs" / "img"  # the explorer's screenshots are part of docs/serve.md
+# The explorer's screenshots are part of docs/serve.md: they are rewritten there only when asked
+# (SLOTMIM_DOC_SCREENSHOTS=1), so a test run never changes a tracked file.
+DOC_SHOTS = REPO / "docs" / "img" if os.environ.get("SLOTMIM_DOC_SCREENSHOTS") == "1" else SHOTS
 ENCODER = "timm:vit_tiny_patch16_224"
 ODD_IDS = ["..", ".", "a\nb"]
 
