@@ -83,8 +83,8 @@ def objectness_command(
     threads: ThreadsOpt = None,
 ) -> None:
     """Jaccard index of attention heads / prototype maps on Pascal VOC 2012 (void-correct and void-buggy)."""
-    from evals.objectness import evaluate_objectness
-    from evals.results import make_record, write_result
+    from evals.objectness import evaluate_objectness, objectness_records
+    from evals.results import write_result
     from evals.voc import VOCSegmentation
 
     dataset = VOCSegmentation(voc_root or default_data_root(), split=split, size=img_size, limit=limit)
@@ -95,21 +95,8 @@ def objectness_command(
                                      score_threshold=score_threshold, temperature=temperature,
                                      progress=progress.callback(f"objectness {split}"))
     task = f"voc2012-{split}"
-    common = dict(method=method, pretrain_dataset=pretrain_dataset, task=task, seed=seed, map_kind=result.map_kind,
-                  fraction=result.fraction)
-    records = [
-        make_record("objectness", encoder, "jaccard", result.jaccard,
-                    num_items=result.num_images_scored, **common),
-        make_record("objectness", encoder, "jaccard_void_bug", result.jaccard_void_bug,
-                    num_items=result.num_images_scored, **common),
-        make_record("objectness", encoder, "instance_jaccard", result.instance_jaccard,
-                    num_items=result.num_instances, **common),
-        make_record("objectness", encoder, "instance_jaccard_void_bug", result.instance_jaccard_void_bug,
-                    num_items=result.num_instances, **common),
-    ]
-    if result.kbar is not None:
-        records.append(make_record("objectness", encoder, "kbar", result.kbar, unit="count",
-                                   num_items=result.num_images, kbar_stage="eval", **common))
+    records = objectness_records(result, encoder, method=method, pretrain_dataset=pretrain_dataset, task=task,
+                                 seed=seed)
     out = out or default_results_dir() / f"objectness-{slug(encoder)}.json"
     details = result.to_dict(with_per_image=per_image)
     write_result(out, "objectness", records, encoder_info=enc.describe(), details=details,

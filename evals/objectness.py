@@ -45,6 +45,7 @@ import torch.nn.functional as F
 
 from evals.encoders import Encoder
 from evals.errors import EvalInputError
+from evals.results import make_record
 from evals.voc import BACKGROUND_LABEL, VOC_CLASSES, VOID_LABEL, VOCSegmentation
 
 if TYPE_CHECKING:
@@ -233,6 +234,25 @@ class ObjectnessResult:
         if not with_per_image:
             out.pop("per_image")
         return out
+
+
+def objectness_records(result: ObjectnessResult, encoder: str, **common) -> list[dict]:
+    """The result records of one objectness evaluation (Jaccard, void-bug Jaccard, instance Jaccard and its
+    void-bug twin, and K-bar where the maps are prototype maps); `common` holds the labels every record shares."""
+    common = {**common, "map_kind": result.map_kind, "fraction": result.fraction}
+    records = [
+        make_record("objectness", encoder, "jaccard", result.jaccard, num_items=result.num_images_scored, **common),
+        make_record("objectness", encoder, "jaccard_void_bug", result.jaccard_void_bug,
+                    num_items=result.num_images_scored, **common),
+        make_record("objectness", encoder, "instance_jaccard", result.instance_jaccard,
+                    num_items=result.num_instances, **common),
+        make_record("objectness", encoder, "instance_jaccard_void_bug", result.instance_jaccard_void_bug,
+                    num_items=result.num_instances, **common),
+    ]
+    if result.kbar is not None:
+        records.append(make_record("objectness", encoder, "kbar", result.kbar, unit="count",
+                                   num_items=result.num_images, kbar_stage="eval", **common))
+    return records
 
 
 class ObjectnessAccumulator:

@@ -28,7 +28,7 @@ from evals.encoders import load_encoder
 from evals.knn import evaluate_knn
 from evals.manipulation.demos import ensure_demo_catalog, load_suite_demos
 from evals.manipulation.train import ManipulationConfig, evaluate_manipulation
-from evals.objectness import evaluate_objectness, kbar_over_catalog
+from evals.objectness import evaluate_objectness, kbar_over_catalog, objectness_records
 from evals.results import make_record, write_result
 from evals.voc import VOCSegmentation
 from slotmim.checkpoint import export_teacher
@@ -166,19 +166,7 @@ def eval_objectness(study_dir: Path, cell: Cell, device: str) -> dict:
     dataset = VOCSegmentation(p["voc_root"], split=p["split"], size=p["img_size"], limit=p["limit"])
     enc = load_encoder(spec, device=device, img_size=p["img_size"])
     result = evaluate_objectness(enc, dataset, maps=p["maps"], batch_size=p["batch_size"], workers=0)
-    common = dict(**_labels(p), task=f"voc2012-{p['split']}", map_kind=result.map_kind, fraction=result.fraction)
-    records = [
-        make_record("objectness", spec, "jaccard", result.jaccard, num_items=result.num_images_scored, **common),
-        make_record("objectness", spec, "jaccard_void_bug", result.jaccard_void_bug,
-                    num_items=result.num_images_scored, **common),
-        make_record("objectness", spec, "instance_jaccard", result.instance_jaccard,
-                    num_items=result.num_instances, **common),
-        make_record("objectness", spec, "instance_jaccard_void_bug", result.instance_jaccard_void_bug,
-                    num_items=result.num_instances, **common),
-    ]
-    if result.kbar is not None:
-        records.append(make_record("objectness", spec, "kbar", result.kbar, unit="count", num_items=result.num_images,
-                                   kbar_stage="eval", **common))
+    records = objectness_records(result, spec, **_labels(p), task=f"voc2012-{p['split']}")
     write_result(study_dir / cell.out, "objectness", records, encoder_info=enc.describe(), details=result.to_dict(),
                  config={"voc_root": str(dataset.root), "split": p["split"], "img_size": p["img_size"],
                          "maps": p["maps"], "fraction": result.fraction, "limit": p["limit"],
