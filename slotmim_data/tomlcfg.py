@@ -215,3 +215,64 @@ def load_chain(name: str, find: Callable[[str], Path], key: str = "base") -> lis
         chain.append((path, table))
         current = parent
     return chain[::-1]
+
+
+# ------------------------------------------------------------------------------------- value ranges
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """Allowed values of a numeric field: ``low``/``high`` (None: unbounded on that side), each end open or
+    closed. Non-finite numbers (nan, inf) and booleans never pass; a tuple value's entries each must."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+
+    def contains(self, value: Any) -> bool:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            return False
+        if self.low is not None and (value <= self.low if self.low_open else value < self.low):
+            return False
+        return not (self.high is not None and (value >= self.high if self.high_open else value > self.high))
+
+    def describe(self) -> str:
+        if self.high is None:
+            return f"{'above' if self.low_open else 'at least'} {self.low}"
+        return f"in {'(' if self.low_open else '['}{self.low}, {self.high}{')' if self.high_open else ']'}"
+
+    def check(self, value: Any, name: str, where: str, error: type[UserError] = ConfigError) -> None:
+        """Raise ``error`` (one line) unless ``value`` (or each entry of a tuple/list value) is inside;
+        ``None`` means "not set" and passes."""
+        if value is None:
+            return
+        for item in value if isinstance(value, (tuple, list)) else (value,):
+            if not self.contains(item):
+                raise error(f"{where}: {name} must be a finite number {self.describe()}, got {value!r}")
+
+
+def ranged(default: Any, rule: Range, **kwargs: Any) -> Any:
+    """A dataclass field whose range sits next to it: ``lr: float = ranged(1e-3, Range(0, None, True))``."""
+    if isinstance(default, (list, dict, set)):
+        raise TypeError("ranged(): give a tuple (immutable) default")
+    return dataclasses.field(default=default, metadata={"range": rule}, **kwargs)
+
+
+def field_range(cls_or_obj: Any, name: str) -> Range | None:
+    """The :class:`Range` declared on a dataclass field with :func:`ranged`, or None."""
+    for f in dataclasses.fields(cls_or_obj):
+        if f.name == name:
+            return f.metadata.get("range")
+    raise KeyError(name)
+
+
+def check_ranges(obj: Any, where: str, prefix: str = "", error: type[UserError] = ConfigError) -> None:
+    """Every :func:`ranged` field of dataclass ``obj`` inside its range; nested dataclass fields are walked
+    with ``prefix.`` names (``model.depth``)."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            check_ranges(value, where, f"{name}.", error)
+        elif "range" in f.metadata:
+            f.metadata["range"].check(value, name, where, error)
