@@ -25,12 +25,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from slotmim_data.atomic import fsync_dir, write_atomic, write_error
-from slotmim_data.catalogs import BadName, inside
+from slotmim_data.catalogs import BUILD_FILE, BuildInfo, ShardInfo, inside, is_finished
 
 from . import __version__, content, runner, schemas
 from . import plan as planning
-from .recipes import UNION_VIEW, Recipe, RecipeError, get_recipe, view_name
-from .records import BuildError, LayoutError
+from .recipes import UNION_VIEW, Recipe, get_recipe, view_name
+from .records import BuildError
 from .runner import ShardTask, shard_name
 from .sources import get_source
 
@@ -42,7 +42,7 @@ MAX_SHARD_SIZE_MB = 1_000_000  # 1 TB: past it the shard plan's arithmetic overf
 
 @dataclass(frozen=True)
 class BuildOptions:
-    recipe: str
+    recipe: str | Recipe  # a recipe name, a .toml path, or a Recipe object (never written out to be parsed back)
     data_root: Path
     out: Path
     workers: int = 0  # 0 = all cores
@@ -137,9 +137,9 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
     rep = reporter or Reporter()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    try:
-        recipe = get_recipe(opts.recipe)
-    except (RecipeError, TypeError, ValueError, AttributeError) as exc:  # a malformed recipe file
+    try:  # a Recipe object as it is (a demo catalog's restricted recipe), else a recipe name or .toml path
+        recipe = opts.recipe if isinstance(opts.recipe, Recipe) else get_recipe(opts.recipe)
+    except (TypeError, ValueError, AttributeError) as exc:  # a malformed recipe file (a RecipeError passes through)
         raise BuildError(str(exc)) from None
     if opts.size is not None and opts.size <= 0:
         raise BuildError(f"--size must be a positive number of images, got {opts.size}")
@@ -155,10 +155,7 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
         raise BuildError(f"recipe {recipe.name}: {exc}") from None
     workers = opts.workers or os.cpu_count() or 1
     name = opts.name or recipe.name
-    try:
-        final_dir = inside(opts.out, name)  # a safe folder name, inside --out (recipe names are checked too)
-    except BadName as exc:
-        raise BuildError(str(exc)) from None
+    final_dir = inside(opts.out, name)  # a safe folder name, inside --out (recipe names are checked too)
     _check_folder_arg("--out", Path(opts.out), "a folder for the builds (it is created if missing)")
     _check_queryable(final_dir)
     if opts.engine not in ("auto", "local", *runner.ENGINES):
@@ -169,14 +166,11 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
 
     # Plan: enumerate + sample + same-file merge + --size cut.
     rep.phase("listing records")
-    try:
-        readers = open_readers(recipe, root, opts.seed)
-        for _, src, _ in readers:  # derived indexes (cc12m: tar members) kept next to the catalogs
-            src.index_dir = source_index_dir(Path(opts.out), src.name, root)
-        plan = planning.sample(recipe.name, readers, root, opts.seed, opts.size,
-                               same_file=dedup_cfg.same_file, on_listed=rep.advance)
-    except LayoutError as exc:
-        raise BuildError(str(exc)) from None
+    readers = open_readers(recipe, root, opts.seed)  # a LayoutError (a BuildError) passes through
+    for _, src, _ in readers:  # derived indexes (cc12m: tar members) kept next to the catalogs
+        src.index_dir = source_index_dir(Path(opts.out), src.name, root)
+    plan = planning.sample(recipe.name, readers, root, opts.seed, opts.size,
+                           same_file=dedup_cfg.same_file, on_listed=rep.advance)
     rep.done()
     timings["plan_s"] = time.perf_counter() - t0
     if not plan.records:
@@ -193,7 +187,7 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
     recover_swap(final_dir)
     # A finished build stays where it is (queryable) until its replacement is complete: a build of other
     # parameters or data is made in a staging folder beside it and swapped in at the end.
-    out_dir = staging_dir(final_dir) if (final_dir / "build.json").exists() else final_dir
+    out_dir = staging_dir(final_dir) if (final_dir / BUILD_FILE).exists() else final_dir
 
     # Content checks: exact / near duplicates, evaluation leakage.
     t_dedup = time.perf_counter()
@@ -280,38 +274,36 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
     rejects: Counter[str] = Counter()
     for r in results:
         rejects.update(r.rejects)
-    info = {
-        "recipe": recipe.name,
-        "recipe_description": recipe.description,
-        "recipe_type": recipe.type,
-        "provenance": recipe.provenance,
-        "params": plan.params,
-        "plan_digest": plan.digest,
-        "versions": versions(),
-        "images": nrows,
-        "sources": plan.source_counts(results),
-        "rejects": dict(sorted(rejects.items())),
-        "duplicates_removed": checked["duplicates_removed"],
-        "dedup": checked["dedup"],
-        "leakage": checked["leakage"],
-        "warnings": checked["warnings"],
-        "passthrough": sum(r.passthrough for r in results),
-        "estimated_bytes_per_image": round(plan.est_bytes),
-        # "grouped": shards hold runs of whole videos (Source.locality), each written in a shuffled order;
-        # the trainer's loader then reads several shards at once.
-        "shard_layout": "grouped" if plan.grouped else "rank order",
-        "workers": workers,
-        "engine": "ray" if opts.engine == "ray" else "local",
-        "timings": {k: round(v, 3) for k, v in timings.items()},
-        "images_per_s": round(todo_images / timings["write_s"], 1) if todo_images and timings["write_s"] else None,
-        "resumed_shards": sum(r.skipped for r in results),
-        "shards": [{"name": r.name, "count": r.count, "bytes": r.bytes, "sha256": r.sha256} for r in results],
-    }
+    info = BuildInfo(
+        recipe=recipe.name,
+        recipe_description=recipe.description,
+        recipe_type=recipe.type,
+        provenance=recipe.provenance,
+        params=plan.params,
+        plan_digest=plan.digest,
+        versions=versions(),
+        images=nrows,
+        sources=plan.source_counts(results),
+        rejects=dict(sorted(rejects.items())),
+        duplicates_removed=checked["duplicates_removed"],
+        dedup=checked["dedup"],
+        leakage=checked["leakage"],
+        warnings=checked["warnings"],
+        passthrough=sum(r.passthrough for r in results),
+        estimated_bytes_per_image=round(plan.est_bytes),
+        shard_layout="grouped" if plan.grouped else "rank order",
+        workers=workers,
+        engine="ray" if opts.engine == "ray" else "local",
+        timings={k: round(v, 3) for k, v in timings.items()},
+        images_per_s=round(todo_images / timings["write_s"], 1) if todo_images and timings["write_s"] else None,
+        resumed_shards=sum(r.skipped for r in results),
+        shards=tuple(ShardInfo(r.name, r.count, r.bytes, r.sha256) for r in results),
+    )
     os.replace(out_dir / "catalog.parquet.new", out_dir / "catalog.parquet")
-    write_atomic(out_dir / "build.json", json.dumps(info, indent=1) + "\n")
+    info.write(out_dir)  # last: build.json is what makes the build finished
     if out_dir != final_dir:
         swap_in(out_dir, final_dir)
-    return info
+    return info.to_dict()
 
 
 # ----------------------------------------------------------------------------- the build folder
@@ -362,7 +354,7 @@ def recover_swap(final_dir: Path) -> None:
     olds = _old_dirs(final_dir)
     if not final_dir.exists() and olds:
         staging = staging_dir(final_dir)
-        if (staging / "build.json").exists():
+        if (staging / BUILD_FILE).exists():
             os.rename(staging, final_dir)  # the new build was complete: finish the swap
         else:
             os.rename(olds[-1], final_dir)  # put the previous build back
@@ -391,7 +383,7 @@ def _check_queryable(final_dir: Path) -> None:
     except OSError:
         return
     for other in sorted(siblings):
-        if view_name(other) == view and (final_dir.parent / other / "build.json").exists():
+        if view_name(other) == view and is_finished(final_dir.parent / other):
             raise BuildError(f"build name {name!r} cannot be queried beside {final_dir.parent / other}: both would "
                              f"be the SQL view {view!r}; pick another name (--name) or remove the other build")
 
@@ -484,7 +476,7 @@ def prepare_out_dir(out_dir: Path, plan: planning.Plan, rep: Reporter) -> tuple[
     previous = state / "plan.json"
     if (previous.exists() or (out_dir / "shards").exists()) and _plan_digest(out_dir) != plan.digest:
         rep.message(f"{out_dir}: earlier build had other parameters or data; starting over")
-        for marker in ("build.json", "catalog.parquet", "rejects.parquet"):
+        for marker in (BUILD_FILE, "catalog.parquet", "rejects.parquet"):
             (out_dir / marker).unlink(missing_ok=True)
         shutil.rmtree(state, ignore_errors=True)
         shutil.rmtree(shard_dir, ignore_errors=True)

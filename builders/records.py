@@ -25,8 +25,9 @@ class BuildError(UserError):
     """A problem with the user's input: one line, exit code 2, nothing written."""
 
 
-class LayoutError(UserError):
-    """The raw tree of a source is missing something; the message is one line for a person."""
+class LayoutError(BuildError):
+    """The raw tree of a source is missing something; the message is one line for a person (a BuildError, so
+    it reaches the build's caller as it is)."""
 
 
 @dataclass(slots=True)

@@ -22,29 +22,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from slotmim_data.atomic import atomic_path
+from slotmim_data.catalogs import CATALOG_SCHEMA
 
-CATALOG = pa.schema([
-    ("id", pa.string()),  # "<source>/<source key>"
-    ("source", pa.string()),
-    ("source_split", pa.string()),
-    ("source_path", pa.string()),  # relative to the data root
-    ("label", pa.string()),
-    ("label_index", pa.int32()),
-    ("video_uid", pa.string()),
-    ("frame_time_s", pa.float64()),
-    ("frame_index", pa.int64()),
-    ("orig_width", pa.int32()),
-    ("orig_height", pa.int32()),
-    ("width", pa.int32()),
-    ("height", pa.int32()),
-    ("num_objects", pa.int32()),
-    ("sha256", pa.string()),  # of the stored JPEG bytes
-    ("shard", pa.string()),  # file name under shards/
-    ("key", pa.string()),  # webdataset key: <key>.jpg and <key>.json in the shard
-    ("offset", pa.int64()),  # byte offset of the JPEG data inside the tar
-    ("size", pa.int32()),  # byte size of the JPEG data
-    ("meta", pa.string()),  # JSON object of source-specific metadata, or null
-])
+CATALOG = CATALOG_SCHEMA  # the catalog's columns: owned by the core (slotmim_data.catalogs)
 
 REJECTS = pa.schema([
     ("id", pa.string()),

@@ -7,15 +7,35 @@ A catalog argument is, in this order:
    ``--out`` where a command has one, else ``$SLOTMIM_CATALOGS``, else ``./catalogs``.
 
 Anything else is a one-line :class:`CatalogNotFound` that says where it looked and how to build it.
+
+This module owns the catalog, the contract between the three programs; every reader goes through it:
+
+* :data:`CATALOG_SCHEMA`: the catalog's columns (``builders.schemas`` writes them);
+* :class:`BuildInfo`: the build record ``build.json``, typed and versioned (:data:`BUILD_FORMAT`), written by the
+  builder through :meth:`BuildInfo.write` and read by everyone through :meth:`BuildInfo.read`;
+* :meth:`Catalog.open`: the one definition of a finished build (``catalog.parquet`` beside a ``build.json``
+  that parses), :func:`finished_builds` for every finished build under a root;
+* :func:`shard_path`: the one shard containment rule, :meth:`Catalog.shards` the shard list under it;
+* :meth:`Catalog.read_image`: a row's stored JPEG bytes, one ``pread`` at the row's tar offset.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 import os
 import re
+import stat
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
+from typing import Any, ClassVar
 
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from slotmim_data.atomic import write_atomic
 from slotmim_data.errors import UserError
 
 CATALOG_FILE = "catalog.parquet"
@@ -76,17 +96,19 @@ def inside(root: str | os.PathLike, name: str) -> Path:
 
 
 def resolve_catalog(spec: str | os.PathLike, root: str | os.PathLike | None = None) -> Path:
-    """The build folder (holding ``catalog.parquet``) that ``spec`` names; see the module docstring."""
+    """The build folder that ``spec`` names (see the module docstring): a folder holding ``catalog.parquet`` and
+    ``build.json``, that ``catalog.parquet`` file, or a build name under the catalogs root. Only a finished build
+    is found (:func:`is_finished` is the whole rule; :meth:`Catalog.open` also parses its build.json)."""
     text = os.fspath(spec)
     path = Path(text)
     if path.is_dir() and (path / CATALOG_FILE).is_file():
-        return path
+        return _finished(path, text)
     if path.is_file() and path.suffix == ".parquet":
-        return path.parent
+        return _finished(path.parent, text)
     base = catalogs_root(root)
     is_name = text != "" and os.sep not in text and (os.altsep is None or os.altsep not in text)
     if is_name and text not in (".", "..") and (base / text / CATALOG_FILE).is_file():
-        return base / text
+        return _finished(base / text, text)
     if path.is_dir():
         raise CatalogNotFound(
             f"catalog {text}: the folder has no {CATALOG_FILE}, so it is not a finished build "
@@ -100,29 +122,21 @@ def resolve_catalog(spec: str | os.PathLike, root: str | os.PathLike | None = No
     )
 
 
+def _finished(folder: Path, text: str) -> Path:
+    if not (folder / BUILD_FILE).is_file():
+        raise CatalogNotFound(
+            f"catalog {text}: {folder} has no {BUILD_FILE}, so it is not a finished build (an interrupted or "
+            f"hand-made one); rerun `builders build RECIPE --out {folder.parent}` to finish it"
+        )
+    return folder
+
+
 def catalog_file(spec: str | os.PathLike, root: str | os.PathLike | None = None) -> Path:
     """The Parquet file that ``spec`` names (a ``.parquet`` path is taken as it is)."""
     path = Path(os.fspath(spec))
     if path.is_file() and path.suffix == ".parquet":
         return path
     return resolve_catalog(spec, root) / CATALOG_FILE
-
-
-def read_build_info(build_dir: str | os.PathLike) -> dict:
-    """The build record (``build.json``) of a build folder as a dict; a one-line :class:`BadCatalog` when it is
-    missing, not JSON, or not a JSON object (a list, a number)."""
-    path = Path(build_dir) / BUILD_FILE
-    try:
-        info = json.loads(path.read_bytes())
-    except OSError as exc:
-        raise BadCatalog(f"{path}: cannot be read ({exc.strerror or exc}); the build is unfinished or damaged: "
-                         "rerun `builders build`") from None
-    except ValueError as exc:
-        raise BadCatalog(f"{path}: not JSON ({str(exc)[:120]}); the build is damaged: rerun `builders build`") from None
-    if not isinstance(info, dict):
-        raise BadCatalog(f"{path}: expected a JSON object (the build record), got a JSON {type(info).__name__}; "
-                         "the build is damaged: rerun `builders build`")
-    return info
 
 
 def shard_path(build_dir: str | os.PathLike, name: object) -> Path:
@@ -148,3 +162,354 @@ def shard_path(build_dir: str | os.PathLike, name: object) -> Path:
         raise BadCatalog(f"catalog {build_dir}: shard {name!r} leaves the catalog's {SHARD_DIR}/ folder: it resolves "
                          f"to {target}, outside {root} (a link out of the build); rebuild it with `builders build`")
     return target
+
+
+# ---------------------------------------------------------------------------------------------- the columns
+
+CATALOG_SCHEMA = pa.schema([
+    ("id", pa.string()),  # "<source>/<source key>"
+    ("source", pa.string()),
+    ("source_split", pa.string()),
+    ("source_path", pa.string()),  # relative to the data root
+    ("label", pa.string()),
+    ("label_index", pa.int32()),
+    ("video_uid", pa.string()),
+    ("frame_time_s", pa.float64()),
+    ("frame_index", pa.int64()),
+    ("orig_width", pa.int32()),
+    ("orig_height", pa.int32()),
+    ("width", pa.int32()),
+    ("height", pa.int32()),
+    ("num_objects", pa.int32()),
+    ("sha256", pa.string()),  # of the stored JPEG bytes
+    ("shard", pa.string()),  # file name under shards/
+    ("key", pa.string()),  # webdataset key: <key>.jpg and <key>.json in the shard
+    ("offset", pa.int64()),  # byte offset of the JPEG data inside the tar
+    ("size", pa.int32()),  # byte size of the JPEG data
+    ("meta", pa.string()),  # JSON object of source-specific metadata, or null
+])
+COLUMNS = tuple(CATALOG_SCHEMA.names)
+LOCATION_COLUMNS = ("id", "shard", "offset", "size")  # what locates a row's image bytes
+
+
+# ---------------------------------------------------------------------------------------------- build.json
+
+BUILD_FORMAT = 1  # the build.json schema; format 1 (every build so far) writes no key, a later one writes "format"
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    """One entry of build.json's ``shards``: a tar of the build, its row count, byte size and sha256."""
+
+    name: str
+    count: int
+    bytes: int
+    sha256: str
+
+
+# key -> the JSON types its value may have (bool is excluded from int below); every key is optional on read,
+# so builds older than a key open, with the field's default.
+_TYPES: dict[str, tuple[type, ...]] = {
+    "recipe": (str,), "recipe_description": (str,), "recipe_type": (str,), "provenance": (str,), "params": (dict,),
+    "plan_digest": (str, type(None)), "versions": (dict,), "images": (int, type(None)), "sources": (dict,),
+    "rejects": (dict,), "duplicates_removed": (int,), "dedup": (dict,), "leakage": (dict,), "warnings": (list,),
+    "passthrough": (int,), "estimated_bytes_per_image": (int, float), "shard_layout": (str,), "workers": (int,),
+    "engine": (str,), "timings": (dict,), "images_per_s": (int, float, type(None)), "resumed_shards": (int,),
+    "shards": (list,),
+}
+
+
+@dataclass(frozen=True)
+class BuildInfo:
+    """The build record (``build.json``): what was built from what, its counts, reports and shard list. Fields in
+    the file's key order; keys this version does not know are kept in ``extra`` (and written back after the
+    known ones)."""
+
+    recipe: str = ""
+    recipe_description: str = ""
+    recipe_type: str = ""  # paper Table 1 "Type"
+    provenance: str = ""
+    params: dict = field(default_factory=dict)  # the sealed plan parameters (seed, max_side, quality, data_root...)
+    plan_digest: str | None = None
+    versions: dict = field(default_factory=dict)
+    images: int | None = None
+    sources: dict = field(default_factory=dict)
+    rejects: dict = field(default_factory=dict)
+    duplicates_removed: int = 0
+    dedup: dict = field(default_factory=dict)
+    leakage: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+    passthrough: int = 0
+    estimated_bytes_per_image: int = 0
+    # "grouped": shards hold runs of whole videos (Source.locality), each written in a shuffled order; the
+    # trainer's loader then reads several shards at once. Else "rank order".
+    shard_layout: str = "rank order"
+    workers: int = 0
+    engine: str = "local"
+    timings: dict = field(default_factory=dict)
+    images_per_s: float | None = None
+    resumed_shards: int = 0
+    shards: tuple[ShardInfo, ...] = ()
+    extra: dict = field(default_factory=dict)
+    format: int = BUILD_FORMAT
+
+    FILE: ClassVar[str] = BUILD_FILE
+
+    @property
+    def grouped(self) -> bool:
+        return self.shard_layout == "grouped"
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {} if self.format == 1 else {"format": self.format}
+        for f in dataclasses.fields(self):
+            if f.name in ("extra", "format"):
+                continue
+            value = getattr(self, f.name)
+            out[f.name] = [dataclasses.asdict(s) for s in value] if f.name == "shards" else value
+        out.update(self.extra)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: object, where: str | os.PathLike = BUILD_FILE) -> BuildInfo:
+        """The record ``data`` (build.json parsed); a one-line :class:`BadCatalog` naming ``where`` when it is not a
+        JSON object, a known key has the wrong type, or it was written by a newer format."""
+        if not isinstance(data, Mapping):
+            raise BadCatalog(f"{where}: expected a JSON object (the build record), got a JSON {type(data).__name__}; "
+                             "the build is damaged: rerun `builders build`")
+        data = dict(data)
+        fmt = data.pop("format", 1)
+        if not isinstance(fmt, int) or isinstance(fmt, bool) or not 1 <= fmt <= BUILD_FORMAT:
+            raise BadCatalog(f"{where}: build record format {fmt!r}, this version reads formats 1 to {BUILD_FORMAT}; "
+                             "upgrade slotmim-data, or rebuild with this version's `builders build`")
+        known, extra = {}, {}
+        for key, value in data.items():
+            types = _TYPES.get(key)
+            if types is None:
+                extra[key] = value
+                continue
+            if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+                want = " or ".join("null" if t is type(None) else t.__name__ for t in types)
+                raise BadCatalog(f"{where}: {key} is {value!r}, expected {want}; the build is damaged: "
+                                 "rerun `builders build`")
+            known[key] = value
+        known["shards"] = tuple(_shard_info(entry, where) for entry in known.get("shards", ()))
+        return cls(**known, extra=extra, format=fmt)
+
+    @classmethod
+    def read(cls, build_dir: str | os.PathLike) -> BuildInfo:
+        """The build record of a build folder; a one-line :class:`BadCatalog` when it is missing, unreadable, not
+        JSON, or not a build record."""
+        path = Path(build_dir) / BUILD_FILE
+        try:
+            data = json.loads(path.read_bytes())
+        except OSError as exc:
+            raise BadCatalog(f"{path}: cannot be read ({exc.strerror or exc}); the build is unfinished or damaged: "
+                             "rerun `builders build`") from None
+        except ValueError as exc:
+            raise BadCatalog(f"{path}: not JSON ({str(exc)[:120]}); the build is damaged: rerun `builders build`") \
+                from None
+        return cls.from_dict(data, path)
+
+    def write(self, build_dir: str | os.PathLike) -> None:
+        """``build_dir/build.json``, atomically: the mark of a finished build, so the builder writes it last."""
+        write_atomic(Path(build_dir) / BUILD_FILE, json.dumps(self.to_dict(), indent=1) + "\n")
+
+
+def _shard_info(entry: object, where: str | os.PathLike) -> ShardInfo:
+    def whole(key: str) -> bool:
+        return isinstance(entry.get(key), int) and not isinstance(entry.get(key), bool)
+
+    if not isinstance(entry, Mapping) or not isinstance(entry.get("name"), str) or not whole("count") \
+            or not whole("bytes") or not isinstance(entry.get("sha256"), str):
+        raise BadCatalog(f"{where}: shard entry {entry!r} is not {{name, count, bytes, sha256}}; the build is damaged: "
+                         "rerun `builders build`")
+    return ShardInfo(entry["name"], entry["count"], entry["bytes"], entry["sha256"])
+
+
+def read_build_info(build_dir: str | os.PathLike) -> BuildInfo:
+    """:meth:`BuildInfo.read` (the name older callers use)."""
+    return BuildInfo.read(build_dir)
+
+
+# ---------------------------------------------------------------------------------------------- finished builds
+
+def is_finished(build_dir: str | os.PathLike) -> bool:
+    """The one definition of a finished build: ``catalog.parquet`` beside a ``build.json`` that parses as a build
+    record. (A build writes build.json last, so a killed or hand-made folder is never taken for a build.)"""
+    folder = Path(build_dir)
+    try:
+        if not (folder / CATALOG_FILE).is_file():
+            return False
+        st = os.stat(folder / BUILD_FILE)
+    except OSError:  # an unreadable or looping entry is not a build
+        return False
+    if not stat.S_ISREG(st.st_mode):
+        return False
+    return _parses(str(folder.resolve()), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=4096)
+def _parses(folder: str, dev: int, ino: int, size: int, mtime_ns: int) -> bool:
+    """Whether the build.json of this identity parses (cached: the viewer looks at every build on each request)."""
+    try:
+        BuildInfo.read(folder)
+    except BadCatalog:
+        return False
+    return True
+
+
+def finished_builds(root: str | os.PathLike) -> dict[str, Path]:
+    """name -> build folder of every finished build (:func:`is_finished`) directly under ``root``, by name; hidden
+    folders (a build's staging folder, an old build being deleted, caches) are not builds."""
+    root = Path(root)
+    try:
+        entries = sorted(root.iterdir()) if root.is_dir() else []
+    except OSError:
+        return {}
+    return {d.name: d for d in entries if not d.name.startswith(".") and is_finished(d)}
+
+
+# ---------------------------------------------------------------------------------------------- the catalog
+
+class Catalog:
+    """A finished build: its record, its catalog file, the shard list under the one containment rule, and row
+    access. Open one with :meth:`Catalog.open`; file descriptors are opened lazily, one per shard and process."""
+
+    def __init__(self, build_dir: Path, info: BuildInfo):
+        self.dir = Path(build_dir)
+        self.info = info
+        self._counts: dict[str, int] | None = None
+        self._fds: dict[str, int] = {}
+        self._pid = os.getpid()
+
+    @classmethod
+    def open(cls, spec: str | os.PathLike, root: str | os.PathLike | None = None) -> Catalog:
+        """The finished build ``spec`` names (a build folder, its catalog.parquet, or a build name under the
+        catalogs root): a one-line :class:`CatalogNotFound` when there is none, :class:`BadCatalog` when its
+        build.json does not parse."""
+        folder = resolve_catalog(spec, root)
+        return cls(folder, BuildInfo.read(folder))
+
+    def __repr__(self) -> str:
+        return f"Catalog({str(self.dir)!r})"
+
+    # -- where things are
+    @property
+    def name(self) -> str:
+        return self.dir.name
+
+    @property
+    def path(self) -> Path:
+        """The catalog.parquet."""
+        return self.dir / CATALOG_FILE
+
+    @property
+    def shard_dir(self) -> Path:
+        return self.dir / SHARD_DIR
+
+    # -- what the record says
+    @property
+    def grouped(self) -> bool:
+        """True when the builder laid the shards out by locality (Ego4D: each shard a run of whole videos)."""
+        return self.info.grouped
+
+    @property
+    def recipe(self) -> str:
+        """The recipe the catalog was built from, else the folder name."""
+        return self.info.recipe or self.name
+
+    @property
+    def digest(self) -> str | None:
+        """The build's plan digest: the same rows and parameters give the same digest, so a rebuilt or moved copy
+        of a catalog is recognised as the same catalog."""
+        return self.info.plan_digest or None
+
+    # -- rows
+    def schema(self) -> pa.Schema:
+        try:
+            return pq.read_schema(self.path)
+        except Exception as exc:  # noqa: BLE001 - pyarrow raises its own types for every kind of damage
+            raise BadCatalog(f"catalog {self.path}: not a readable Parquet file ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else ''}); rerun `builders build`") from None
+
+    def read_table(self, columns: list[str] | tuple[str, ...] | None = None) -> pa.Table:
+        """The catalog's rows (these columns); a one-line :class:`BadCatalog` when the file does not read or lacks
+        one of them."""
+        if columns is not None:
+            missing = [c for c in columns if c not in self.schema().names]
+            if missing:
+                raise BadCatalog(f"catalog {self.path} lacks columns {', '.join(missing)}; rebuild it with "
+                                 "`builders build`")
+        try:
+            return pq.read_table(self.path, columns=list(columns) if columns is not None else None)
+        except Exception as exc:  # noqa: BLE001
+            raise BadCatalog(f"catalog {self.path} could not be read as Parquet ({exc}); rerun `builders build`") \
+                from None
+
+    @property
+    def num_rows(self) -> int:
+        return sum(self.shard_counts().values())
+
+    # -- shards
+    def shard_path(self, name: object) -> Path:
+        """:func:`shard_path` of this build."""
+        return shard_path(self.dir, name)
+
+    def shard_counts(self) -> dict[str, int]:
+        """shard name -> rows in it, names sorted, every name checked by the containment rule; a one-line
+        :class:`BadCatalog` for a row without a shard or a shard name that leaves ``shards/``."""
+        if self._counts is None:
+            column = self.read_table(["shard"]).column("shard")
+            counts: dict[str, int] = {}
+            for name in column.to_pylist():
+                if name is None:
+                    raise BadCatalog(f"catalog {self.path} has rows without a shard; rebuild it with `builders build`")
+                if name not in counts:
+                    shard_path(self.dir, name)
+                    counts[name] = 0
+                counts[name] += 1
+            self._counts = dict(sorted(counts.items()))
+        return self._counts
+
+    def shards(self) -> list[tuple[Path, int]]:
+        """(shard path, rows in it) per shard, sorted by name; a one-line :class:`BadCatalog` when a shard file is
+        missing."""
+        counts = self.shard_counts()
+        missing = [n for n in counts if not self.shard_path(n).is_file()]
+        if missing:
+            raise BadCatalog(f"catalog {self.path}: {len(missing)} of {len(counts)} shards missing under "
+                             f"{self.shard_dir} (first: {missing[0]}); rebuild or copy the shards folder")
+        return [(self.shard_dir / n, c) for n, c in counts.items()]
+
+    # -- bytes
+    def read_image(self, row: Mapping[str, Any]) -> bytes:
+        """The stored JPEG bytes of a catalog row (its ``shard``, ``offset`` and ``size``): one ``pread`` at the tar
+        member's data offset. The shard passes the containment rule; a short read is a one-line
+        :class:`BadCatalog` (run `builders verify`)."""
+        shard, offset, size = row["shard"], row["offset"], row["size"]
+        if os.getpid() != self._pid:  # a forked worker: its own descriptors
+            self._fds, self._pid = {}, os.getpid()
+        fd = self._fds.get(shard)
+        if fd is None:
+            path = self.shard_path(shard)
+            try:
+                fd = self._fds[shard] = os.open(path, os.O_RDONLY)
+            except OSError as exc:
+                raise BadCatalog(f"catalog {self.dir}: shard {shard} cannot be opened ({exc.strerror or exc}); "
+                                 "rebuild or copy the shards folder") from None
+        data = os.pread(fd, int(size), int(offset))
+        if len(data) != int(size):
+            raise BadCatalog(f"shard {self.shard_dir / shard} is truncated at image {row.get('id', '?')} "
+                             f"({len(data)} of {size} bytes at {offset}); run `builders verify`")
+        return data
+
+    def close(self) -> None:
+        for fd in self._fds.values():
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._fds = {}
+
+    def __del__(self) -> None:
+        self.close()
