@@ -27,8 +27,9 @@ from rich.table import Table
 from rich.text import Text
 
 from slotmim_data.atomic import atomic_path, write_error
-from slotmim_data.catalogs import catalogs_root, data_root, inside
+from slotmim_data.catalogs import BadCatalog, BuildInfo, catalogs_root, data_root, inside, resolve_catalog
 from slotmim_data.cli import App
+from slotmim_data.errors import UserError
 from slotmim_data.log import ProgressLines
 
 app = App(no_args_is_help=True,
@@ -124,14 +125,9 @@ def reporter() -> RichReporter | PlainReporter:
 
 
 def build_dir_for(name: str, out: Path) -> Path:
-    path = Path(name)
-    if (path / "build.json").is_file():
-        return path
-    d = out / name
-    if not (d / "build.json").is_file() or not (d / "catalog.parquet").is_file():
-        fail(f"no complete build named {name!r} under {out} (missing {d / 'build.json'}); "
-             f"run `builders build {name}` or pass --out")
-    return d
+    """The build folder ``name`` names (a folder, its catalog.parquet, or a build name under ``out``), by the core's
+    one rule (a finished build has its build.json); whether that build.json parses is for the command to say."""
+    return resolve_catalog(name, out)
 
 
 @app.command("list")
@@ -205,7 +201,7 @@ def build(
                                                          "ray://head:10001) [env RAY_ADDRESS, else a local Ray]"),
 ):
     """Build a recipe into OUT/NAME/{catalog.parquet, shards/, build.json, rejects.parquet}."""
-    from .build import BuildError, BuildOptions
+    from .build import BuildOptions
     from .build import build as run_build
 
     if name is not None:
@@ -220,7 +216,7 @@ def build(
     try:
         with reporter() as rep:
             info = run_build(opts, rep)
-    except BuildError as exc:
+    except UserError as exc:  # BuildError, RecipeError, BadName, LayoutError: one line, exit 2
         fail(str(exc))
     except KeyboardInterrupt:
         console.print("[yellow]interrupted[/]: finished shards are kept; rerun the same command to resume")
@@ -413,9 +409,9 @@ def verify(
 
     d = build_dir_for(name, out or default_out())
     try:
-        info = json.loads((d / "build.json").read_text())
-        total, shards = int(info["images"]), len(info["shards"])
-    except (OSError, ValueError, KeyError, TypeError):
+        info = BuildInfo.read(d)
+        total, shards = info.images, len(info.shards)
+    except BadCatalog:
         total, shards = None, 0  # verify() reports what is wrong with it
     with reporter() as rep:
         rep.phase(f"verifying {shards} shards", total=total)

@@ -1,7 +1,8 @@
-"""SQL over built catalogs with DuckDB: every `<out>/<name>/catalog.parquet` that has a build.json is a
-view named after it (`inet-241k` -> `inet_241k`), and `catalogs` is the union of all of them with a
-`catalog` column. A build's report tables are views too: `<view>__duplicates`, `<view>__near_duplicates`,
-`<view>__leakage` and `<view>__rejects` (where the build wrote that file).
+"""SQL over built catalogs with DuckDB: every `<out>/<name>/catalog.parquet` of a finished build (its build.json
+parses: `slotmim_data.catalogs.is_finished`) is a view named after it (`inet-241k` -> `inet_241k`), and
+`catalogs` is the union of all of them with a `catalog` column. A build's report tables are views too:
+`<view>__duplicates`, `<view>__near_duplicates`, `<view>__leakage` and `<view>__rejects` (where the build wrote
+that file).
 
 The connection reads the catalogs and nothing else, by two mechanisms together:
 
@@ -28,6 +29,8 @@ from pathlib import Path
 
 import duckdb
 import pyarrow as pa
+
+from slotmim_data.catalogs import CATALOG_FILE, finished_builds
 
 from .recipes import UNION_VIEW, view_name
 
@@ -62,20 +65,8 @@ def glob_literal(path: str | Path) -> str:
 
 
 def built_catalogs(out: Path) -> dict[str, Path]:
-    """name -> catalog.parquet for every complete build under `out`."""
-    out = Path(out)
-    if not out.is_dir():
-        return {}
-    found = {}
-    for d in sorted(out.iterdir()):
-        if d.name.startswith("."):  # a build's staging folder, an old build being deleted, caches
-            continue
-        try:
-            if (d / "catalog.parquet").is_file() and (d / "build.json").is_file():
-                found[d.name] = d / "catalog.parquet"
-        except OSError:  # an unreadable or looping entry is not a build
-            continue
-    return found
+    """name -> catalog.parquet for every finished build under `out` (the core's one rule: its build.json parses)."""
+    return {name: folder / CATALOG_FILE for name, folder in finished_builds(out).items()}
 
 
 @dataclass

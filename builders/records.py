@@ -16,9 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from PIL import Image
-
 from slotmim_data.errors import UserError
+from slotmim_data.images import Payload, Reject  # noqa: F401 - the image codec's types, owned by the core
 
 
 class BuildError(UserError):
@@ -62,15 +61,6 @@ class Record:
 RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(Record))
 
 
-@dataclass(slots=True, frozen=True)
-class Reject:
-    """A record that could not be stored, and why (one short phrase)."""
-
-    reason: str
-    detail: str = ""
-
-
-Payload = bytes | Image.Image | Reject
 
 
 # No image a build should store is this large; a bigger "image" is a mistake (a video, a disk image) that

@@ -7,7 +7,7 @@ from pathlib import Path
 import duckdb
 import pyarrow.parquet as pq
 
-from slotmim_data.catalogs import BadCatalog, read_build_info
+from slotmim_data.catalogs import BadCatalog, BuildInfo
 
 COLUMNS = ("source", "source_split", "label", "num_objects", "video_uid", "orig_width", "orig_height", "width",
            "height", "size")
@@ -36,7 +36,7 @@ def _check_catalog(path: Path) -> None:
 
 def catalog_stats(build_dir: Path) -> dict:
     path = build_dir / "catalog.parquet"
-    info = read_build_info(build_dir)
+    info = BuildInfo.read(build_dir)
     _check_catalog(path)
     con = duckdb.connect(":memory:")
     row = _q(con, """
@@ -57,7 +57,7 @@ def catalog_stats(build_dir: Path) -> dict:
             "#Image": n,
             "#Obj/Img": round(obj, 1) if n_obj else None,
             "#Class": n_cls or None,
-            "Type": info.get("recipe_type") or None,
+            "Type": info.recipe_type or None,
             "Video": bool(video),
         },
         "videos": n_videos,
@@ -66,9 +66,9 @@ def catalog_stats(build_dir: Path) -> dict:
         "bytes": {"total": total, "mean": mean},
         "per_source": [dict(zip(("source", "split", "images", "obj_per_img", "classes", "bytes"), r))
                        for r in per_source],
-        "rejects": info.get("rejects", {}),
-        "duplicates_removed": info.get("duplicates_removed", 0),
-        "dedup": info.get("dedup", {}),
-        "leakage": info.get("leakage", {"checked": False}),
-        "sources": info.get("sources", {}),
+        "rejects": info.rejects,
+        "duplicates_removed": info.duplicates_removed,
+        "dedup": info.dedup,
+        "leakage": info.leakage or {"checked": False},
+        "sources": info.sources,
     }

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from slotmim_data.catalogs import BadCatalog, read_build_info, shard_path
+from slotmim_data.catalogs import BUILD_FILE, CATALOG_FILE, BadCatalog, BuildInfo, shard_path
 
 from .shards import file_digest
 
@@ -19,25 +19,24 @@ def verify(build_dir: Path, on_image=None) -> list[str]:
     catalog, truncated tars) is reported as problems, never raised."""
     problems: list[str] = []
     try:
-        info = read_build_info(build_dir)
-        info["images"], info["shards"]  # noqa: B018 - the keys verify needs
-        listed = {s["name"]: s for s in info["shards"]}
+        info = BuildInfo.read(build_dir)
     except BadCatalog as exc:
         return [str(exc)]
-    except (KeyError, TypeError) as exc:
-        return [f"{build_dir / 'build.json'}: not a readable build record ({type(exc).__name__}: {exc}); "
-                "the build is unfinished or damaged: rerun `builders build`"]
+    if info.images is None:
+        return [f"{build_dir / BUILD_FILE}: not a build record (no images count); the build is unfinished or "
+                "damaged: rerun `builders build`"]
+    listed = {s.name: s for s in info.shards}
     try:
-        tbl = pq.read_table(build_dir / "catalog.parquet",
+        tbl = pq.read_table(build_dir / CATALOG_FILE,
                             columns=["id", "shard", "key", "offset", "size", "sha256"])
     except Exception as exc:  # pyarrow raises its own types for every kind of damage
-        return [f"{build_dir / 'catalog.parquet'}: not a readable catalog ({type(exc).__name__}: {exc}); "
+        return [f"{build_dir / CATALOG_FILE}: not a readable catalog ({type(exc).__name__}: {exc}); "
                 "rerun `builders build` to rewrite it"]
     rows = defaultdict(list)
     for r in tbl.to_pylist():
         rows[r["shard"]].append(r)
-    if tbl.num_rows != info["images"]:
-        problems.append(f"catalog has {tbl.num_rows} rows, build.json says {info['images']}")
+    if tbl.num_rows != info.images:
+        problems.append(f"catalog has {tbl.num_rows} rows, build.json says {info.images}")
     for name in set(rows) - set(listed):
         problems.append(f"catalog rows point to shard {name}, which build.json does not list")
     paths = {}
@@ -54,11 +53,11 @@ def verify(build_dir: Path, on_image=None) -> list[str]:
             problems.append(f"{path}: missing")
             continue
         size, digest = file_digest(path)
-        if size != shard["bytes"] or digest != shard["sha256"]:
+        if size != shard.bytes or digest != shard.sha256:
             problems.append(f"{path}: size/sha256 differ from build.json")
         shard_rows = rows.get(name, [])
-        if len(shard_rows) != shard["count"]:
-            problems.append(f"{path}: catalog has {len(shard_rows)} rows, build.json says {shard['count']}")
+        if len(shard_rows) != shard.count:
+            problems.append(f"{path}: catalog has {len(shard_rows)} rows, build.json says {shard.count}")
         try:
             with tarfile.open(path) as tar:
                 members = {m.name: m for m in tar.getmembers()}

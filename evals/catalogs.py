@@ -11,7 +11,6 @@ centre-crop ``img_size``.
 from __future__ import annotations
 
 import io
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -22,20 +21,10 @@ import torch
 from PIL import Image
 
 from evals.errors import EvalInputError
-from slotmim.data import check_shard_name
-from slotmim.errors import SlotMIMError
-from slotmim_data.catalogs import CatalogNotFound, catalog_file
+from slotmim_data.catalogs import LOCATION_COLUMNS, Catalog
+from slotmim_data.errors import UserError
 
-REQUIRED_COLUMNS = ("id", "shard", "offset", "size")
-
-
-def resolve_catalog(path: Path | str) -> Path:
-    """The catalog.parquet that ``path`` names, by the one rule of :mod:`slotmim_data.catalogs` (a build folder,
-    its catalog.parquet, or a build name under $SLOTMIM_CATALOGS / ./catalogs)."""
-    try:
-        return catalog_file(path)
-    except CatalogNotFound as exc:
-        raise EvalInputError(str(exc)) from None
+REQUIRED_COLUMNS = LOCATION_COLUMNS
 
 
 @dataclass
@@ -54,7 +43,8 @@ def read_catalog(
 ) -> CatalogRows:
     if limit is not None and int(limit) < 1:
         raise EvalInputError(f"limit must be a positive number of images, got {limit}; leave it out to use every image")
-    parquet = resolve_catalog(path)
+    catalog = Catalog.open(path)  # the one finished-build rule; its one-line errors pass through
+    parquet = catalog.path
     try:
         schema = pq.read_schema(parquet)
     except Exception as exc:
@@ -132,15 +122,11 @@ class CatalogImages(torch.utils.data.Dataset):
     def __init__(self, rows: CatalogRows, img_size: int = 224, class_to_index: Optional[dict[str, int]] = None) -> None:
         self.rows = rows
         self.img_size = int(img_size)
-        self.shard_dir = rows.path.parent / "shards"
-        for shard in set(rows.shards):  # confined to shards/ (no absolute paths, no '..')
-            try:
-                check_shard_name(shard, rows.path)
-            except SlotMIMError as exc:
-                raise EvalInputError(str(exc)) from None
+        self.catalog = Catalog.open(rows.path)  # bytes by the core's rules (finished build, shards inside shards/)
+        self.shard_dir = self.catalog.shard_dir
+        for shard in set(rows.shards):  # the core's containment rule: a one-line BadCatalog passes through
+            self.catalog.shard_path(shard)
         self.class_to_index = class_to_index or {}
-        self._fds: dict[str, int] = {}
-        self._pid = os.getpid()
         missing = sorted({s for s in rows.shards if not (self.shard_dir / s).is_file()})
         if missing:
             raise EvalInputError(
@@ -151,22 +137,13 @@ class CatalogImages(torch.utils.data.Dataset):
         return len(self.rows.ids)
 
     def read_bytes(self, index: int) -> bytes:
-        if os.getpid() != self._pid:  # forked worker: its own descriptors
-            self._fds, self._pid = {}, os.getpid()
-        shard = self.rows.shards[index]
-        fd = self._fds.get(shard)
-        if fd is None:
-            fd = self._fds[shard] = os.open(self.shard_dir / shard, os.O_RDONLY)
-        size = int(self.rows.sizes[index])
-        data = os.pread(fd, size, int(self.rows.offsets[index]))
-        if len(data) != size:
-            raise EvalInputError(f"shard {self.shard_dir / shard} is truncated at image {self.rows.ids[index]}")
-        return data
+        return self.catalog.read_image({"id": self.rows.ids[index], "shard": self.rows.shards[index],
+                                        "offset": int(self.rows.offsets[index]), "size": int(self.rows.sizes[index])})
 
     def load(self, index: int) -> Image.Image:
         try:
             return resize_center_crop(Image.open(io.BytesIO(self.read_bytes(index))), self.img_size)
-        except EvalInputError:
+        except UserError:
             raise
         except Exception as exc:  # PIL raises OSError, SyntaxError, ValueError, NotImplementedError, ...
             raise EvalInputError(
@@ -180,10 +157,3 @@ class CatalogImages(torch.utils.data.Dataset):
         if self.rows.labels is not None:
             label = self.class_to_index.get(self.rows.labels[index], -1)
         return index, image, label
-
-    def __del__(self) -> None:
-        for fd in getattr(self, "_fds", {}).values():
-            try:
-                os.close(fd)
-            except OSError:
-                pass

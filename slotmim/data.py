@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 import torch
 import webdataset as wds
 from PIL import Image
@@ -35,101 +34,27 @@ from slotmim.config import Config
 from slotmim.errors import SlotMIMError
 from slotmim.masking import BlockMasking
 from slotmim.views import TwoViewTransform
-from slotmim_data.catalogs import BUILD_FILE, BadCatalog, CatalogNotFound, catalog_file, read_build_info, shard_path
+from slotmim_data.catalogs import Catalog
+from slotmim_data.errors import UserError
 
-CATALOG_FILE = "catalog.parquet"
 AUTO_OPEN_SHARDS = 16  # train.open_shards = 0 on a grouped catalog (benchmarks/bench_ego4d.py --case mixing)
 
 
 # ---------------------------------------------------------------------------------------------
-# Catalog
-
-
-@dataclass
-class Catalog:
-    path: Path  # the catalog.parquet
-    shard_dir: Path
-    shards: list[tuple[str, int]]  # (absolute shard path, rows in it), sorted by name
-    num_rows: int
-
-    @property
-    def name(self) -> str:
-        return self.path.parent.name
-
-    def _build_info(self) -> dict:
-        """The build record beside the catalog ({} when there is none: a catalog written by hand); a damaged one
-        (not JSON, or not a JSON object) is a one-line error, never a traceback."""
-        if not (self.path.parent / BUILD_FILE).exists():
-            return {}
-        try:
-            return read_build_info(self.path.parent)
-        except BadCatalog as exc:
-            raise SlotMIMError(f"--catalog {self.path.parent}: {exc}") from None
-
-    @property
-    def grouped(self) -> bool:
-        """True when the builder laid the shards out by locality (Ego4D: each shard a run of whole
-        videos): the loader then reads several shards at once (train.open_shards auto)."""
-        return self._build_info().get("shard_layout") == "grouped"
-
-    @property
-    def recipe(self) -> str:
-        """The recipe the catalog was built from (its build.json), else the folder name: recorded in
-        checkpoints so evaluations can label results by pre-training dataset."""
-        value = self._build_info().get("recipe")
-        return value if isinstance(value, str) and value else self.name
-
-    @property
-    def digest(self) -> str | None:
-        """The build's plan digest (build.json): the same rows and parameters give the same digest, so a
-        rebuilt or moved copy of a catalog is recognised as the same catalog."""
-        value = self._build_info().get("plan_digest")
-        return str(value) if isinstance(value, (str, int)) and value else None
-
-
-def check_shard_name(name: Any, catalog: Path) -> str:
-    """A catalog's `shard` value must name a file inside its own shards/ folder, links resolved (the core's one
-    rule, `slotmim_data.catalogs.shard_path`), so a crafted or damaged catalog cannot make a reader open files
-    elsewhere."""
-    try:
-        shard_path(Path(catalog).parent, name)
-    except BadCatalog as exc:
-        raise SlotMIMError(str(exc).replace(f"catalog {Path(catalog).parent}:", f"catalog {catalog}:", 1)) from None
-    return name
-
-
-def resolve_catalog(arg: str | os.PathLike) -> Path:
-    """The catalog.parquet that ``arg`` names, by the one rule of :mod:`slotmim_data.catalogs`."""
-    try:
-        return catalog_file(arg)
-    except CatalogNotFound as exc:
-        raise SlotMIMError(str(exc)) from None
+# Catalog: the core's (slotmim_data.catalogs.Catalog: the finished-build rule, the shard containment rule)
 
 
 def open_catalog(arg: str | os.PathLike) -> Catalog:
-    path = resolve_catalog(arg)
+    """The finished build ``arg`` names, its shard list read and checked (every shard inside its ``shards/``
+    folder, every shard file there, at least one row); the core's one-line errors as :class:`SlotMIMError`."""
     try:
-        table = pq.read_table(path, columns=["shard"])
-    except Exception as exc:
-        raise SlotMIMError(f"catalog {path} could not be read as Parquet with a 'shard' column ({exc})") from exc
-    shard_dir = path.parent / "shards"
-    counts: dict[str, int] = {}
-    for name in table.column("shard").to_pylist():
-        if name is None:
-            raise SlotMIMError(f"catalog {path} has rows without a shard; rebuild it with `builders build`")
-        if name not in counts:
-            check_shard_name(name, path)
-        counts[name] = counts.get(name, 0) + 1
-    if not counts:
-        raise SlotMIMError(f"catalog {path} has no rows (empty shard list); nothing to train on")
-    missing = [n for n in sorted(counts) if not (shard_dir / n).is_file()]
-    if missing:
-        raise SlotMIMError(
-            f"catalog {path}: {len(missing)} of {len(counts)} shards missing under {shard_dir} (first: {missing[0]}); "
-            f"rebuild or copy the shards folder"
-        )
-    shards = [(str(shard_dir / n), counts[n]) for n in sorted(counts)]
-    return Catalog(path=path, shard_dir=shard_dir, shards=shards, num_rows=table.num_rows)
+        catalog = Catalog.open(arg)
+        catalog.shards  # noqa: B018 - read and checked here, before any worker starts
+    except UserError as exc:
+        raise SlotMIMError(str(exc)) from None
+    if not catalog.num_rows:
+        raise SlotMIMError(f"catalog {catalog.path} has no rows (empty shard list); nothing to train on")
+    return catalog
 
 
 # ---------------------------------------------------------------------------------------------

@@ -375,9 +375,10 @@ class Catalog:
     """A finished build: its record, its catalog file, the shard list under the one containment rule, and row
     access. Open one with :meth:`Catalog.open`; file descriptors are opened lazily, one per shard and process."""
 
-    def __init__(self, build_dir: Path, info: BuildInfo):
+    def __init__(self, build_dir: Path, info: BuildInfo, path: Path | None = None):
         self.dir = Path(build_dir)
         self.info = info
+        self.path = Path(path) if path is not None else self.dir / CATALOG_FILE  # the catalog.parquet
         self._counts: dict[str, int] | None = None
         self._fds: dict[str, int] = {}
         self._pid = os.getpid()
@@ -388,7 +389,7 @@ class Catalog:
         catalogs root): a one-line :class:`CatalogNotFound` when there is none, :class:`BadCatalog` when its
         build.json does not parse."""
         folder = resolve_catalog(spec, root)
-        return cls(folder, BuildInfo.read(folder))
+        return cls(folder, BuildInfo.read(folder), catalog_file(spec, root))
 
     def __repr__(self) -> str:
         return f"Catalog({str(self.dir)!r})"
@@ -397,11 +398,6 @@ class Catalog:
     @property
     def name(self) -> str:
         return self.dir.name
-
-    @property
-    def path(self) -> Path:
-        """The catalog.parquet."""
-        return self.dir / CATALOG_FILE
 
     @property
     def shard_dir(self) -> Path:
@@ -429,7 +425,7 @@ class Catalog:
         try:
             return pq.read_schema(self.path)
         except Exception as exc:  # noqa: BLE001 - pyarrow raises its own types for every kind of damage
-            raise BadCatalog(f"catalog {self.path}: not a readable Parquet file ({type(exc).__name__}: "
+            raise BadCatalog(f"catalog {self.path} could not be read as Parquet ({type(exc).__name__}: "
                              f"{str(exc).splitlines()[0] if str(exc) else ''}); rerun `builders build`") from None
 
     def read_table(self, columns: list[str] | tuple[str, ...] | None = None) -> pa.Table:
@@ -471,7 +467,8 @@ class Catalog:
             self._counts = dict(sorted(counts.items()))
         return self._counts
 
-    def shards(self) -> list[tuple[Path, int]]:
+    @functools.cached_property
+    def shards(self) -> list[tuple[str, int]]:
         """(shard path, rows in it) per shard, sorted by name; a one-line :class:`BadCatalog` when a shard file is
         missing."""
         counts = self.shard_counts()
@@ -479,7 +476,7 @@ class Catalog:
         if missing:
             raise BadCatalog(f"catalog {self.path}: {len(missing)} of {len(counts)} shards missing under "
                              f"{self.shard_dir} (first: {missing[0]}); rebuild or copy the shards folder")
-        return [(self.shard_dir / n, c) for n, c in counts.items()]
+        return [(str(self.shard_dir / n), c) for n, c in counts.items()]
 
     # -- bytes
     def read_image(self, row: Mapping[str, Any]) -> bytes:

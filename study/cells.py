@@ -27,6 +27,7 @@ from evals.manipulation.demos import selected_suites, tasks_by_suite
 from evals.manipulation.presets import load_preset as load_manipulation_preset
 from evals.manipulation.train import evaluation_points
 from slotmim.config import load_preset, parse_override
+from slotmim_data.catalogs import BadCatalog, BuildInfo
 from slotmim_data.catalogs import data_root as default_data_root
 from slotmim_data.errors import UserError
 from slotmim_data.robots import get_suite
@@ -129,10 +130,9 @@ def _built_rows(study_dir: Path | None, out: str) -> int | None:
     """Rows of a finished build in the study folder (the real size of a count = "all" recipe)."""
     if study_dir is None:
         return None
-    info = study_dir / out / "build.json"
     try:
-        return int(json.loads(info.read_text())["images"])
-    except (OSError, ValueError, KeyError, TypeError):
+        return BuildInfo.read(study_dir / out).images
+    except BadCatalog:
         return None
 
 

@@ -5,7 +5,6 @@ and pre-training seeds) against pre-training set size, one line per (method, dat
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 from collections import defaultdict
@@ -19,6 +18,7 @@ import numpy as np  # noqa: E402
 
 from evals.report import build_report  # noqa: E402
 from evals.results import load_all_records  # noqa: E402
+from slotmim_data.catalogs import BadCatalog, BuildInfo  # noqa: E402
 
 from .cells import Graph  # noqa: E402
 from .config import StudyError  # noqa: E402
@@ -31,8 +31,8 @@ def scale_points(study_dir: Path, graph: Graph, records: list[dict]) -> list[dic
         cell = graph.cells[graph.resolve(f"build/{entry.name}")]
         images = cell.params.get("nominal_images")
         try:
-            images = json.loads((study_dir / cell.out / "build.json").read_text())["images"]
-        except (OSError, ValueError, KeyError):
+            images = BuildInfo.read(study_dir / cell.out).images or images
+        except BadCatalog:
             pass
         if images:
             sizes[entry.name] = (cell.params.get("type") or entry.name, int(images))

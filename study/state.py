@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from slotmim_data.atomic import pid_alive, write_json_atomic
+from slotmim_data.catalogs import is_finished
 
 from .cells import Cell, Graph, safe
 from .config import StudyError
@@ -58,7 +59,7 @@ def write_marker(study_dir: Path, key: str, **fields: Any) -> dict:
 def output_exists(study_dir: Path, cell: Cell) -> bool:
     path = study_dir / cell.out
     if cell.kind in ("build", "demos"):
-        return (path / "build.json").is_file() and (path / "catalog.parquet").is_file()
+        return is_finished(path)
     if cell.kind == "train":
         return (path / "checkpoints" / "last.pt").is_file()
     if cell.kind == "eval" and cell.eval_kind == "manipulation":

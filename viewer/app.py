@@ -166,7 +166,7 @@ class App:
         return st
 
     def data_root(self, catalog: str) -> Path | None:
-        root = (self.store.build_info(catalog).get("params") or {}).get("data_root")
+        root = self.store.build_info(catalog).params.get("data_root")
         return Path(root) if isinstance(root, str) and root else None
 
     def label_names(self, catalog: str) -> dict[str, str]:
@@ -206,8 +206,8 @@ class App:
             try:
                 st = self.stats(name)
                 info = self.store.build_info(name)
-                entry.update(table1=st["table1"], shards=len(info.get("shards", [])), bytes=st["bytes"]["total"],
-                             recipe=info.get("recipe"))
+                entry.update(table1=st["table1"], shards=len(info.shards), bytes=st["bytes"]["total"],
+                             recipe=info.recipe or None)
             except Exception as exc:  # one catalog's broken stats must not hide the others  # noqa: BLE001
                 entry["error"] = f"{type(exc).__name__}: {exc}"
             rows.append(entry)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import logging
 import os
 import stat
@@ -29,6 +28,7 @@ import duckdb
 from PIL import Image
 
 from builders.query import UNION_VIEW, Catalogs, QueryError, built_catalogs, check_read_only, open_catalogs, quote_ident
+from slotmim_data.catalogs import BUILD_FILE, CATALOG_FILE, BadCatalog, BuildInfo, shard_path
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +54,7 @@ def build_identity(build_dir: Path) -> str | None:
     """A short string that changes whenever the build is rewritten or swapped: inode, size and mtime of its
     build.json and catalog.parquet. None if either is missing."""
     parts = []
-    for name in ("build.json", "catalog.parquet"):
+    for name in (BUILD_FILE, CATALOG_FILE):
         try:
             st = os.stat(build_dir / name)
         except OSError:
@@ -223,12 +223,13 @@ class Store:
         """This thread's cursor on the current generation's sandboxed connection."""
         return self.gen.cursor()
 
-    def build_info(self, catalog: str) -> dict:
+    def build_info(self, catalog: str) -> BuildInfo:
+        """The build's record (the core's BuildInfo); an empty one, with a warning, when it no longer reads."""
         try:
-            return json.loads((self.build_dir(catalog) / "build.json").read_text())
-        except (OSError, ValueError) as exc:
-            log.warning("%s: build.json does not read (%s)", self.build_dir(catalog), exc)
-            return {}
+            return BuildInfo.read(self.build_dir(catalog))
+        except BadCatalog as exc:
+            log.warning("%s", exc)
+            return BuildInfo()
 
     def sql(self, sql: str, limit: int | None = None, offset: int = 0):
         """The user's SQL on the sandboxed connection: (pyarrow Table, has_more). QueryError on refusal or
@@ -378,17 +379,12 @@ class Store:
 
     # -- bytes ------------------------------------------------------------------------------------------
     def shard_path(self, catalog: str, shard: str) -> Path:
-        """The shard file of a catalog row, confined to the build's shards/ folder."""
-        root = (self.build_dir(catalog) / "shards").resolve()
-        if not isinstance(shard, str) or not shard or "\x00" in shard:
-            raise BadRow(f"{catalog}: a row has no usable shard name")
-        rel = Path(shard)
-        if rel.is_absolute() or ".." in rel.parts:
-            raise BadRow(f"{catalog}: shard {shard!r} is not a file under its shards/ folder")
-        path = (root / rel).resolve()
-        if not path.is_relative_to(root):
-            raise BadRow(f"{catalog}: shard {shard!r} resolves outside {root}")
-        return path
+        """The shard file of a catalog row, by the core's one containment rule (inside the build's shards/
+        folder, links resolved); a row that breaks it is a BadRow (the page says why, nothing is read)."""
+        try:
+            return shard_path(self.build_dir(catalog), shard)
+        except BadCatalog as exc:
+            raise BadRow(str(exc)) from None
 
     def image_bytes(self, loc: Location) -> bytes:
         path = self.shard_path(loc.catalog, loc.shard)

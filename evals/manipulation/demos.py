@@ -2,8 +2,8 @@
 
 A demo frame is a JPEG inside a shard: rendered by ``slotmim_data.robots.metaworld.MetaWorldEnv`` and encoded by
 the builder's image stage with the build's ``max_side`` and ``quality`` (``build.json``). A rollout frame must
-look the same to the encoder, so :class:`FrameCodec` sends it through that very image stage
-(``builders.images.process``) and both then share :meth:`FrameCodec.decode` (decode, resize to the encoder's
+look the same to the encoder, so :class:`FrameCodec` sends it through that very image stage (the core's codec,
+``slotmim_data.images.process``) and both then share :meth:`FrameCodec.decode` (decode, resize to the encoder's
 input size; :mod:`evals.manipulation.frames`). Camera, horizon and render settings come from the catalog rows,
 never from defaults.
 """
@@ -20,9 +20,13 @@ from typing import Optional
 import numpy as np
 import pyarrow.parquet as pq
 
-from evals.catalogs import CatalogImages, CatalogRows, resolve_catalog
+from builders.build import BuildOptions, build
+from builders.recipes import Component, Recipe, get_recipe
+from evals.catalogs import CatalogImages, CatalogRows
 from evals.errors import EvalInputError
 from evals.manipulation.frames import FrameCodec
+from slotmim_data import robots
+from slotmim_data.catalogs import Catalog, catalogs_root, is_finished
 from slotmim_data.robots import TaskSpec
 from slotmim_data.robots.rendering import RenderSettings
 
@@ -32,9 +36,7 @@ log = logging.getLogger(__name__)
 def task_spec(suite: str, meta: dict) -> TaskSpec:
     """The protocol of a demo task: camera, horizon and action repeat as recorded in the catalog; the
     success rule from the suite's task table (the suite's first task's for a task outside it)."""
-    from slotmim_data.robots import get_suite
-
-    tasks = get_suite(suite).TASKS
+    tasks = robots.get_suite(suite).TASKS
     known = tasks.get(meta["task"]) or next(iter(tasks.values()))
     return TaskSpec(suite, meta["task"], meta["camera"], int(meta["horizon"]), int(meta.get("action_repeat", 1)),
                     known.success_steps)
@@ -85,21 +87,13 @@ class DemoSet:
         return np.stack([self.codec.decode(self.frame_bytes(i), img_size) for i in indices])
 
 
-def read_build_info(catalog_parquet: Path) -> dict:
-    build_json = catalog_parquet.parent / "build.json"
-    if not build_json.is_file():
-        raise EvalInputError(f"catalog {catalog_parquet.parent} has no build.json (incomplete build?); rebuild it "
-                             "with `builders build metaworld-demos`")
-    return json.loads(build_json.read_text())
-
-
 def read_demos(catalog: Path | str, tasks: Optional[list[str]] = None,
                demos_per_task: Optional[int] = None) -> dict[str, DemoSet]:
     """Demo sets of a catalog, one per task (the catalog's task order); ``demos_per_task`` keeps the first N
     episodes of each task (episodes are numbered in the order the expert produced them)."""
-    parquet = resolve_catalog(catalog)
-    info = read_build_info(parquet)
-    params = info.get("params", {})
+    opened = Catalog.open(catalog)  # the one finished-build rule: its one-line errors pass through
+    parquet, info = opened.path, opened.info
+    params = info.params
     codec = FrameCodec(int(params.get("max_side", 512)), int(params.get("quality", 90)))
     columns = ["id", "source", "shard", "offset", "size", "label", "meta"]
     schema = pq.read_schema(parquet)
@@ -109,15 +103,13 @@ def read_demos(catalog: Path | str, tasks: Optional[list[str]] = None,
     table = pq.read_table(parquet, columns=columns).to_pydict()
     rows_by_task: dict[str, list[tuple]] = defaultdict(list)
     task_order: list[str] = []
-    from slotmim_data.robots import SUITES
-
     suites: dict[str, str] = {}
     for i, source in enumerate(table["source"]):
         if table["meta"][i] is None:
             continue
         meta = json.loads(table["meta"][i])
         suite = meta.get("suite", source)
-        if suite not in SUITES or not {"task", "episode", "step", "action"} <= set(meta):
+        if suite not in robots.SUITES or not {"task", "episode", "step", "action"} <= set(meta):
             continue
         task = meta["task"]
         suites[task] = suite
@@ -125,7 +117,7 @@ def read_demos(catalog: Path | str, tasks: Optional[list[str]] = None,
             task_order.append(task)
         rows_by_task[task].append((meta["episode"], meta["step"], i, meta))
     if not rows_by_task:
-        raise EvalInputError(f"catalog {parquet} holds no robot demonstrations ({', '.join(SUITES)}); build one "
+        raise EvalInputError(f"catalog {parquet} holds no robot demonstrations ({', '.join(robots.SUITES)}); build one "
                              "with `builders build metaworld-demos` (or kitchen-demos) and pass its folder")
     wanted = list(tasks) if tasks else task_order
     unknown = [t for t in wanted if t not in rows_by_task]
@@ -156,7 +148,7 @@ def read_demos(catalog: Path | str, tasks: Optional[list[str]] = None,
             sizes=np.asarray([table["size"][i] for i in index], dtype=np.int64), labels=None)
         out[task] = DemoSet(
             task=task, spec=task_spec(suites[task], first), render=render, codec=codec,
-            catalog=parquet, build_digest=str(info.get("plan_digest", "")), ids=catalog_rows.ids,
+            catalog=parquet, build_digest=str(info.plan_digest or ""), ids=catalog_rows.ids,
             episodes=np.asarray([r[0] for r in rows], dtype=np.int64),
             steps=np.asarray([r[1] for r in rows], dtype=np.int64),
             actions=np.asarray([r[3]["action"] for r in rows], dtype=np.float32),
@@ -169,28 +161,13 @@ def read_demos(catalog: Path | str, tasks: Optional[list[str]] = None,
 # ------------------------------------------------------------------------------------------ building
 
 def default_catalogs_root() -> Path:
-    from slotmim_data.catalogs import catalogs_root
     return catalogs_root()
 
 
-def _toml_value(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
-    raise TypeError(f"cannot write {type(value).__name__} to TOML")
-
-
-def restricted_recipe(recipe: str, name: str, tasks: list[str], demos_per_task: int) -> str:
-    """TOML text of ``recipe`` restricted to ``tasks`` (all when empty) and at most ``demos_per_task`` demos."""
-    from builders.recipes import get_recipe
-
+def restricted_recipe(recipe: str, name: str, tasks: list[str], demos_per_task: int) -> Recipe:
+    """``recipe`` restricted to ``tasks`` (all when empty) and at most ``demos_per_task`` demos, named ``name``: a
+    :class:`Recipe` for ``builders.build.build`` (its type, provenance and [defaults] kept; its file recorded as
+    the one it derives from)."""
     base = get_recipe(recipe)
     comps = [c for c in base.components if c.options.get("tasks")]  # the simulated-demo component
     if len(comps) != 1:
@@ -205,36 +182,26 @@ def restricted_recipe(recipe: str, name: str, tasks: list[str], demos_per_task: 
         options["tasks"] = [t for t in options["tasks"] if t["name"] in tasks]
     options["demos_per_task"] = min(int(options.get("demos_per_task", 25)), int(demos_per_task))
     description = f"{base.name} restricted to {len(options['tasks'])} task(s) x {options['demos_per_task']} demos"
-    lines = [f"name = {_toml_value(name)}", f"description = {_toml_value(description)}",
-             f"type = {_toml_value(base.type)}", f"provenance = {_toml_value(base.provenance)}", "",
-             "[[components]]", f"source = {_toml_value(comps[0].source)}", 'count = "all"', "", "[components.options]"]
-    lines += [f"{key} = {_toml_value(value)}" for key, value in options.items()]
-    if base.defaults:
-        lines += ["", "[defaults]"] + [f"{key} = {_toml_value(value)}" for key, value in base.defaults.items()]
-    return "\n".join(lines) + "\n"
+    return Recipe(name=name, description=description, type=base.type, provenance=base.provenance,
+                  components=(Component(source=comps[0].source, splits=None, count=None, options=options),),
+                  defaults=dict(base.defaults), path=base.path)
 
 
 def ensure_demo_catalog(catalog_dir: Path, recipe: str, tasks: list[str], demos_per_task: int, *,
                         seed: int = 0, workers: int = 0) -> Path:
-    """Build the demo catalog ``catalog_dir`` if it is not there: ``recipe`` itself when the folder is named
-    after it, else the recipe restricted to ``tasks`` x ``demos_per_task`` (the cpu-smoke catalog)."""
+    """Build the demo catalog ``catalog_dir`` if it is not a finished build: ``recipe`` itself when the folder is
+    named after it, else the recipe restricted to ``tasks`` x ``demos_per_task`` (the cpu-smoke catalog), passed
+    to the builder as a :class:`Recipe` object. The builder's one-line errors pass through."""
     catalog_dir = Path(catalog_dir)
-    if (catalog_dir / "catalog.parquet").is_file() and (catalog_dir / "build.json").is_file():
+    if is_finished(catalog_dir):
         return catalog_dir
-    from builders.build import BuildError, BuildOptions, build
-
-    source = recipe
+    source: str | Recipe = recipe
     if catalog_dir.name != recipe:
-        catalog_dir.parent.mkdir(parents=True, exist_ok=True)
-        path = catalog_dir.parent / f".{catalog_dir.name}.recipe.toml"
-        path.write_text(restricted_recipe(recipe, catalog_dir.name, tasks, demos_per_task))
-        source = str(path)
-    log.info(f"building the demo catalog {catalog_dir} from {source} (seed {seed}); later runs reuse it")
-    try:
-        build(BuildOptions(recipe=source, data_root=Path("datasets"), out=catalog_dir.parent, workers=workers,
-                           seed=seed, name=catalog_dir.name))
-    except BuildError as exc:
-        raise EvalInputError(str(exc)) from None
+        source = restricted_recipe(recipe, catalog_dir.name, tasks, demos_per_task)
+    what = recipe if isinstance(source, str) else f"{recipe} restricted to {', '.join(tasks) or 'every task'}"
+    log.info(f"building the demo catalog {catalog_dir} from {what} (seed {seed}); later runs reuse it")
+    build(BuildOptions(recipe=source, data_root=Path("datasets"), out=catalog_dir.parent, workers=workers,
+                       seed=seed, name=catalog_dir.name))
     return catalog_dir
 
 
@@ -243,34 +210,30 @@ def ensure_demo_catalog(catalog_dir: Path, recipe: str, tasks: list[str], demos_
 def selected_suites(suite: str) -> list[str]:
     """``metaworld``, ``kitchen`` or ``all`` -> the suites to evaluate; ``all`` skips (and logs) suites whose
     package is not installed here."""
-    from slotmim_data.robots import SUITES, available_suites, why_unavailable
-
-    available = available_suites()
+    available = robots.available_suites()
     if suite == "all":
-        for name in SUITES:
+        for name in robots.SUITES:
             if name not in available:
-                log.warning("suite %s is not available here (%s); evaluating %s", name, why_unavailable(name),
+                log.warning("suite %s is not available here (%s); evaluating %s", name, robots.why_unavailable(name),
                             ", ".join(available) or "nothing")
         if not available:
             raise EvalInputError("no robot suite is available here: " + "; ".join(
-                f"{name}: {why_unavailable(name)}" for name in SUITES))
+                f"{name}: {robots.why_unavailable(name)}" for name in robots.SUITES))
         return available
-    if suite not in SUITES:
-        raise EvalInputError(f"--suite {suite!r}: expected {', '.join(SUITES)} or all")
+    if suite not in robots.SUITES:
+        raise EvalInputError(f"--suite {suite!r}: expected {', '.join(robots.SUITES)} or all")
     if suite not in available:
-        raise EvalInputError(f"suite {suite!r} is not available here ({why_unavailable(suite)})")
+        raise EvalInputError(f"suite {suite!r} is not available here ({robots.why_unavailable(suite)})")
     return [suite]
 
 
 def tasks_by_suite(tasks: list[str], suites: list[str]) -> dict[str, list[str]]:
     """A flat task list (``--tasks``) -> suite -> tasks, by the suites' task tables."""
-    from slotmim_data.robots import RobotError, find_task
-
     out: dict[str, list[str]] = {}
     for task in tasks:
         try:
-            suite = find_task(task, suites).suite
-        except RobotError as exc:
+            suite = robots.find_task(task, suites).suite
+        except robots.RobotError as exc:
             if len(suites) != 1:  # a task outside the tables (a custom recipe's) needs --suite to place it
                 raise EvalInputError(f"{exc}; pass --suite to name its suite") from None
             suite = suites[0]

@@ -1,4 +1,5 @@
-"""The frame codec demo frames and rollout frames share: the builder's image stage, then decode and resize.
+"""The frame codec demo frames and rollout frames share: the builder's image stage (the core's image codec,
+``slotmim_data.images``), then decode and resize.
 
 Kept free of torch so rollout worker processes import it cheaply.
 """
@@ -11,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
+from slotmim_data import images
+
 
 @dataclass(frozen=True)
 class FrameCodec:
@@ -20,9 +23,7 @@ class FrameCodec:
     quality: int = 90
 
     def encode(self, frame: np.ndarray) -> bytes:
-        from builders.images import process
-
-        stored = process(Image.fromarray(frame), self.max_side, self.quality)
+        stored = images.process(Image.fromarray(frame), self.max_side, self.quality)
         if not hasattr(stored, "data"):
             raise RuntimeError(f"the image stage rejected a rendered frame: {stored}")
         return stored.data
