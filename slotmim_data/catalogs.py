@@ -29,7 +29,7 @@ import re
 import stat
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Any, ClassVar
 
 import pyarrow as pa
@@ -125,7 +125,7 @@ def resolve_catalog(spec: str | os.PathLike, root: str | os.PathLike | None = No
 def _finished(folder: Path, text: str) -> Path:
     if not (folder / BUILD_FILE).is_file():
         raise CatalogNotFound(
-            f"catalog {text}: {folder} has no {BUILD_FILE}, so it is not a finished build (an interrupted or "
+            f"catalog {text}: {folder / BUILD_FILE} is missing, so it is not a finished build (an interrupted or "
             f"hand-made one); rerun `builders build RECIPE --out {folder.parent}` to finish it"
         )
     return folder
@@ -140,18 +140,20 @@ def catalog_file(spec: str | os.PathLike, root: str | os.PathLike | None = None)
 
 
 def shard_path(build_dir: str | os.PathLike, name: object) -> Path:
-    """The one shard containment rule (training, ``verify``, the viewer): a catalog's ``shard`` value names a file
-    under the build's ``shards/`` folder, as a relative path without ``.``/``..`` parts, and the file it reaches,
-    links resolved, is inside that folder too (a shard symlinked elsewhere is refused like ``../x.tar``). Returns
-    the resolved path; a one-line :class:`BadCatalog` otherwise. The file need not exist."""
+    """The one shard containment rule (training, the evaluations, ``verify``, the viewer): a catalog's ``shard`` value
+    is a file name directly in the build's ``shards/`` folder (no ``/``, ``\\``, ``.``/``..``, NUL), and the file it
+    reaches, links resolved, is inside that folder too (a shard symlinked elsewhere is refused like ``../x.tar``).
+    Returns the resolved path; a one-line :class:`BadCatalog` otherwise. The file need not exist."""
     build_dir = Path(build_dir)
     if not isinstance(name, str) or not name or "\x00" in name or "\\" in name:
         raise BadCatalog(f"catalog {build_dir}: shard {name!r} is not a file name under {SHARD_DIR}/; "
                          "rebuild it with `builders build`")
-    parts = PurePosixPath(name).parts
-    if name.startswith("/") or name.endswith("/") or any(part in ("..", ".") for part in parts):
+    if name.startswith("/") or any(part in ("..", ".") for part in name.split("/")):
         raise BadCatalog(f"catalog {build_dir}: shard path {name!r} leaves the catalog's {SHARD_DIR}/ folder (absolute "
                          f"or '..'); shard paths must be relative to {SHARD_DIR}/: rebuild it with `builders build`")
+    if "/" in name:  # the builder writes every shard directly in shards/: a sub-folder is not one of its builds
+        raise BadCatalog(f"catalog {build_dir}: shard {name!r} is not a file name directly under {SHARD_DIR}/ (a "
+                         "build has no sub-folders there); rebuild it with `builders build`")
     root = (build_dir / SHARD_DIR).resolve()
     try:
         target = (root / name).resolve()

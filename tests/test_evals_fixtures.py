@@ -111,6 +111,7 @@ def write_toy_catalog(out_dir: Path, images: list[np.ndarray], labels: list[str 
     written with the builders' own shard writer and catalog schema."""
     from builders import schemas
     from builders.shards import ShardWriter
+    from slotmim_data.catalogs import BuildInfo
 
     recipe_dir = Path(out_dir) / name
     shard_dir = recipe_dir / "shards"
@@ -128,6 +129,7 @@ def write_toy_catalog(out_dir: Path, images: list[np.ndarray], labels: list[str 
                      "shard": shard_name, "key": key, "offset": offset, "size": len(data)})
     writer.finish()
     schemas.write_table(rows, schemas.CATALOG, recipe_dir / "catalog.parquet")
+    BuildInfo(recipe=recipe_dir.name, images=len(rows)).write(recipe_dir)  # a finished build: its build.json, last
     return recipe_dir
 
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import logging
 import shutil
-import tomllib
 from pathlib import Path
 
 import pyarrow as pa
@@ -16,9 +15,7 @@ import pytest
 from test_metaworld import DEMOS, STEPS, TASK, tiny_demo_catalog
 
 import slotmim_data.robots as robots
-from evals.errors import EvalInputError
 from evals.manipulation.demos import (
-    _toml_value,
     ensure_demo_catalog,
     load_suite_demos,
     read_demos,
@@ -26,6 +23,7 @@ from evals.manipulation.demos import (
     selected_suites,
     tasks_by_suite,
 )
+from slotmim_data.errors import UserError
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +32,7 @@ def catalog_dir(tmp_path_factory) -> Path:
 
 
 def _message(fn, *args, **kwargs) -> str:
-    with pytest.raises(EvalInputError) as info:
+    with pytest.raises(UserError) as info:  # EvalInputError, or the core's catalog errors passed through
         fn(*args, **kwargs)
     assert "\n" not in str(info.value)
     return str(info.value)
@@ -65,8 +63,9 @@ def test_demos_read_back(catalog_dir):
 def test_damaged_demo_catalogs(catalog_dir, tmp_path):
     parquet = lambda d: d / "catalog.parquet"  # noqa: E731
     no_build = _variant(catalog_dir, tmp_path / "a", build_json=False)
-    assert _message(read_demos, no_build) == \
-        f"catalog {no_build} has no build.json (incomplete build?); rebuild it with `builders build metaworld-demos`"
+    assert _message(read_demos, no_build) == (
+        f"catalog {no_build}: {no_build / 'build.json'} is missing, so it is not a finished build (an interrupted or "
+        f"hand-made one); rerun `builders build RECIPE --out {no_build.parent}` to finish it")
     no_meta = _variant(catalog_dir, tmp_path / "b", lambda t: t.drop_columns(["meta"]))
     assert _message(read_demos, no_meta) == \
         f"catalog {parquet(no_meta)} lacks columns meta; rebuild it with `builders build`"
@@ -104,14 +103,14 @@ def test_rows_that_are_not_demos_are_passed_over(catalog_dir, tmp_path):
 
 # ------------------------------------------------------------------------------------- restricted recipes
 def test_restricted_recipes(tmp_path):
-    text = restricted_recipe("metaworld-demos", "mw-two", ["hammer-v3", "lever-pull-v3"], 3)
-    recipe = tomllib.loads(text)
-    options = recipe["components"][0]["options"]
-    assert recipe["name"] == "mw-two" and [t["name"] for t in options["tasks"]] == ["hammer-v3", "lever-pull-v3"]
-    assert options["demos_per_task"] == 3 and recipe["description"].endswith("restricted to 2 task(s) x 3 demos")
-    everything = tomllib.loads(restricted_recipe("metaworld-demos", "mw-all", [], 100))
-    assert len(everything["components"][0]["options"]["tasks"]) == 8
-    assert everything["components"][0]["options"]["demos_per_task"] == 25  # never more than the recipe's
+    recipe = restricted_recipe("metaworld-demos", "mw-two", ["hammer-v3", "lever-pull-v3"], 3)  # a Recipe object
+    options = recipe.components[0].options
+    assert recipe.name == "mw-two" and [t["name"] for t in options["tasks"]] == ["hammer-v3", "lever-pull-v3"]
+    assert options["demos_per_task"] == 3 and recipe.description.endswith("restricted to 2 task(s) x 3 demos")
+    assert recipe.components[0].count is None and recipe.defaults and recipe.path.endswith("metaworld-demos.toml")
+    everything = restricted_recipe("metaworld-demos", "mw-all", [], 100)
+    assert len(everything.components[0].options["tasks"]) == 8
+    assert everything.components[0].options["demos_per_task"] == 25  # never more than the recipe's
     assert _message(restricted_recipe, "metaworld-demos", "x", ["reach-v3"], 1).startswith(
         "recipe metaworld-demos has no task 'reach-v3'; its tasks: hammer-v3, door-open-v3")
     assert _message(restricted_recipe, "demo", "x", [], 1) == ("recipe demo has no single component with "
@@ -120,15 +119,8 @@ def test_restricted_recipes(tmp_path):
     source = Path(__file__).parents[1] / "builders" / "recipes" / "metaworld-demos.toml"
     plain = tmp_path / "plain.toml"
     plain.write_text(source.read_text().split("[defaults]")[0])
-    restricted = tomllib.loads(restricted_recipe(str(plain), "mw-plain", ["hammer-v3"], 2))
-    assert "defaults" not in restricted and restricted["type"] == "Robot"
-
-
-def test_toml_values():
-    assert _toml_value({"a": [1, 2.5], "b": True, "c": "x"}) == '{ a = [1, 2.5], b = true, c = "x" }'
-    with pytest.raises(TypeError) as info:
-        _toml_value(None)
-    assert str(info.value) == "cannot write NoneType to TOML"
+    restricted = restricted_recipe(str(plain), "mw-plain", ["hammer-v3"], 2)
+    assert restricted.defaults == {} and restricted.type == "Robot"
 
 
 # ------------------------------------------------------------------------------------- suites

@@ -5,8 +5,9 @@ import pytest
 import torch
 
 from slotmim.config import load_preset
-from slotmim.data import StreamPlan, make_loader, open_catalog, resolve_catalog, steps_per_epoch
+from slotmim.data import StreamPlan, make_loader, open_catalog, steps_per_epoch
 from slotmim.errors import SlotMIMError
+from slotmim_data.catalogs import BuildInfo
 
 torch.set_num_threads(1)
 
@@ -19,25 +20,27 @@ def _cfg(batch_size=8):
 
 
 def test_resolve_catalog_by_path_folder_and_recipe_name(tiny_catalog, monkeypatch):
-    assert resolve_catalog(tiny_catalog) == tiny_catalog
-    assert resolve_catalog(tiny_catalog.parent) == tiny_catalog
+    assert open_catalog(tiny_catalog).path == tiny_catalog
+    assert open_catalog(tiny_catalog.parent).path == tiny_catalog
     monkeypatch.setenv("SLOTMIM_CATALOGS", str(tiny_catalog.parent.parent))
-    assert resolve_catalog("tiny") == tiny_catalog
+    assert open_catalog("tiny").path == tiny_catalog
 
 
 def test_missing_catalog_is_a_one_line_error(tmp_path, monkeypatch):
     monkeypatch.setenv("SLOTMIM_CATALOGS", str(tmp_path))
     with pytest.raises(SlotMIMError, match="catalog nope not found.*builders build nope"):
-        resolve_catalog("nope")
+        open_catalog("nope")
 
 
 def test_empty_and_broken_catalogs_are_errors(tmp_path, tiny_catalog):
     table = pq.read_table(tiny_catalog)
     (tmp_path / "empty").mkdir()
     pq.write_table(table.slice(0, 0), tmp_path / "empty" / "catalog.parquet")
+    for folder in (tmp_path / "empty", tmp_path / "noshards", tmp_path):  # finished builds: build.json written
+        folder.mkdir(exist_ok=True)
+        BuildInfo(recipe=folder.name).write(folder)
     with pytest.raises(SlotMIMError, match="no rows"):
         open_catalog(tmp_path / "empty")
-    (tmp_path / "noshards").mkdir()
     pq.write_table(table, tmp_path / "noshards" / "catalog.parquet")
     with pytest.raises(SlotMIMError, match="4 of 4 shards missing"):
         open_catalog(tmp_path / "noshards")
@@ -114,6 +117,7 @@ def test_shards_without_samples_are_an_error_not_a_hang(tmp_path, tiny_catalog):
     for name in set(table.column("shard").to_pylist()):
         tarfile.open(tmp_path / "shards" / name, "w").close()  # valid but empty tars
     pq.write_table(table, tmp_path / "catalog.parquet")
+    BuildInfo(recipe="empty-tars").write(tmp_path)
     loader = make_loader(open_catalog(tmp_path), _cfg(), 0, 1, StreamPlan(), num_workers=0)
     with pytest.raises(SlotMIMError, match="no samples could be read"):
         next(iter(loader))

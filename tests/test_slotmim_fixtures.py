@@ -34,6 +34,7 @@ def write_catalog(root: Path, num_images: int = 40, per_shard: int = 10, corrupt
     catalog schema (so offsets, sizes and column types are the real contract)."""
     from builders import schemas
     from builders.shards import ShardWriter
+    from slotmim_data.catalogs import BuildInfo
 
     rng = np.random.default_rng(seed)
     shard_dir = root / "shards"
@@ -62,6 +63,7 @@ def write_catalog(root: Path, num_images: int = 40, per_shard: int = 10, corrupt
         })
     writer.finish()
     schemas.write_table(rows, schemas.CATALOG, root / "catalog.parquet")
+    BuildInfo(recipe=root.name, images=len(rows)).write(root)  # a finished build: its build.json, last
     return root / "catalog.parquet"
 
 
