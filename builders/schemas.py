@@ -22,9 +22,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from slotmim_data.atomic import atomic_path
-from slotmim_data.catalogs import CATALOG_SCHEMA
+from slotmim_data.catalogs import catalog_schema
 
-CATALOG = CATALOG_SCHEMA  # the catalog's columns: owned by the core (slotmim_data.catalogs)
+CATALOG = catalog_schema()  # the catalog's columns: owned by the core (slotmim_data.catalogs)
 
 REJECTS = pa.schema([
     ("id", pa.string()),

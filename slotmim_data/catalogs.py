@@ -10,7 +10,7 @@ Anything else is a one-line :class:`CatalogNotFound` that says where it looked a
 
 This module owns the catalog, the contract between the three programs; every reader goes through it:
 
-* :data:`CATALOG_SCHEMA`: the catalog's columns (``builders.schemas`` writes them);
+* :data:`CATALOG_COLUMNS` / :func:`catalog_schema`: the catalog's columns (``builders.schemas`` writes them);
 * :class:`BuildInfo`: the build record ``build.json``, typed and versioned (:data:`BUILD_FORMAT`), written by the
   builder through :meth:`BuildInfo.write` and read by everyone through :meth:`BuildInfo.read`;
 * :meth:`Catalog.open`: the one definition of a finished build (``catalog.parquet`` beside a ``build.json``
@@ -31,9 +31,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
-
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from slotmim_data.atomic import write_atomic
 from slotmim_data.errors import UserError
@@ -168,30 +165,40 @@ def shard_path(build_dir: str | os.PathLike, name: object) -> Path:
 
 # ---------------------------------------------------------------------------------------------- the columns
 
-CATALOG_SCHEMA = pa.schema([
-    ("id", pa.string()),  # "<source>/<source key>"
-    ("source", pa.string()),
-    ("source_split", pa.string()),
-    ("source_path", pa.string()),  # relative to the data root
-    ("label", pa.string()),
-    ("label_index", pa.int32()),
-    ("video_uid", pa.string()),
-    ("frame_time_s", pa.float64()),
-    ("frame_index", pa.int64()),
-    ("orig_width", pa.int32()),
-    ("orig_height", pa.int32()),
-    ("width", pa.int32()),
-    ("height", pa.int32()),
-    ("num_objects", pa.int32()),
-    ("sha256", pa.string()),  # of the stored JPEG bytes
-    ("shard", pa.string()),  # file name under shards/
-    ("key", pa.string()),  # webdataset key: <key>.jpg and <key>.json in the shard
-    ("offset", pa.int64()),  # byte offset of the JPEG data inside the tar
-    ("size", pa.int32()),  # byte size of the JPEG data
-    ("meta", pa.string()),  # JSON object of source-specific metadata, or null
-])
-COLUMNS = tuple(CATALOG_SCHEMA.names)
+# The catalog's columns, in file order: (name, Arrow type). Plain data, so that finding a catalog does not import
+# pyarrow (the commands' start-up); :func:`catalog_schema` is the Arrow schema the builder writes.
+CATALOG_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("id", "string"),  # "<source>/<source key>"
+    ("source", "string"),
+    ("source_split", "string"),
+    ("source_path", "string"),  # relative to the data root
+    ("label", "string"),
+    ("label_index", "int32"),
+    ("video_uid", "string"),
+    ("frame_time_s", "float64"),
+    ("frame_index", "int64"),
+    ("orig_width", "int32"),
+    ("orig_height", "int32"),
+    ("width", "int32"),
+    ("height", "int32"),
+    ("num_objects", "int32"),
+    ("sha256", "string"),  # of the stored JPEG bytes
+    ("shard", "string"),  # file name under shards/
+    ("key", "string"),  # webdataset key: <key>.jpg and <key>.json in the shard
+    ("offset", "int64"),  # byte offset of the JPEG data inside the tar
+    ("size", "int32"),  # byte size of the JPEG data
+    ("meta", "string"),  # JSON object of source-specific metadata, or null
+)
+COLUMNS = tuple(name for name, _ in CATALOG_COLUMNS)
 LOCATION_COLUMNS = ("id", "shard", "offset", "size")  # what locates a row's image bytes
+
+
+@functools.cache
+def catalog_schema():
+    """The catalog's Arrow schema (``pyarrow.Schema``) of :data:`CATALOG_COLUMNS`."""
+    import pyarrow as pa  # third-party, kept off the commands' start-up (finding a catalog needs no pyarrow)
+
+    return pa.schema([(name, getattr(pa, kind)()) for name, kind in CATALOG_COLUMNS])
 
 
 # ---------------------------------------------------------------------------------------------- build.json
@@ -423,16 +430,21 @@ class Catalog:
         return self.info.plan_digest or None
 
     # -- rows
-    def schema(self) -> pa.Schema:
+    def schema(self):
+        """The catalog file's ``pyarrow.Schema``."""
+        import pyarrow.parquet as pq  # third-party, kept off the commands' start-up
+
         try:
             return pq.read_schema(self.path)
         except Exception as exc:  # noqa: BLE001 - pyarrow raises its own types for every kind of damage
             raise BadCatalog(f"catalog {self.path} could not be read as Parquet ({type(exc).__name__}: "
                              f"{str(exc).splitlines()[0] if str(exc) else ''}); rerun `builders build`") from None
 
-    def read_table(self, columns: list[str] | tuple[str, ...] | None = None) -> pa.Table:
-        """The catalog's rows (these columns); a one-line :class:`BadCatalog` when the file does not read or lacks
-        one of them."""
+    def read_table(self, columns: list[str] | tuple[str, ...] | None = None):
+        """The catalog's rows (these columns) as a ``pyarrow.Table``; a one-line :class:`BadCatalog` when the file
+        does not read or lacks one of them."""
+        import pyarrow.parquet as pq  # third-party, kept off the commands' start-up
+
         if columns is not None:
             missing = [c for c in columns if c not in self.schema().names]
             if missing:
