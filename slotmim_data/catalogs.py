@@ -496,7 +496,7 @@ class Catalog:
     def read_image(self, row: Mapping[str, Any]) -> bytes:
         """The stored JPEG bytes of a catalog row (its ``shard``, ``offset`` and ``size``): one ``pread`` at the tar
         member's data offset. The shard passes the containment rule; a short read is a one-line
-        :class:`BadCatalog` (run `builders verify`)."""
+        :class:`BadCatalog` (`builders verify` finds every such row)."""
         shard, offset, size = row["shard"], row["offset"], row["size"]
         if os.getpid() != self._pid:  # a forked worker: its own descriptors
             self._fds, self._pid = {}, os.getpid()
@@ -510,8 +510,7 @@ class Catalog:
                                  "rebuild or copy the shards folder") from None
         data = os.pread(fd, int(size), int(offset))
         if len(data) != int(size):
-            raise BadCatalog(f"shard {self.shard_dir / shard} is truncated at image {row.get('id', '?')} "
-                             f"({len(data)} of {size} bytes at {offset}); run `builders verify`")
+            raise BadCatalog(f"shard {self.shard_dir / shard} is truncated at image {row.get('id', '?')}")
         return data
 
     def close(self) -> None:

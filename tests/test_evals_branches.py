@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,7 @@ from evals.objectness import (
 from evals.report import _mean_std, protocol_of
 from evals.results import collect_result_files, infer_method, write_result
 from evals.voc import VOCSegmentation, load_label_png, read_split_ids
+from slotmim_data.catalogs import BadCatalog, BuildInfo
 
 torch.set_num_threads(2)
 
@@ -62,6 +64,7 @@ def test_read_catalog_limit_and_columns(toy, tmp_path):
     bare = tmp_path / "bare" / "catalog.parquet"
     bare.parent.mkdir()
     pq.write_table(pa.table({"id": ["a"], "shard": ["x.tar"]}), bare)
+    BuildInfo(recipe="bare").write(bare.parent)  # a finished build (the core's rule), with too few columns
     assert _message(EvalInputError, read_catalog, bare) == \
         f"catalog {bare} lacks columns offset, size; rebuild it with `builders build`"
 
@@ -82,8 +85,8 @@ def test_catalog_images_errors_and_unlabelled_rows(toy, tmp_path):
     ds = CatalogImages(unlabelled, img_size=32)
     index, image, label = ds[1]
     assert index == 1 and image.shape == (3, 32, 32) and image.dtype == torch.uint8 and label == -1
-    ds._pid = -1  # as in a forked DataLoader worker: descriptors are opened again there
-    assert ds.read_bytes(0)[:2] == b"\xff\xd8" and ds._pid == os.getpid()
+    ds.catalog._pid = -1  # as in a forked DataLoader worker: descriptors are opened again there
+    assert ds.read_bytes(0)[:2] == b"\xff\xd8" and ds.catalog._pid == os.getpid()
     missing = CatalogRows(rows.path, rows.ids, ["gone.tar"] * len(rows.ids), rows.offsets, rows.sizes, None)
     assert _message(EvalInputError, CatalogImages, missing) == \
         f"catalog {rows.path}: 1 shard(s) missing under {rows.path.parent / 'shards'} (first: gone.tar)"
@@ -93,8 +96,9 @@ def test_catalog_images_errors_and_unlabelled_rows(toy, tmp_path):
     shard = rows.path.parent / "shards" / rows.shards[0]
     (copy / "shards" / rows.shards[0]).write_bytes(shard.read_bytes()[: int(rows.offsets[-1]) + 10])
     (copy / "catalog.parquet").write_bytes(rows.path.read_bytes())
+    shutil.copy(rows.path.parent / "build.json", copy / "build.json")
     cut = CatalogImages(read_catalog(copy), img_size=32)
-    assert _message(EvalInputError, cut.read_bytes, len(rows.ids) - 1) == \
+    assert _message(BadCatalog, cut.read_bytes, len(rows.ids) - 1) == \
         f"shard {copy / 'shards' / rows.shards[0]} is truncated at image {rows.ids[-1]}"
 
 

@@ -13,7 +13,7 @@ import torch
 from test_slotmim_fixtures import write_catalog
 
 from slotmim.config import ViewConfig, load_preset
-from slotmim.data import StreamPlan, _arch_patch_size, check_shard_name, make_loader, open_catalog
+from slotmim.data import StreamPlan, _arch_patch_size, make_loader, open_catalog
 from slotmim.errors import SlotMIMError
 from slotmim.methods import build_method, method_class
 from slotmim.methods.vit import sincos_pos_embed
@@ -21,7 +21,7 @@ from slotmim.model import sincos_pos_embed as grid_sincos
 from slotmim.schedules import Schedules
 from slotmim.views import overlapping_crops, random_resized_crop
 from slotmim_data.atomic import pid_alive
-from slotmim_data.catalogs import BadName, catalogs_root, inside
+from slotmim_data.catalogs import BadCatalog, BadName, BuildInfo, catalogs_root, inside, shard_path
 
 torch.set_num_threads(1)
 
@@ -159,15 +159,16 @@ def test_loader_stops_when_nothing_decodes(tmp_path):
 
 @pytest.mark.parametrize("name", [3, "", "a\x00b", "a\\b"])
 def test_shard_names_that_are_not_file_names(name, tmp_path):
-    with pytest.raises(SlotMIMError) as info:
-        check_shard_name(name, tmp_path / "catalog.parquet")
-    assert str(info.value) == (f"catalog {tmp_path / 'catalog.parquet'}: shard {name!r} is not a file name under "
+    with pytest.raises(BadCatalog) as info:  # the core's one containment rule, which the loader applies
+        shard_path(tmp_path, name)
+    assert str(info.value) == (f"catalog {tmp_path}: shard {name!r} is not a file name under "
                                "shards/; rebuild it with `builders build`")
 
 
 def test_catalog_rows_without_a_shard(tmp_path):
     path = tmp_path / "catalog.parquet"
     pq.write_table(pa.table({"shard": pa.array(["000000.tar", None], pa.string())}), path)
+    BuildInfo(recipe="holes").write(tmp_path)  # a finished build whose catalog has a row without a shard
     with pytest.raises(SlotMIMError) as info:
         open_catalog(path)
     assert str(info.value) == f"catalog {path} has rows without a shard; rebuild it with `builders build`"
