@@ -32,6 +32,7 @@ from . import plan as planning
 from .recipes import UNION_VIEW, Recipe, get_recipe, view_name
 from .records import BuildError
 from .runner import ShardTask, shard_name
+from .sample_data import SAMPLE_IMAGES, write_sample_tree
 from .sources import get_source
 
 __all__ = ["BuildError", "BuildOptions", "Reporter", "build", "open_readers", "resolve_data_root"]
@@ -77,7 +78,6 @@ def resolve_data_root(recipe: Recipe, data_root: Path, rep: Reporter | None = No
     _check_folder_arg("--data-root", Path(data_root), "the folder holding the raw datasets")
     root = Path(data_root) / recipe.data_subdir if recipe.data_subdir else Path(data_root)
     if recipe.name == "demo" and not root.exists():
-        from .sample_data import SAMPLE_IMAGES, write_sample_tree
         # Under a lock beside it: two first `build demo`s on one data root would both generate it, and the
         # second rename would fail. The second waits, then finds the tree.
         with _flock(root.with_name(f".{root.name}.lock"), blocking=True, what="the data root"):

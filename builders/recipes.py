@@ -135,8 +135,8 @@ def parse(path: Path) -> Recipe:
             c = check_table(table, COMPONENT_SPEC, f"recipe {path}: [[components]] #{i}", required=("source",))
             comps.append(Component(source=c["source"], splits=tuple(c["splits"]) if "splits" in c else None,
                                    count=c.get("count"), options=dict(c.get("options", {}))))
-    except ConfigError as exc:
-        raise RecipeError(str(exc)) from None
+    except ConfigError as exc:  # the strict loader's generic error, named as the recipe's: scan_recipes keeps a
+        raise RecipeError(str(exc)) from None  # RecipeError per broken file (not a re-wrap of a RecipeError)
     return Recipe(name=data["name"], description=data.get("description", ""), type=data.get("type", ""),
                   provenance=data.get("provenance", ""), components=tuple(comps),
                   data_subdir=data.get("data_subdir", ""), dedup=dict(data.get("dedup", {})),
