@@ -335,11 +335,6 @@ def _shard_info(entry: object, where: str | os.PathLike) -> ShardInfo:
     return ShardInfo(entry["name"], entry["count"], entry["bytes"], entry["sha256"])
 
 
-def read_build_info(build_dir: str | os.PathLike) -> BuildInfo:
-    """:meth:`BuildInfo.read` (the name older callers use)."""
-    return BuildInfo.read(build_dir)
-
-
 # ---------------------------------------------------------------------------------------------- finished builds
 
 def is_finished(build_dir: str | os.PathLike) -> bool:
