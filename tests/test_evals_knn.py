@@ -17,6 +17,7 @@ from evals.cli import app
 from evals.encoders import load_encoder
 from evals.errors import EvalInputError
 from evals.knn import evaluate_knn, weighted_knn
+from slotmim_data.catalogs import CatalogNotFound
 
 torch.set_num_threads(2)
 COLORS = [(200, 30, 30), (30, 200, 30), (30, 30, 200), (200, 200, 30), (30, 200, 200), (120, 120, 120)]
@@ -103,7 +104,7 @@ def test_catalog_errors(toy, tmp_path):
     _, _, unlabelled = toy
     with pytest.raises(EvalInputError, match="has no labels"):
         read_catalog(unlabelled, require_labels=True)
-    with pytest.raises(EvalInputError, match="has no catalog.parquet"):
+    with pytest.raises(CatalogNotFound, match="has no catalog.parquet"):  # the core's error, passed through
         read_catalog(tmp_path)
     with pytest.raises(EvalInputError, match="bad --where clause"):
         read_catalog(unlabelled, where="no_such_column = 1")
