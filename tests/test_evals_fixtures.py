@@ -129,7 +129,7 @@ def write_toy_catalog(out_dir: Path, images: list[np.ndarray], labels: list[str 
                      "shard": shard_name, "key": key, "offset": offset, "size": len(data)})
     writer.finish()
     schemas.write_table(rows, schemas.CATALOG, recipe_dir / "catalog.parquet")
-    BuildInfo(recipe=recipe_dir.name, images=len(rows)).write(recipe_dir)  # a finished build: its build.json, last
+    BuildInfo(images=len(rows)).write(recipe_dir)  # a finished build (build.json last); no recipe: named by its folder
     return recipe_dir
 
 

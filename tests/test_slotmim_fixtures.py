@@ -63,7 +63,7 @@ def write_catalog(root: Path, num_images: int = 40, per_shard: int = 10, corrupt
         })
     writer.finish()
     schemas.write_table(rows, schemas.CATALOG, root / "catalog.parquet")
-    BuildInfo(recipe=root.name, images=len(rows)).write(root)  # a finished build: its build.json, last
+    BuildInfo(images=len(rows)).write(root)  # a finished build (its build.json, last); no recipe: named by its folder
     return root / "catalog.parquet"
 
 
