@@ -12,7 +12,7 @@ API for evaluation code (stable):
     teacher.patch_size, teacher.embed_dim, teacher.num_prototypes
     teacher.prototype_scores(images)  # [B, C, H/ps, W/ps] cosine scores (before any temperature)
 
-Images are float tensors normalised with the ImageNet mean/std (`slotmim.model.IMAGENET_MEAN/STD`).
+Images are float tensors normalised with the ImageNet mean/std (`slotmim.layers.IMAGENET_MEAN/STD`).
 The returned module is in eval mode with requires_grad off.
 
 Export (`slotmim-train export CKPT OUT`, `write_export`): OUT a folder name gives a timm model folder,
@@ -71,8 +71,9 @@ from safetensors.torch import load_file, save_file
 
 from slotmim.config import Config
 from slotmim.errors import SlotMIMError
+from slotmim.layers import IMAGENET_MEAN, IMAGENET_STD, mlp, timm_kwargs
 from slotmim.methods import build_method, check_fits
-from slotmim.model import IMAGENET_MEAN, IMAGENET_STD, Prototypes, SlotMIMTeacher, build_teacher, mlp, timm_kwargs
+from slotmim.methods.slotmim import Prototypes, SlotMIMTeacher, build_teacher
 from slotmim_data.atomic import atomic_path, fsync_dir, write_error
 from slotmim_data.atomic import sweep_stale_temps as sweep_temps
 from slotmim_data.errors import path_kind, require_file
@@ -393,7 +394,7 @@ def infer_vit(state: dict[str, torch.Tensor], where: str, hint: str | None = Non
 
 
 def projector_from_state(state: dict[str, torch.Tensor], where: str) -> torch.nn.Sequential:
-    """The Linear-GELU projector (slotmim.model.mlp; the reference's DINOHead.mlp) a `{i}.weight` state dict holds."""
+    """The Linear-GELU projector (slotmim.layers.mlp; the reference's DINOHead.mlp) a `{i}.weight` state dict holds."""
     linear = sorted(int(k.split(".")[0]) for k in state if k.endswith(".weight") and k.split(".")[0].isdigit())
     if not linear or linear != list(range(0, 2 * len(linear), 2)):
         raise SlotMIMError(f"{where}: its projector tensors ({', '.join(sorted(state)) or 'none'}) are not a "
@@ -451,7 +452,7 @@ def reference_teacher(ckpt: dict[str, Any], where: str) -> tuple[SlotMIMTeacher,
 # ------------------------------------------------------------------------------------- exports
 EXPORT_WEIGHTS = "model.safetensors"  # inside an export folder; timm's local-dir loader reads this name
 EXPORT_CONFIG = "config.json"
-# The only timm kwargs an export writes (slotmim.model.timm_kwargs, infer_vit), each an integer: a metadata value
+# The only timm kwargs an export writes (slotmim.layers.timm_kwargs, infer_vit), each an integer: a metadata value
 # outside this set (e.g. checkpoint_path, which would make timm open a file) is refused, never passed on.
 EXPORT_KWARGS = ("img_size", "patch_size", "depth")
 

@@ -17,15 +17,25 @@ from typing import Any
 
 from slotmim.errors import SlotMIMError
 from slotmim.method_config import (
+    ABOVE_0,
+    AT_LEAST_0,
+    AT_LEAST_1,
+    DIM,
+    HEAD_LAYERS,
+    LAYERS,
+    METHOD_CHECKS,
     METHOD_PAIRS,
-    METHOD_RANGES,
     METHOD_SECTIONS,
+    SCALE,
+    UNIT,
+    UNIT_OPEN_TOP,
     HeadConfig,
     IBOTConfig,
     MAEConfig,
     MultiCropConfig,
 )
-from slotmim_data.tomlcfg import ConfigError, load_chain, load_toml, suggestion, unknown_key
+from slotmim_data import tomlcfg
+from slotmim_data.tomlcfg import ConfigError, Range, load_chain, load_toml, ranged, suggestion, unknown_key
 
 PRESET_DIR = Path(__file__).parent / "presets"
 
@@ -33,15 +43,15 @@ PRESET_DIR = Path(__file__).parent / "presets"
 @dataclass
 class ModelConfig:
     arch: str = "vit_base_patch16_224"  # any timm VisionTransformer name
-    img_size: int = 224
-    patch_size: int | None = None  # None: the arch's own patch size
-    depth: int | None = None  # None: the arch's own depth (override only for tiny test models)
-    drop_path_rate: float = 0.1  # student only; the teacher has none
-    projector_hidden_dim: int = 2048  # appendix A.1: 3-layer MLP, hidden 2048, out 256
-    projector_layers: int = 3
-    out_dim: int = 256
-    predictor_hidden_dim: int = 2048  # reference code (its --dim-hidden); appendix A.1 says 4096
-    num_prototypes: int = 1024  # appendix A.1: 512 for COCO+, 1024 otherwise
+    img_size: int = ranged(224, Range(1, 4096))
+    patch_size: int | None = ranged(None, Range(1, 512))  # None: the arch's own patch size
+    depth: int | None = ranged(None, LAYERS)  # None: the arch's own depth (override only for tiny test models)
+    drop_path_rate: float = ranged(0.1, UNIT_OPEN_TOP)  # student only; the teacher has none
+    projector_hidden_dim: int = ranged(2048, DIM)  # appendix A.1: 3-layer MLP, hidden 2048, out 256
+    projector_layers: int = ranged(3, HEAD_LAYERS)
+    out_dim: int = ranged(256, DIM)
+    predictor_hidden_dim: int = ranged(2048, DIM)  # reference code (its --dim-hidden); appendix A.1 says 4096
+    num_prototypes: int = ranged(1024, DIM)  # appendix A.1: 512 for COCO+, 1024 otherwise
 
 
 @dataclass
@@ -51,24 +61,24 @@ class LossConfig:
     use_slot: bool = True  # L_slot (slot InfoNCE)
     # weights of the symmetrised pairs (w1 + w2, c12 + c21, s12 + s21): the reference code's 0.25 each,
     # slot terms also x 2 tau (= 0.1 per slot term); Sec. 4.2's text gives 0.5 / 0.5 / 1 without 2 tau
-    within_weight: float = 0.25
-    cross_weight: float = 0.25
-    slot_weight: float = 0.25
+    within_weight: float = ranged(0.25, AT_LEAST_0)
+    cross_weight: float = ranged(0.25, AT_LEAST_0)
+    slot_weight: float = ranged(0.25, AT_LEAST_0)
     slot_scale_2tau: bool = True  # multiply L_slot by 2*tau (MoCo-v3 habit of the reference code)
     within_mean: str = "batch"  # "batch": one mean over a view's masked patches (reference); "image": iBOT's
-    student_temp: float = 0.1
-    teacher_temp: float = 0.07
-    warmup_teacher_temp: float = 0.04
+    student_temp: float = ranged(0.1, ABOVE_0)
+    teacher_temp: float = ranged(0.07, ABOVE_0)
+    warmup_teacher_temp: float = ranged(0.04, ABOVE_0)
     warmup_teacher_temp_epochs: int = 50  # reference scripts (30 for 4M); paper text: 30. Stepped per epoch
-    slot_temp: float = 0.2
+    slot_temp: float = ranged(0.2, ABOVE_0)
     teacher_assign: str = "center"  # "center" (default) or "sinkhorn"
-    center_momentum: float = 0.9
-    sinkhorn_iters: int = 3
-    roi_output_size: int | None = None  # None: the patch grid size
+    center_momentum: float = ranged(0.9, UNIT)
+    sinkhorn_iters: int = ranged(3, Range(1, 1000))
+    roi_output_size: int | None = ranged(None, Range(1, 1024))  # None: the patch grid size
     # slot lists have a fixed length per image (no host sync): this many until a fresh run sizes them on its
     # first batch, then sized at log steps to what was seen; a step with more present slots than they hold is
     # skipped and redone with longer lists at the next log step (no key is ever left out)
-    slot_capacity: int = 32
+    slot_capacity: int = ranged(32, DIM)
 
 
 @dataclass
@@ -76,58 +86,59 @@ class MaskConfig:
     enabled: bool = True
     ratio_min: float = 0.1  # appendix A.1: r ~ U(0.3 - 0.2, 0.3 + 0.2)
     ratio_max: float = 0.5
-    min_patches: int = 16  # BEiT/iBOT blockwise masking, min block size
-    aspect_min: float = 0.3  # aspect log-uniform in (0.3, 1/0.3)
+    min_patches: int = ranged(16, AT_LEAST_1)  # BEiT/iBOT blockwise masking, min block size
+    aspect_min: float = ranged(0.3, SCALE)  # aspect log-uniform in (0.3, 1/0.3)
 
 
 @dataclass
 class ViewConfig:
-    crop_scale: tuple[float, float] = (0.08, 1.0)
-    crop_ratio: tuple[float, float] = (3 / 4, 4 / 3)
-    min_overlap: float = 0.01  # second crop must share this fraction of the smaller crop's area
-    flip_p: float = 0.5
-    jitter: tuple[float, float, float, float] = (0.4, 0.4, 0.2, 0.1)
-    jitter_p: float = 0.8
-    grayscale_p: float = 0.2
-    blur_p: tuple[float, float] = (1.0, 0.1)  # view 1, view 2
-    solarize_p: tuple[float, float] = (0.0, 0.2)
+    crop_scale: tuple[float, float] = ranged((0.08, 1.0), SCALE)
+    crop_ratio: tuple[float, float] = ranged((3 / 4, 4 / 3), ABOVE_0)
+    min_overlap: float = ranged(0.01, UNIT_OPEN_TOP)  # second crop must share this fraction of the smaller crop's area
+    flip_p: float = ranged(0.5, UNIT)
+    jitter: tuple[float, float, float, float] = ranged((0.4, 0.4, 0.2, 0.1), AT_LEAST_0)
+    jitter_p: float = ranged(0.8, UNIT)
+    grayscale_p: float = ranged(0.2, UNIT)
+    blur_p: tuple[float, float] = ranged((1.0, 0.1), UNIT)  # view 1, view 2
+    solarize_p: tuple[float, float] = ranged((0.0, 0.2), UNIT)
 
 
 @dataclass
 class OptimConfig:
-    base_lr: float = 1.5e-4  # lr = base_lr * batch_size / 256
-    min_lr: float = 2e-6
-    warmup_epochs: float = 10.0
-    weight_decay: float = 0.04  # cosine from weight_decay to weight_decay_end
-    weight_decay_end: float = 0.4
-    betas: tuple[float, float] = (0.9, 0.999)
-    clip_grad: float = 0.3  # 0 disables
+    base_lr: float = ranged(1.5e-4, ABOVE_0)  # lr = base_lr * batch_size / 256
+    min_lr: float = ranged(2e-6, AT_LEAST_0)
+    warmup_epochs: float = ranged(10.0, AT_LEAST_0)
+    weight_decay: float = ranged(0.04, AT_LEAST_0)  # cosine from weight_decay to weight_decay_end
+    weight_decay_end: float = ranged(0.4, AT_LEAST_0)
+    betas: tuple[float, float] = ranged((0.9, 0.999), UNIT_OPEN_TOP)
+    clip_grad: float = ranged(0.3, AT_LEAST_0)  # 0 disables
     clip_per_param: bool = True  # DINO/iBOT clip each parameter's gradient norm separately
-    freeze_prototypes_epochs: float = 3.0
-    teacher_momentum: float = 0.996  # cosine to 1.0 per iteration
+    freeze_prototypes_epochs: float = ranged(3.0, AT_LEAST_0)
+    teacher_momentum: float = ranged(0.996, UNIT)  # cosine to 1.0 per iteration
 
 
 @dataclass
 class TrainConfig:
-    epochs: float = 800.0
-    max_steps: int | None = None  # when set, the run (and every schedule) spans this many steps
-    batch_size: int = 1024  # global, over all ranks
+    epochs: float = ranged(800.0, ABOVE_0)
+    max_steps: int | None = ranged(None, AT_LEAST_1)  # when set, the run (and every schedule) spans this many steps
+    batch_size: int = ranged(1024, Range(1, 2**20))  # global, over all ranks
     precision: str = "bf16"  # "bf16", "fp16" (with a grad scaler) or "fp32"; CPU runs fp32 unless autocast_cpu
     # CPU autocast in `precision` (and fp16's grad scaler): the GPU's op lists on CPU, for tests, benchmarks and
     # smoke runs of bf16/fp16 without a GPU (slow: CPU kernels in half precision are not faster)
     autocast_cpu: bool = False
-    seed: int = 0
-    num_workers: int = 8
-    shuffle_buffer: int = 1000  # samples (raw JPEG bytes) per loader worker
+    seed: int = ranged(0, Range(0, 2**31 - 1))
+    num_workers: int = ranged(8, Range(0, 256))
+    shuffle_buffer: int = ranged(1000, Range(1, 1_000_000))  # samples (raw JPEG bytes) per loader worker
     # Shards each loader worker reads at once, samples interleaved at random. 0 = auto: 16 for a catalog
     # whose shards hold runs of whole videos (Ego4D, build.json shard_layout "grouped"), else 1.
-    open_shards: int = 0
-    checkpoint_every: int = 1000  # steps
-    log_every: int = 20  # steps: metrics come to the host (and the text log prints) every log_every steps
+    open_shards: int = ranged(0, Range(0, 4096))
+    checkpoint_every: int = ranged(1000, AT_LEAST_1)  # steps
+    # steps: metrics come to the host (and the text log prints) every log_every steps
+    log_every: int = ranged(20, AT_LEAST_1)
     compile: bool = False  # torch.compile the student's and the teacher's forward
     # Intra-op threads of each training process. 0 = auto: OMP_NUM_THREADS when set, else the process's
     # share of the cores (cores / local ranks) minus one per loader worker, at least 1 (no oversubscription).
-    threads: int = 0
+    threads: int = ranged(0, Range(0, 4096))
 
 
 SECTIONS = {
@@ -202,80 +213,20 @@ class Config:
         if self.train.batch_size < 1:
             raise SlotMIMError(f"{where}: train.batch_size must be positive, got {self.train.batch_size}")
         check_ranges(self, where)
-        from slotmim.methods import validate_method  # imported here: the methods import this module
+        if self.method not in METHOD_CHECKS:
+            raise SlotMIMError(f"{where}: unknown method {self.method!r}; expected one of "
+                               f"{', '.join(sorted(METHOD_CHECKS.names()))}")
+        METHOD_CHECKS.get(self.method)(self, where)
 
-        validate_method(self, where)
 
-
-# Allowed values of the numeric fields: (low, high, low_open, high_open); None: unbounded on that side.
-# A tuple field's entries each obey the range. Non-finite numbers (nan, inf) never pass.
-AT_LEAST_1 = (1, None, False, False)
-AT_LEAST_0 = (0, None, False, False)
-ABOVE_0 = (0, None, True, False)
-UNIT = (0, 1, False, False)  # probabilities, momenta
-UNIT_OPEN_TOP = (0, 1, False, True)
-# Sizes have an upper end too: far past any published model (ViT-22B has 48 blocks; DINOv2 heads 131,072
-# outputs), so a typo such as depth=100000 is one line here, not 23 GB of allocations and the OOM killer.
-# Within these, `slotmim.methods.check_fits` compares the parameter memory with what the machine has.
-MAX_DIM = 262_144
-DIM = (1, MAX_DIM, False, False)
-LAYERS = (1, 64, False, False)
-RANGES: dict[str, tuple] = {
-    "model.img_size": (1, 4096, False, False), "model.patch_size": (1, 512, False, False), "model.depth": LAYERS,
-    "model.drop_path_rate": UNIT_OPEN_TOP, "model.projector_hidden_dim": DIM,
-    "model.projector_layers": (1, 16, False, False), "model.out_dim": DIM, "model.predictor_hidden_dim": DIM,
-    "model.num_prototypes": DIM,
-    "loss.within_weight": AT_LEAST_0, "loss.cross_weight": AT_LEAST_0, "loss.slot_weight": AT_LEAST_0,
-    "loss.student_temp": ABOVE_0, "loss.teacher_temp": ABOVE_0, "loss.warmup_teacher_temp": ABOVE_0,
-    "loss.slot_temp": ABOVE_0, "loss.center_momentum": UNIT, "loss.sinkhorn_iters": (1, 1000, False, False),
-    "loss.roi_output_size": (1, 1024, False, False), "loss.slot_capacity": DIM,
-    "mask.min_patches": AT_LEAST_1, "mask.aspect_min": (0, 1, True, False),
-    "views.crop_scale": (0, 1, True, False), "views.crop_ratio": ABOVE_0, "views.min_overlap": UNIT_OPEN_TOP,
-    "views.flip_p": UNIT, "views.jitter": AT_LEAST_0, "views.jitter_p": UNIT, "views.grayscale_p": UNIT,
-    "views.blur_p": UNIT, "views.solarize_p": UNIT,
-    "optim.base_lr": ABOVE_0, "optim.min_lr": AT_LEAST_0, "optim.warmup_epochs": AT_LEAST_0,
-    "optim.weight_decay": AT_LEAST_0, "optim.weight_decay_end": AT_LEAST_0, "optim.betas": UNIT_OPEN_TOP,
-    "optim.clip_grad": AT_LEAST_0, "optim.freeze_prototypes_epochs": AT_LEAST_0, "optim.teacher_momentum": UNIT,
-    "train.epochs": ABOVE_0, "train.max_steps": AT_LEAST_1, "train.batch_size": (1, 2**20, False, False),
-    "train.seed": (0, 2**31 - 1, False, False), "train.num_workers": (0, 256, False, False),
-    "train.shuffle_buffer": (1, 1_000_000, False, False),
-    "train.open_shards": (0, 4096, False, False),  # 0 = auto
-    "train.threads": (0, 4096, False, False),  # 0 = auto
-    "train.checkpoint_every": AT_LEAST_1, "train.log_every": AT_LEAST_1,
-    **METHOD_RANGES,  # multicrop, head, ibot, mae (slotmim.method_config)
-}
 # (min, max) pairs
 PAIRS = ("views.crop_scale", "views.crop_ratio", *METHOD_PAIRS)
 
 
-def _in_range(value: Any, rule: tuple) -> bool:
-    import math
-
-    low, high, low_open, high_open = rule
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        return False
-    if low is not None and (value <= low if low_open else value < low):
-        return False
-    return not (high is not None and (value >= high if high_open else value > high))
-
-
-def _describe(rule: tuple) -> str:
-    low, high, low_open, high_open = rule
-    if high is None:
-        return f"{'above' if low_open else 'at least'} {low}"
-    return f"in {'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
-
-
 def check_ranges(cfg: Config, where: str) -> None:
-    """Every numeric field inside its range (RANGES), ordered pairs ordered, the model buildable."""
-    for dotted, rule in RANGES.items():
-        section, name = dotted.split(".")
-        value = getattr(getattr(cfg, section), name)
-        if value is None:
-            continue  # "the arch's own" / "not set"
-        for item in value if isinstance(value, tuple) else (value,):
-            if not _in_range(item, rule):
-                raise SlotMIMError(f"{where}: {dotted} must be a finite number {_describe(rule)}, got {value!r}")
+    """Every numeric field inside the range declared next to it (`ranged`), ordered pairs ordered, the model
+    buildable."""
+    tomlcfg.check_ranges(cfg, where, error=SlotMIMError)
     for dotted in PAIRS:
         section, name = dotted.split(".")
         low, high = getattr(getattr(cfg, section), name)

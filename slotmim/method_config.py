@@ -7,11 +7,40 @@ optimisation (`optim.*`; `optim.freeze_prototypes_epochs` freezes DINO/iBOT's la
 `freeze_last_layer`) and the run (`train.*`). The defaults here are main_dino.py's / main_ibot.py's /
 MAE's, except `multicrop.local_crops` = 10 (iBOT's README ViT-S command; DINO's default is 8); the presets
 restate every value with its source.
+
+Each method's settings checks are here too, beside its section (`METHOD_CHECKS`: run by
+`slotmim.config.Config.validate`, which therefore needs no method code), and every numeric field carries
+its allowed range (`ranged(default, Range(...))`, checked by `slotmim_data.tomlcfg.check_ranges`).
 """
 
 from __future__ import annotations
 
+import re
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
+
+from slotmim.errors import SlotMIMError
+from slotmim_data.registry import Registry
+from slotmim_data.tomlcfg import Range, ranged
+
+# Allowed values, shared with slotmim.config. Sizes have an upper end too: far past any published model (ViT-22B
+# has 48 blocks; DINOv2 heads 131,072 outputs), so a typo such as depth=100000 is one line, not 23 GB of
+# allocations and the OOM killer. Within these, `slotmim.methods.check_fits` compares the parameter memory with
+# what the machine has. A tuple field's entries each obey its range; non-finite numbers never pass.
+MAX_DIM = 262_144
+AT_LEAST_1 = Range(1)
+AT_LEAST_0 = Range(0)
+ABOVE_0 = Range(0, None, True)
+UNIT = Range(0, 1)  # probabilities, momenta
+UNIT_OPEN_TOP = Range(0, 1, False, True)
+SCALE = Range(0, 1, True)  # crop scales: (0, 1]
+DIM = Range(1, MAX_DIM)
+LAYERS = Range(1, 64)
+HEAD_LAYERS = Range(1, 16)
+
+# position embeddings of crops off the img_size grid (`slotmim.layers.add_pos_embed`)
+POS_INTERPS = ("dino", "timm")
 
 
 @dataclass
@@ -22,19 +51,19 @@ class MultiCropConfig:
     DataAugmentationDINO: blur p 1.0 / 0.1 / 0.5, solarisation p 0 / 0.2 / 0.
     """
 
-    global_crops: int = 2
-    local_crops: int = 10
-    local_size: int = 96  # global crops use model.img_size
-    global_scale: tuple[float, float] = (0.4, 1.0)  # DINO main_dino.py defaults
-    local_scale: tuple[float, float] = (0.05, 0.4)
-    crop_ratio: tuple[float, float] = (3 / 4, 4 / 3)
-    flip_p: float = 0.5
+    global_crops: int = ranged(2, Range(1, 16))
+    local_crops: int = ranged(10, Range(0, 64))
+    local_size: int = ranged(96, Range(1, 4096))  # global crops use model.img_size
+    global_scale: tuple[float, float] = ranged((0.4, 1.0), SCALE)  # DINO main_dino.py defaults
+    local_scale: tuple[float, float] = ranged((0.05, 0.4), SCALE)
+    crop_ratio: tuple[float, float] = ranged((3 / 4, 4 / 3), ABOVE_0)
+    flip_p: float = ranged(0.5, UNIT)
     photometric: bool = True  # False: crop + flip only (MAE)
-    jitter: tuple[float, float, float, float] = (0.4, 0.4, 0.2, 0.1)
-    jitter_p: float = 0.8
-    grayscale_p: float = 0.2
-    blur_p: tuple[float, float, float] = (1.0, 0.1, 0.5)
-    solarize_p: tuple[float, float, float] = (0.0, 0.2, 0.0)
+    jitter: tuple[float, float, float, float] = ranged((0.4, 0.4, 0.2, 0.1), AT_LEAST_0)
+    jitter_p: float = ranged(0.8, UNIT)
+    grayscale_p: float = ranged(0.2, UNIT)
+    blur_p: tuple[float, float, float] = ranged((1.0, 0.1, 0.5), UNIT)
+    solarize_p: tuple[float, float, float] = ranged((0.0, 0.2, 0.0), UNIT)
     # position embeddings of crops off the img_size grid (DINO/iBOT's local crops): "dino" = DINO's and
     # iBOT's interpolate_pos_encoding (bicubic, scale factor (grid + 0.1) / old grid, no antialias);
     # "timm" = timm's resample_abs_pos_embed (bicubic to the size, antialias=True)
@@ -45,60 +74,115 @@ class MultiCropConfig:
 class HeadConfig:
     """DINO head (3-layer MLP, L2-normalised bottleneck, weight-normalised last layer); iBOT's too."""
 
-    out_dim: int = 65536  # DINO: 65536; iBOT: 8192
-    hidden_dim: int = 2048
-    bottleneck_dim: int = 256
-    layers: int = 3
+    out_dim: int = ranged(65536, DIM)  # DINO: 65536; iBOT: 8192
+    hidden_dim: int = ranged(2048, DIM)
+    bottleneck_dim: int = ranged(256, DIM)
+    layers: int = ranged(3, HEAD_LAYERS)
     norm_last_layer: bool = True  # the last layer's weight-norm gain fixed at 1
     shared_head: bool = True  # iBOT: [CLS] and patch tokens through the same last layer
-    patch_out_dim: int = 8192  # iBOT, when not shared_head
+    patch_out_dim: int = ranged(8192, DIM)  # iBOT, when not shared_head
 
 
 @dataclass
 class IBOTConfig:
     """iBOT's masked patch self-distillation (main_ibot.py / loader.py)."""
 
-    lambda1: float = 1.0  # [CLS] (DINO) loss weight
-    lambda2: float = 1.0  # masked patch loss weight
-    teacher_patch_temp: float = 0.07
-    warmup_teacher_patch_temp: float = 0.04  # ramps over loss.warmup_teacher_temp_epochs like the [CLS] one
-    center_momentum_patch: float = 0.9
+    lambda1: float = ranged(1.0, AT_LEAST_0)  # [CLS] (DINO) loss weight
+    lambda2: float = ranged(1.0, AT_LEAST_0)  # masked patch loss weight
+    teacher_patch_temp: float = ranged(0.07, ABOVE_0)
+    # ramps over loss.warmup_teacher_temp_epochs like the [CLS] one
+    warmup_teacher_patch_temp: float = ranged(0.04, ABOVE_0)
+    center_momentum_patch: float = ranged(0.9, UNIT)
     # per image crop: one of the ratios is chosen, then r ~ U(ratio - var, ratio + var); blockwise masks
-    pred_ratio: tuple[float, ...] = (0.0, 0.3)
-    pred_ratio_var: tuple[float, ...] = (0.0, 0.2)
-    pred_aspect_min: float = 0.3  # block aspect log-uniform in (0.3, 1/0.3)
+    pred_ratio: tuple[float, ...] = ranged((0.0, 0.3), UNIT_OPEN_TOP)
+    pred_ratio_var: tuple[float, ...] = ranged((0.0, 0.2), UNIT_OPEN_TOP)
+    pred_aspect_min: float = ranged(0.3, SCALE)  # block aspect log-uniform in (0.3, 1/0.3)
 
 
 @dataclass
 class MAEConfig:
     """MAE (models_mae.py, main_pretrain.py)."""
 
-    mask_ratio: float = 0.75
-    decoder_dim: int = 512
-    decoder_depth: int = 8
-    decoder_heads: int = 16
+    mask_ratio: float = ranged(0.75, Range(0, 1, True, True))
+    decoder_dim: int = ranged(512, DIM)
+    decoder_depth: int = ranged(8, LAYERS)
+    decoder_heads: int = ranged(16, Range(1, 1024))
     norm_pix_loss: bool = True
 
 
 METHOD_SECTIONS = {"multicrop": MultiCropConfig, "head": HeadConfig, "ibot": IBOTConfig, "mae": MAEConfig}
-
-# Allowed values (slotmim.config's RANGES rules: (low, high, low_open, high_open), None unbounded);
-# a tuple field's entries each obey the rule. Non-finite numbers never pass.
-_AT_LEAST_1, _AT_LEAST_0, _ABOVE_0 = (1, None, False, False), (0, None, False, False), (0, None, True, False)
-_UNIT, _UNIT_OPEN_TOP, _SCALE = (0, 1, False, False), (0, 1, False, True), (0, 1, True, False)
-_DIM, _LAYERS = (1, 262_144, False, False), (1, 64, False, False)  # as slotmim.config's MAX_DIM and depth
-METHOD_RANGES: dict[str, tuple] = {
-    "multicrop.global_crops": (1, 16, False, False), "multicrop.local_crops": (0, 64, False, False),
-    "multicrop.local_size": (1, 4096, False, False),
-    "multicrop.global_scale": _SCALE, "multicrop.local_scale": _SCALE, "multicrop.crop_ratio": _ABOVE_0,
-    "multicrop.flip_p": _UNIT, "multicrop.jitter": _AT_LEAST_0, "multicrop.jitter_p": _UNIT,
-    "multicrop.grayscale_p": _UNIT, "multicrop.blur_p": _UNIT, "multicrop.solarize_p": _UNIT,
-    "head.out_dim": _DIM, "head.hidden_dim": _DIM, "head.bottleneck_dim": _DIM,
-    "head.layers": (1, 16, False, False), "head.patch_out_dim": _DIM,
-    "ibot.lambda1": _AT_LEAST_0, "ibot.lambda2": _AT_LEAST_0, "ibot.teacher_patch_temp": _ABOVE_0,
-    "ibot.warmup_teacher_patch_temp": _ABOVE_0, "ibot.center_momentum_patch": _UNIT,
-    "ibot.pred_ratio": _UNIT_OPEN_TOP, "ibot.pred_ratio_var": _UNIT_OPEN_TOP, "ibot.pred_aspect_min": _SCALE,
-    "mae.mask_ratio": (0, 1, True, True), "mae.decoder_dim": _DIM, "mae.decoder_depth": _LAYERS,
-    "mae.decoder_heads": (1, 1024, False, False),
-}
 METHOD_PAIRS = ("multicrop.global_scale", "multicrop.local_scale", "multicrop.crop_ratio")  # (min, max)
+
+
+# ------------------------------------------------------------------------------------------ settings checks
+
+def arch_patch_size(arch: str) -> int:
+    """The patch size a timm ViT name spells (`vit_small_patch16_224` -> 16)."""
+    match = re.search(r"patch(\d+)", arch)
+    if not match:
+        raise SlotMIMError(f"cannot tell the patch size of {arch!r}; set model.patch_size in the preset")
+    return int(match.group(1))
+
+
+def model_patch_size(model: Any) -> int:
+    """The patch size of a `slotmim.config.ModelConfig`: its own, else the arch's."""
+    return model.patch_size or arch_patch_size(model.arch)
+
+
+def check_vit_grid(cfg: Any, where: str, size: int, name: str) -> None:
+    patch = model_patch_size(cfg.model)
+    if size % patch:
+        raise SlotMIMError(f"{where}: {name} {size} is not a multiple of the patch size {patch}")
+
+
+# Settings checks per method, beyond the ranges (each runs after `check_ranges`): (cfg: Config, where) -> None.
+# A method registered in `slotmim.methods` has its entry here (a test holds the two registries equal).
+METHOD_CHECKS: Registry[Callable[[Any, str], None]] = Registry("method", error=SlotMIMError)
+
+
+@METHOD_CHECKS.register("slotmim", description="in slotmim.config.Config.validate (loss, mask, views)")
+def check_slotmim(cfg: Any, where: str) -> None:
+    """SlotMIM's own settings are checked by `slotmim.config.Config.validate` itself."""
+
+
+@METHOD_CHECKS.register("dino")
+def check_multicrop(cfg: Any, where: str) -> None:
+    # runs after check_ranges: the counts are already integers in range (local_crops >= 0)
+    mc = cfg.multicrop
+    if mc.global_crops < 2:
+        raise SlotMIMError(f"{where}: multicrop.global_crops must be >= 2 for {cfg.method} (the teacher's views)")
+    check_vit_grid(cfg, where, cfg.model.img_size, "model.img_size")
+    if mc.local_crops:
+        check_vit_grid(cfg, where, mc.local_size, "multicrop.local_size")
+    for name in ("blur_p", "solarize_p"):
+        if len(getattr(mc, name)) != 3:
+            raise SlotMIMError(f"{where}: multicrop.{name} needs 3 values (global crop 1, global crop 2, local crops), "
+                               f"got {list(getattr(mc, name))}")
+    if mc.pos_interp not in POS_INTERPS:
+        raise SlotMIMError(f"{where}: multicrop.pos_interp must be one of {', '.join(POS_INTERPS)}, "
+                           f"got {mc.pos_interp!r}")
+    if not mc.photometric:
+        raise SlotMIMError(f"{where}: {cfg.method} needs multicrop.photometric = true (its augmentations)")
+
+
+@METHOD_CHECKS.register("ibot")
+def check_ibot(cfg: Any, where: str) -> None:
+    check_multicrop(cfg, where)
+    i = cfg.ibot
+    if len(i.pred_ratio) != len(i.pred_ratio_var) or not i.pred_ratio:
+        raise SlotMIMError(f"{where}: ibot.pred_ratio and ibot.pred_ratio_var need the same, non-zero length")
+    if any(not 0 <= v <= r or r + v >= 1 for r, v in zip(i.pred_ratio, i.pred_ratio_var)):
+        raise SlotMIMError(f"{where}: each ibot.pred_ratio r needs 0 <= var <= r and r + var < 1")
+
+
+@METHOD_CHECKS.register("mae")
+def check_mae(cfg: Any, where: str) -> None:
+    # runs after check_ranges: mae.mask_ratio is already in (0, 1)
+    mc = cfg.multicrop
+    if mc.global_crops != 1 or mc.local_crops != 0:
+        raise SlotMIMError(f"{where}: mae trains on one crop per image: set multicrop.global_crops = 1 and "
+                           f"multicrop.local_crops = 0")
+    if cfg.mae.decoder_dim % cfg.mae.decoder_heads:
+        raise SlotMIMError(f"{where}: mae.decoder_dim {cfg.mae.decoder_dim} is not a multiple of "
+                           f"mae.decoder_heads {cfg.mae.decoder_heads}")
+    check_vit_grid(cfg, where, cfg.model.img_size, "model.img_size")

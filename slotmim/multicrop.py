@@ -30,8 +30,9 @@ from PIL import Image
 from slotmim import photometric
 from slotmim.config import Config
 from slotmim.data import TwoViewStream
+from slotmim.layers import normalisation
 from slotmim.masking import BlockMasking
-from slotmim.method_config import IBOTConfig, MultiCropConfig
+from slotmim.method_config import IBOTConfig, MultiCropConfig, model_patch_size
 from slotmim.views import random_resized_crop, to_uint8_tensor
 
 
@@ -108,9 +109,7 @@ class MultiCropTransform:
 
 
 def patch_grid(cfg: Config) -> int:
-    from slotmim.data import _arch_patch_size
-
-    return cfg.model.img_size // (cfg.model.patch_size or _arch_patch_size(cfg.model.arch))
+    return cfg.model.img_size // model_patch_size(cfg.model)
 
 
 class MultiCropStream(TwoViewStream):
@@ -170,9 +169,7 @@ def to_crops(batch: dict[str, torch.Tensor], device: torch.device) -> Crops:
     Each (pinned, on CUDA) loader tensor is copied to the device as it is and made crop-major there:
     a host-side transpose would make a pageable copy, which waits for the device.
     """
-    from slotmim.train import _mean_std  # the loop module (it imports the registry, which imports this)
-
-    mean, std = _mean_std(device)
+    mean, std = normalisation(device)
     num_globals = batch["globals"].shape[1]
     params = batch["photometric"].to(device, non_blocking=True) if "photometric" in batch else None
 

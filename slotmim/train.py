@@ -18,7 +18,7 @@ import torch
 import torch.nn as nn
 from torch.nn.parallel import DistributedDataParallel
 
-from slotmim import distributed, photometric
+from slotmim import distributed
 from slotmim.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -31,11 +31,9 @@ from slotmim.checkpoint import (
 from slotmim.config import Config
 from slotmim.data import StreamPlan, make_loader, open_catalog, steps_per_epoch
 from slotmim.errors import SlotMIMError
-from slotmim.losses import present_prototypes
 from slotmim.methods import build_method
 from slotmim.methods.base import Method
 from slotmim.metrics import MetricsLog, RunningMean, StepTimer, memory_gb
-from slotmim.model import IMAGENET_MEAN, IMAGENET_STD, Views
 from slotmim.schedules import Schedules
 
 logger = logging.getLogger(__name__)
@@ -90,8 +88,6 @@ class TrainState:
     kbar: RunningMean = dataclasses.field(default_factory=RunningMean)
     num_workers: int = 0
     world_size: int = 1
-    slot_keys_max: float = 0.0  # the most keys of one view on one rank since the last log step
-    slot_overflow_steps: int = 0  # steps redone with a larger slot capacity (their first try was skipped), in all
 
 
 def param_groups(module: nn.Module) -> list[dict[str, Any]]:
@@ -122,35 +118,6 @@ def clip_gradients(params: list[torch.Tensor], max_norm: float, per_param: bool)
         else:
             torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
     return total
-
-
-_NORMALISE: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
-
-
-def _mean_std(device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """ImageNet mean/std on the device, made once (a per-step host-to-device copy would wait on the stream)."""
-    if device not in _NORMALISE:
-        _NORMALISE[device] = (torch.tensor(IMAGENET_MEAN, device=device).view(1, 3, 1, 1),
-                              torch.tensor(IMAGENET_STD, device=device).view(1, 3, 1, 1))
-    return _NORMALISE[device]
-
-
-def to_views(batch: dict[str, torch.Tensor], device: torch.device) -> Views:
-    """Loader batch -> device tensors: photometric augmentation, then ImageNet normalisation.
-
-    Each (pinned, on CUDA) loader tensor is copied to the device as it is and joined there: a
-    host-side join would make a pageable copy, which waits for the device.
-    """
-
-    def both(name: str) -> torch.Tensor:
-        return torch.cat([batch[f"{name}{view}"].to(device, non_blocking=True) for view in (1, 2)])
-
-    images = both("view").float() / 255
-    images = photometric.apply(images, both("photometric"))
-    mean, std = _mean_std(device)
-    images = (images - mean) / std
-    masks = both("mask") if "mask1" in batch else None
-    return Views(images=images, masks=masks, crops=both("crop"), flips=both("flip"))
 
 
 def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -210,12 +177,10 @@ def _restore(ckpt: dict, ckpt_path: Path, model: Method, optimizer, scaler, rank
         kbar = RunningMean(**ckpt["kbar"])
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vars(kbar).values()):
             raise TypeError(f"values {vars(kbar)}")
-        entry = "slot state"
+        entry = "method state"
         state = TrainState(step=ckpt["step"], skipped_steps=ckpt["skipped_steps"], corrupt_total=ckpt["corrupt_total"],
                            kbar=kbar, num_workers=cfg.train.num_workers, world_size=world)
-        model.slot_capacity = int(ckpt.get("slot_capacity", model.slot_capacity))
-        state.slot_keys_max = float(ckpt.get("slot_keys_max", 0.0))
-        state.slot_overflow_steps = int(ckpt.get("slot_overflow_steps", 0))
+        model.load_train_state(ckpt)  # the method's own entries (SlotMIM's slot lists)
     except (RuntimeError, ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         raise SlotMIMError(f"--resume: checkpoint {ckpt_path} is damaged: its {entry!r} entry does not fit this run "
@@ -325,8 +290,8 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
             for batch in make_loader(catalog, cfg, rank, world, plan):
                 data_s = timer.lap()
                 note_stream(state, batch)
-                if state.step == 0 and model.slot_lists:  # a fresh run: slot lists sized on its first batch
-                    size_slot_capacity(model, batch, device, cfg)
+                if state.step == 0:  # a fresh run (SlotMIM sizes its slot lists on the first batch)
+                    model.first_batch(batch, device, lambda: autocast_for(cfg, device))
                 step_record = train_step(model, student, optimizer, scaler, schedules, state, batch, device, cfg)
                 step_record.update(epoch=state.step / spe, data_s=data_s,
                                    corrupt_samples=state.corrupt_total + sum(state.corrupt.values()))
@@ -358,28 +323,17 @@ def step_stats(model: Method) -> tuple[str, ...]:
     return ("loss", *model.metrics, "grad_norm", "skipped")
 
 
-@torch.no_grad()
-def size_slot_capacity(model: Method, batch: dict[str, torch.Tensor], device: torch.device, cfg: Config) -> None:
-    """Size SlotMIM's slot lists for a batch's observed key count (the teacher's present prototypes of
-    each view, the most over the ranks) before its first step: one host read, once per run."""
-    views = model.inputs(batch, device)
-    with autocast_for(cfg, device):
-        _, scores = model.teacher.heads(views.images)
-    present = present_prototypes(scores.float())
-    most = torch.stack([present[:views.batch].sum(), present[views.batch:].sum()]).max().float()
-    model.adapt_slot_capacity(float(distributed.all_reduce_max(most)))
-
-
 class StepWindow:
     """The steps since the last log step: their metrics stay on the device until `flush`.
 
     `flush` reduces them over the ranks (two all-reduces), copies them to the host in one transfer (the
-    only host synchronisation of the loop), updates the skipped-step count, K-bar and the slot capacity,
-    and writes one record per step. images/s is the window's mean, as the host runs ahead of the device.
+    only host synchronisation of the loop), updates the skipped-step count and K-bar, hands the method its
+    log-step hook (`Method.log_step`), and writes one record per step. images/s is the window's mean, as the
+    host runs ahead of the device.
 
-    SlotMIM: a step whose present keys did not fit the slot lists was skipped on the device (nothing
-    moved); `flush` grows the capacity for the window's most keys and redoes those steps on their own
-    batches (kept until then) with `redo` (their step's schedules), so no key is ever left out.
+    A step the method flagged with its `redo_metric` was skipped on the device (nothing moved); `flush` lets
+    the method prepare (`Method.redo_steps`: SlotMIM grows its slot lists for the window's most keys) and
+    redoes those steps on their own batches (kept until then) with `redo` (their step's schedules).
     """
 
     def __init__(self, model: Method, state: TrainState, cfg: Config, device: torch.device, log: MetricsLog | None,
@@ -406,47 +360,44 @@ class StepWindow:
         now = time.perf_counter()
         images_per_s = len(records) * self.cfg.train.batch_size / max(now - self.started, 1e-9)
         self.started = now
-        state, slot, kbar = self.state, self.model.slot_lists, self.model.kbar_metric
-        names = step_stats(self.model)
-        state.slot_keys_max = max(state.slot_keys_max, most)
-        redone = [i for i, row in enumerate(rows) if dict(zip(names, row)).get("slot_overflow", 0.0) > 0]
-        if redone and self.redo is not None:  # grow for this window's most keys, then redo those steps
-            self.model.adapt_slot_capacity(most)
+        state, model, kbar = self.state, self.model, self.model.kbar_metric
+        names, redo_metric = step_stats(model), model.redo_metric
+        redone = [i for i, row in enumerate(rows)
+                  if redo_metric is not None and dict(zip(names, row)).get(redo_metric, 0.0) > 0]
+        if redone and self.redo is not None:  # the method prepares (SlotMIM: longer slot lists), then the redo
+            message = model.redo_steps(most, len(redone), state.step)
             again = [self.redo(records[i]["batch"], records[i]["step"] - 1) for i in redone]
             for i, record, row in zip(redone, again, self._to_host(again)[0]):
                 records[i], rows[i] = {**records[i], **record, "slot_redone": True}, row  # keeps epoch, data_s
-            state.slot_overflow_steps += len(redone)
             if self.log is not None:
-                self.log.message(f"{len(redone)} step(s) before step {state.step} had more present slots than the "
-                                 f"slot lists held; redone with {self.model.slot_capacity} per image")
+                self.log.message(message)
+        hidden = model.hidden_metrics()
         for record, row in zip(records, rows):
             record.pop("batch", None)
             values = dict(zip(names, row))
             skipped = values.pop("skipped") > 0
-            values.pop("slot_overflow", None)
+            if redo_metric is not None:
+                values.pop(redo_metric, None)
             state.skipped_steps += int(skipped)
             if kbar and not skipped:
                 state.kbar.add(values[kbar])
-            if not slot:
-                for key in ("slot_keys_local", "slot_keys_global"):
-                    values.pop(key, None)
+            for key in hidden:
+                values.pop(key, None)
             record.update(values, skipped_steps=state.skipped_steps, images_per_s=images_per_s,
                           memory_gb=memory_gb(self.device))
             if kbar:  # SlotMIM's objects per image
                 record["kbar"] = state.kbar.value
-            if slot:
-                record["slot_capacity"] = self.model.slot_capacity
+            record.update(model.log_fields())
             if self.log is not None:
                 self.log.step(record)
-        if slot and state.step % self.cfg.train.log_every == 0:  # adapt at log steps only (same on resume)
-            self.model.adapt_slot_capacity(state.slot_keys_max)
-            state.slot_keys_max = 0.0
+        model.log_step(most, state.step % self.cfg.train.log_every == 0)
         return records
 
     def _to_host(self, records: list[dict[str, Any]]) -> tuple[list[list[float]], float]:
-        """The records' stats (reduced over the ranks) and their most slot keys, in one device-to-host copy."""
+        """The records' stats (reduced over the ranks) and the most of their `peak_metric`, in one device-to-host
+        copy."""
         stats = distributed.all_reduce_mean(torch.stack([r.pop("stats") for r in records]))
-        most = distributed.all_reduce_max(torch.stack([r.pop("slot_keys_max") for r in records]).max())
+        most = distributed.all_reduce_max(torch.stack([r.pop("peak") for r in records]).max())
         host = torch.cat([stats.flatten(), most.reshape(1).to(stats.dtype)]).cpu()
         return host[:-1].view_as(stats).tolist(), float(host[-1])
 
@@ -476,12 +427,14 @@ def train_step(model: Method, student: nn.Module, optimizer, scaler, schedules: 
     """One optimisation step on one batch from the loader, without waiting for the device.
 
     Returns the step's schedule values (host floats) and its metrics as device tensors ("stats" in
-    the order of `step_stats(model)`, "slot_keys_max"); `StepWindow.flush` brings those to the host.
+    the order of `step_stats(model)`, "peak": the method's `peak_metric`); `StepWindow.flush` brings those to
+    the host.
     A step whose loss is not finite on some rank, or whose fp16 gradients overflow, is skipped on every
     rank on the device: the fused AdamW kernel gets the flag as `found_inf`, and the method's
-    `after_step` leaves its EMA teacher and centers as they are (momentum 1, centers kept). So is a
-    SlotMIM step whose present keys overflow the slot lists on some rank; its record keeps the batch, and
-    `StepWindow.flush` redoes it (`redo_of`: the step redone; its schedules, and `state.step` stays).
+    `after_step` leaves its EMA teacher and centers as they are (momentum 1, centers kept). So is a step
+    the method flags with its `redo_metric` on some rank (SlotMIM: present keys overflowing the slot lists);
+    its record keeps the batch, and `StepWindow.flush` redoes it (`redo_of`: the step redone; its schedules,
+    and `state.step` stays).
     """
     step = state.step if redo_of is None else redo_of
     trainable = [p for p in model.student.parameters() if p.requires_grad]
@@ -499,10 +452,11 @@ def train_step(model: Method, student: nn.Module, optimizer, scaler, schedules: 
     with autocast_for(cfg, device):
         out = model.compute_losses(inputs, step, schedules, student=student)
     loss = out["loss"]
-    # 1.0 where the loss is not finite, or the slot lists overflowed, on some rank: every rank agrees, so a
+    # 1.0 where the loss is not finite, or the method flags a redo, on some rank: every rank agrees, so a
     # skipped step skips everywhere (one all-reduce carries both: 2 = not finite)
     finite = torch.isfinite(loss.detach()).float()
-    overflow = out.get("slot_overflow", torch.zeros((), device=finite.device)).float()
+    zeros = torch.zeros((), device=finite.device)
+    overflow = (out.get(model.redo_metric, zeros) if model.redo_metric is not None else zeros).float()
     worst = distributed.all_reduce_max(torch.maximum(2.0 * (1.0 - finite), overflow))
     skip, not_finite = (worst > 0).float(), (worst > 1).float()
     optimizer.zero_grad(set_to_none=True)
@@ -532,12 +486,13 @@ def train_step(model: Method, student: nn.Module, optimizer, scaler, schedules: 
     stats = torch.stack([loss.detach().float(), *(out.get(k, zero).detach().float() for k in model.metrics),
                          grad_norm.to(zero.device).float(), skip.float()])
     record = {
-        "step": step + 1, "stats": stats, "slot_keys_max": out.get("slot_keys_max", zero),
+        "step": step + 1, "stats": stats,
+        "peak": out.get(model.peak_metric, zero) if model.peak_metric is not None else zero,
         "lr": lr, "weight_decay": wd, "momentum": momentum, "teacher_temp": teacher_temp,
         "prototypes_frozen": frozen,
     }
-    if model.slot_lists:
-        record["batch"] = batch  # for a redo, should the slot lists have overflowed (the host copy is kept)
+    if model.redo_metric is not None:
+        record["batch"] = batch  # for a redo, should the method flag one (the host copy is kept)
     return record
 
 
@@ -600,9 +555,7 @@ def _save(out_dir: Path, model: Method, optimizer, scaler, state: TrainState, cf
             "kbar": state.kbar.state(),
             "world_size": state.world_size,
             "num_workers": state.num_workers,
-            "slot_capacity": model.slot_capacity,
-            "slot_keys_max": state.slot_keys_max,
-            "slot_overflow_steps": state.slot_overflow_steps,
+            **model.train_state(),  # the method's own entries (SlotMIM: slot_capacity, slot_keys_max, ...)
             "ranks": ranks,
         }, out_dir / "checkpoints" / "last.pt")
     if distributed.world_size() > 1:

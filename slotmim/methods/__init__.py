@@ -11,53 +11,45 @@ interface, so the training loop, checkpoints, resume, torchrun and export never 
     method.after_step(out, momentum)             # EMA teacher, centers
     method.export_backbone()                     # the timm ViT that `slotmim-train export` writes
 
-One module per method (DINOv2's layout): `slotmim_method.py`, `mae.py`, `dino.py`, `ibot.py`; losses
-in `loss_*.py`, heads in `heads.py`.
+One module per method (DINOv2's layout), each registering its class in `base.METHODS` (the core's
+`Registry`): `slotmim.py`, `mae.py`, `dino.py`, `ibot.py`; losses in `loss_*.py`, heads in `heads.py`,
+SlotMIM's cross-view alignment in `alignment.py`; the blocks they share in `slotmim.layers`. Adding a
+method: its module (imported below), its config section and settings check (`slotmim.method_config`).
 """
 
 from __future__ import annotations
 
 import os
 import resource
-from typing import TYPE_CHECKING
 
 import torch
 
+from slotmim.config import Config
 from slotmim.errors import SlotMIMError
 
-if TYPE_CHECKING:
-    from slotmim.config import Config
-    from slotmim.methods.base import Method
-
-_MODULES = {"slotmim": "slotmim_method", "mae": "mae", "dino": "dino", "ibot": "ibot"}
+# the method modules register their classes in METHODS when imported (here, at the package's top)
+from slotmim.methods import dino, ibot, mae, slotmim  # noqa: F401
+from slotmim.methods.base import METHODS, Method
 
 
 def method_names() -> list[str]:
-    return sorted(_MODULES)
+    return sorted(METHODS.names())
 
 
-def method_class(name: str) -> type["Method"]:
-    import importlib
-
-    if name not in _MODULES:
+def method_class(name: str) -> type[Method]:
+    if name not in METHODS:
         raise SlotMIMError(f"unknown method {name!r}; expected one of {', '.join(method_names())}")
-    return importlib.import_module(f"slotmim.methods.{_MODULES[name]}").METHOD
+    return METHODS.get(name)
 
 
-def validate_method(cfg: "Config", where: str) -> None:
-    if cfg.method not in _MODULES:
-        raise SlotMIMError(f"{where}: unknown method {cfg.method!r}; expected one of {', '.join(method_names())}")
-    method_class(cfg.method).validate(cfg, where)
-
-
-def build_method(cfg: "Config", where: str = "config", memory_factor: float = 1.0,
-                 device: torch.device | str = "cpu") -> "Method":
+def build_method(cfg: Config, where: str = "config", memory_factor: float = 1.0,
+                 device: torch.device | str = "cpu") -> Method:
     """The method of `cfg`, after checking that `memory_factor` times its parameters fit (see `check_fits`)."""
     check_fits(cfg, where, memory_factor, device)
     return method_class(cfg.method)(cfg)
 
 
-def parameter_count(cfg: "Config") -> int:
+def parameter_count(cfg: Config) -> int:
     """Parameters and buffers of the method `cfg` builds (student and teacher), counted on PyTorch's meta
     device: shapes only, no memory, whatever the sizes."""
     with torch.device("meta"):
@@ -95,7 +87,7 @@ def available_memory(device: torch.device | str) -> tuple[int | None, str]:
     return have, what
 
 
-def check_fits(cfg: "Config", where: str, memory_factor: float, device: torch.device | str = "cpu") -> None:
+def check_fits(cfg: Config, where: str, memory_factor: float, device: torch.device | str = "cpu") -> None:
     """A one-line SlotMIMError when `memory_factor` x 4 bytes x the method's parameter count exceeds the memory
     `device` has (training holds the parameters, their gradients and two Adam moments: about 2.5 x student +
     teacher). Refused before anything is allocated, instead of an allocator traceback or the OOM killer."""

@@ -13,11 +13,10 @@ import torch
 import torch.nn as nn
 
 from slotmim.config import Config
-from slotmim.errors import SlotMIMError
-from slotmim.methods.base import Method, check_vit_grid
+from slotmim.layers import create_vit, vit_tokens
+from slotmim.methods.base import METHODS, Method
 from slotmim.methods.heads import DINOHead
 from slotmim.methods.loss_dino import DINOClsLoss
-from slotmim.methods.vit import POS_INTERPS, create_vit, vit_tokens
 from slotmim.multicrop import Crops, MultiCropStream, to_crops
 
 
@@ -42,25 +41,7 @@ class DINONet(nn.Module):
         return self.head(torch.cat(cls))
 
 
-def validate_multicrop(cfg: Config, where: str) -> None:
-    # runs after slotmim.config.check_ranges: the counts are already integers in range (local_crops >= 0)
-    mc = cfg.multicrop
-    if mc.global_crops < 2:
-        raise SlotMIMError(f"{where}: multicrop.global_crops must be >= 2 for {cfg.method} (the teacher's views)")
-    check_vit_grid(cfg, where, cfg.model.img_size, "model.img_size")
-    if mc.local_crops:
-        check_vit_grid(cfg, where, mc.local_size, "multicrop.local_size")
-    for name in ("blur_p", "solarize_p"):
-        if len(getattr(mc, name)) != 3:
-            raise SlotMIMError(f"{where}: multicrop.{name} needs 3 values (global crop 1, global crop 2, local crops), "
-                               f"got {list(getattr(mc, name))}")
-    if mc.pos_interp not in POS_INTERPS:
-        raise SlotMIMError(f"{where}: multicrop.pos_interp must be one of {', '.join(POS_INTERPS)}, "
-                           f"got {mc.pos_interp!r}")
-    if not mc.photometric:
-        raise SlotMIMError(f"{where}: {cfg.method} needs multicrop.photometric = true (its augmentations)")
-
-
+@METHODS.register("dino", description="DINO: [CLS] self-distillation with multi-crop")
 class DINO(Method):
     name = "dino"
     stream = MultiCropStream
@@ -73,10 +54,6 @@ class DINO(Method):
         self.teacher.load_state_dict(self.student.state_dict())
         self.teacher.requires_grad_(False)
         self.cls_loss = DINOClsLoss(cfg.head.out_dim, cfg.loss.student_temp, cfg.loss.center_momentum)
-
-    @classmethod
-    def validate(cls, cfg: Config, where: str) -> None:
-        validate_multicrop(cfg, where)
 
     def inputs(self, batch, device) -> Crops:
         return to_crops(batch, device)
@@ -107,6 +84,3 @@ class DINO(Method):
 
     def export_backbone(self) -> nn.Module:
         return self.teacher.backbone
-
-
-METHOD = DINO

@@ -16,8 +16,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from slotmim.losses import full_precision
-from slotmim.model import mlp as head_mlp  # the Linear-GELU stack SlotMIM's projector uses too
+from slotmim.layers import full_precision
+from slotmim.layers import mlp as head_mlp  # the Linear-GELU stack SlotMIM's projector uses too
 
 
 class WeightNormLinear(nn.Module):

@@ -23,13 +23,11 @@ import torch
 import torch.nn as nn
 
 from slotmim.config import Config
-from slotmim.errors import SlotMIMError
-from slotmim.methods.base import Method
-from slotmim.methods.dino import validate_multicrop
+from slotmim.layers import create_vit, vit_tokens
+from slotmim.methods.base import METHODS, Method
 from slotmim.methods.heads import IBOTHead
 from slotmim.methods.loss_dino import DINOClsLoss
 from slotmim.methods.loss_ibot import IBOTPatchLoss
-from slotmim.methods.vit import create_vit, vit_tokens
 from slotmim.multicrop import Crops, MaskedMultiCropStream, to_crops
 
 
@@ -64,6 +62,7 @@ class IBOTNet(nn.Module):
         return self.head(tokens[:, 0]), self.head.forward_patches(tokens[:, self.backbone.num_prefix_tokens:])
 
 
+@METHODS.register("ibot", description="iBOT: [CLS] and masked-patch self-distillation")
 class IBOT(Method):
     name = "ibot"
     stream = MaskedMultiCropStream
@@ -78,15 +77,6 @@ class IBOT(Method):
         self.teacher.requires_grad_(False)
         self.cls_loss = DINOClsLoss(cfg.head.out_dim, cfg.loss.student_temp, cfg.loss.center_momentum)
         self.patch_loss = IBOTPatchLoss(patch_dim(cfg), cfg.loss.student_temp, cfg.ibot.center_momentum_patch)
-
-    @classmethod
-    def validate(cls, cfg: Config, where: str) -> None:
-        validate_multicrop(cfg, where)
-        i = cfg.ibot
-        if len(i.pred_ratio) != len(i.pred_ratio_var) or not i.pred_ratio:
-            raise SlotMIMError(f"{where}: ibot.pred_ratio and ibot.pred_ratio_var need the same, non-zero length")
-        if any(not 0 <= v <= r or r + v >= 1 for r, v in zip(i.pred_ratio, i.pred_ratio_var)):
-            raise SlotMIMError(f"{where}: each ibot.pred_ratio r needs 0 <= var <= r and r + var < 1")
 
     def inputs(self, batch, device) -> Crops:
         return to_crops(batch, device)
@@ -128,6 +118,3 @@ class IBOT(Method):
 
     def export_backbone(self) -> nn.Module:
         return self.teacher.backbone
-
-
-METHOD = IBOT

@@ -12,8 +12,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from slotmim.losses import full_precision
-from slotmim.model import QueuedCenter
+from slotmim.layers import QueuedCenter, full_precision
 
 
 def cross_crop_loss(student_logits: torch.Tensor, teacher_probs: torch.Tensor, num_student_crops: int,

@@ -12,8 +12,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from slotmim.losses import full_precision
-from slotmim.model import QueuedCenter
+from slotmim.layers import QueuedCenter, full_precision
 
 
 def masked_patch_loss(student_logits: torch.Tensor, teacher_probs: torch.Tensor, masks: torch.Tensor,

@@ -19,11 +19,9 @@ import torch.nn as nn
 from timm.models.vision_transformer import Block
 
 from slotmim.config import Config
-from slotmim.errors import SlotMIMError
-from slotmim.methods.base import Method, check_vit_grid
+from slotmim.layers import create_vit, mae_init_, sincos_pos_embed, xavier_init_
+from slotmim.methods.base import METHODS, Method
 from slotmim.methods.loss_mae import mae_loss, patchify
-from slotmim.methods.vit import create_vit, random_masking, sincos_pos_embed
-from slotmim.model import mae_init_, xavier_init_
 from slotmim.multicrop import Crops, MultiCropStream, to_crops
 
 
@@ -74,6 +72,24 @@ class MaskedAutoencoder(nn.Module):
         return self.decode(self.encode(images, ids_keep), ids_restore)
 
 
+def random_masking(batch: int, num_patches: int, mask_ratio: float, device: torch.device,
+                   generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """MAE's per-sample random masking by sorting uniform noise.
+
+    Returns (ids_keep [B, n_keep], ids_restore [B, N], mask [B, N] float with 1 = removed), where
+    n_keep = int(N * (1 - mask_ratio)).
+    """
+    keep = int(num_patches * (1 - mask_ratio))
+    noise = torch.rand(batch, num_patches, device=device, generator=generator)
+    ids_shuffle = torch.argsort(noise, dim=1)
+    ids_restore = torch.argsort(ids_shuffle, dim=1)
+    mask = torch.ones(batch, num_patches, device=device)
+    mask[:, :keep] = 0
+    mask = torch.gather(mask, 1, ids_restore)
+    return ids_shuffle[:, :keep], ids_restore, mask
+
+
+@METHODS.register("mae", description="MAE: masked autoencoder (pixel reconstruction)")
 class MAE(Method):
     name = "mae"
     stream = MultiCropStream
@@ -83,18 +99,6 @@ class MAE(Method):
         super().__init__(cfg)
         self.student = MaskedAutoencoder(cfg)
         self.teacher = None
-
-    @classmethod
-    def validate(cls, cfg: Config, where: str) -> None:
-        # runs after slotmim.config.check_ranges: mae.mask_ratio is already in (0, 1)
-        mc = cfg.multicrop
-        if mc.global_crops != 1 or mc.local_crops != 0:
-            raise SlotMIMError(f"{where}: mae trains on one crop per image: set multicrop.global_crops = 1 and "
-                               f"multicrop.local_crops = 0")
-        if cfg.mae.decoder_dim % cfg.mae.decoder_heads:
-            raise SlotMIMError(f"{where}: mae.decoder_dim {cfg.mae.decoder_dim} is not a multiple of "
-                               f"mae.decoder_heads {cfg.mae.decoder_heads}")
-        check_vit_grid(cfg, where, cfg.model.img_size, "model.img_size")
 
     def inputs(self, batch, device) -> Crops:
         return to_crops(batch, device)
@@ -111,6 +115,3 @@ class MAE(Method):
 
     def export_backbone(self) -> nn.Module:
         return self.student.encoder
-
-
-METHOD = MAE

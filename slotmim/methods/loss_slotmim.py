@@ -16,17 +16,11 @@ import torch
 import torch.distributed as dist
 import torch.nn.functional as F
 
+from slotmim.layers import full_precision
+
 
 def _dist_on() -> bool:
     return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
-
-
-def full_precision(device: torch.device) -> torch.autocast:
-    """Autocast switched off for `device`'s type: inside, every op runs in its inputs' dtype, so the
-    numerically sensitive parts (cosine scores against prototypes / head weights, their softmax and
-    centering, the cross-entropies, Sinkhorn) run in fp32 whatever the surrounding autocast dtype,
-    once their inputs are cast with `.float()`. Outside autocast it changes nothing."""
-    return torch.autocast(device_type=torch.device(device).type, enabled=False)
 
 
 def teacher_assignments(scores: torch.Tensor, center: torch.Tensor, temp: float) -> torch.Tensor:

@@ -1,11 +1,15 @@
-"""Student, teacher and the SlotMIM wiring (Sec. 4.2, Fig. 5).
+"""SlotMIM (Sec. 4.2, Fig. 5) as a `Method`: student, teacher, the centering state and the symmetrised loss.
 
 - `SlotMIMStudent`: timm ViT with a learnable mask token and drop-path, projector g, prototypes,
   and (when the slot loss is on) the predictor h applied to the student's slots. Initialised as the
   reference code does: MAE's xavier linears, a 2-D sin-cos `pos_embed` (then learnt), a zero mask token.
 - `SlotMIMTeacher`: the EMA copy of backbone, projector and prototypes; no masking, no drop-path.
   It is also what evaluation loads (`slotmim.checkpoint.load_teacher`).
-- `SlotMIM`: holds both plus the centering state and computes the symmetrised loss of a batch.
+- `SlotMIM`: holds both plus the centering state (state dict student.*, teacher.*, center) and the
+  fixed-capacity slot lists' state (`train_state`: slot_capacity, slot_keys_max, slot_overflow_steps),
+  which the loop handles through the `Method` hooks only.
+The losses are in `loss_slotmim.py`, the cross-view alignment in `alignment.py`; the two-view loader
+stream is `slotmim.data.TwoViewStream` (views: `slotmim.views`).
 """
 
 from __future__ import annotations
@@ -16,20 +20,29 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import timm
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from slotmim import distributed
-from slotmim.alignment import align_to_overlap
-from slotmim.config import Config, ModelConfig
-from slotmim.errors import SlotMIMError
-from slotmim.losses import (
+from slotmim import distributed, photometric
+from slotmim.config import Config
+from slotmim.data import TwoViewStream
+from slotmim.layers import (
+    QueuedCenter,
+    create_vit,
+    ema_update,
+    full_precision,
+    mae_init_,
+    mlp,
+    normalisation,
+    vit_tokens,
+)
+from slotmim.methods.alignment import align_to_overlap
+from slotmim.methods.base import METHODS, Method
+from slotmim.methods.loss_slotmim import (
     attentive_pool,
     compact_indices,
     cross_view_loss,
-    full_precision,
     present_prototypes,
     sinkhorn_knopp,
     slot_contrastive_loss,
@@ -37,98 +50,6 @@ from slotmim.losses import (
     teacher_assignments,
     within_view_loss,
 )
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-def timm_kwargs(cfg: ModelConfig) -> dict:
-    """The keyword arguments (besides the name) that rebuild the backbone with timm.create_model."""
-    kwargs: dict = {"img_size": cfg.img_size}
-    if cfg.patch_size is not None:
-        kwargs["patch_size"] = cfg.patch_size
-    if cfg.depth is not None:
-        kwargs["depth"] = cfg.depth
-    return kwargs
-
-
-def create_backbone(cfg: ModelConfig, drop_path_rate: float = 0.0) -> nn.Module:
-    try:
-        model = timm.create_model(cfg.arch, pretrained=False, num_classes=0, drop_path_rate=drop_path_rate,
-                                  **timm_kwargs(cfg))
-    except Exception as exc:  # an unknown name, or a family that takes no img_size/patch_size/depth
-        raise SlotMIMError(f"model.arch {cfg.arch!r} does not build with {timm_kwargs(cfg)} "
-                           f"({type(exc).__name__}: {exc}); use a timm VisionTransformer, "
-                           "e.g. vit_small_patch16_224") from None
-    if not hasattr(model, "patch_embed") or not hasattr(model, "blocks"):
-        raise SlotMIMError(f"model.arch {cfg.arch!r} is not a timm VisionTransformer (no patch_embed/blocks); "
-                           "use e.g. vit_small_patch16_224")
-    return model
-
-
-def sincos_pos_embed(dim: int, grid_h: int, grid_w: int) -> torch.Tensor:
-    """[grid_h * grid_w, dim] fixed 2-D sine-cosine position codes (MAE / MoCo v3), row-major over the grid.
-
-    The first half of the channels encodes the column index, the second half the row index; each
-    half is [sin(pos * w_k), cos(pos * w_k)] with w_k = 10000^(-k / (dim / 4)), k < dim / 4.
-    """
-    if dim % 4:
-        raise ValueError(f"a 2-D sin-cos position embedding needs a width divisible by 4, got {dim}")
-    quarter = dim // 4
-    omega = 1.0 / 10000 ** (torch.arange(quarter, dtype=torch.float64) / quarter)
-    rows, cols = torch.meshgrid(torch.arange(grid_h, dtype=torch.float64), torch.arange(grid_w, dtype=torch.float64),
-                                indexing="ij")
-
-    def encode(pos: torch.Tensor) -> torch.Tensor:
-        angles = pos.reshape(-1, 1) * omega
-        return torch.cat([angles.sin(), angles.cos()], dim=1)
-
-    return torch.cat([encode(cols), encode(rows)], dim=1).float()
-
-
-def xavier_init_(net: nn.Module) -> None:
-    """MAE's init of linears and norms: xavier-uniform weights, zero biases, LayerNorms at (1, 0)."""
-    for module in net.modules():
-        if isinstance(module, nn.Linear):
-            nn.init.xavier_uniform_(module.weight)
-            if module.bias is not None:
-                nn.init.zeros_(module.bias)
-        elif isinstance(module, nn.LayerNorm):
-            nn.init.ones_(module.weight)
-            nn.init.zeros_(module.bias)
-
-
-def mae_init_(backbone: nn.Module) -> None:
-    """MAE-style init (the reference code's): xavier-uniform linears, patch embedding as a linear,
-    2-D sin-cos `pos_embed` (zeros for the prefix tokens; it stays learnable)."""
-    xavier_init_(backbone)
-    weight = backbone.patch_embed.proj.weight
-    nn.init.xavier_uniform_(weight.view(weight.shape[0], -1))
-    if getattr(backbone, "cls_token", None) is not None:
-        nn.init.normal_(backbone.cls_token, std=0.02)
-    pos_embed = getattr(backbone, "pos_embed", None)
-    if pos_embed is not None:
-        grid_h, grid_w = backbone.patch_embed.grid_size
-        codes = sincos_pos_embed(pos_embed.shape[-1], grid_h, grid_w)
-        with torch.no_grad():
-            pos_embed.zero_()
-            pos_embed[0, pos_embed.shape[1] - grid_h * grid_w:] = codes
-
-
-def mlp(in_dim: int, hidden_dim: int, out_dim: int, num_layers: int) -> nn.Sequential:
-    """Linear-GELU stack without normalisation (the DINO/iBOT head's MLP part)."""
-    layers: list[nn.Module] = []
-    dim = in_dim
-    for _ in range(num_layers - 1):
-        layers += [nn.Linear(dim, hidden_dim), nn.GELU()]
-        dim = hidden_dim
-    layers.append(nn.Linear(dim, out_dim))
-    head = nn.Sequential(*layers)
-    for module in head.modules():
-        if isinstance(module, nn.Linear):
-            nn.init.trunc_normal_(module.weight, std=0.02)
-            nn.init.zeros_(module.bias)
-    return head
 
 
 class Prototypes(nn.Module):
@@ -149,16 +70,8 @@ class Prototypes(nn.Module):
 
 def patch_tokens(backbone: nn.Module, images: torch.Tensor, mask: torch.Tensor | None = None,
                  mask_token: torch.Tensor | None = None) -> torch.Tensor:
-    """timm ViT forward_features with masked patch embeddings replaced; returns the normed patch tokens."""
-    x = backbone.patch_embed(images)  # B x N x E
-    if mask is not None:
-        x = torch.where(mask.flatten(1).unsqueeze(-1), mask_token.to(x.dtype), x)
-    x = backbone._pos_embed(x)
-    x = backbone.patch_drop(x)
-    x = backbone.norm_pre(x)
-    x = backbone.blocks(x)
-    x = backbone.norm(x)
-    return x[:, backbone.num_prefix_tokens:]
+    """The normed patch tokens of `layers.vit_tokens` (masked patch embeddings replaced), prefix tokens dropped."""
+    return vit_tokens(backbone, images, mask, mask_token)[:, backbone.num_prefix_tokens:]
 
 
 class SlotMIMTeacher(nn.Module):
@@ -204,7 +117,7 @@ class SlotMIMStudent(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         m = cfg.model
-        self.backbone = create_backbone(m, drop_path_rate=m.drop_path_rate)
+        self.backbone = create_vit(m, m.drop_path_rate, dynamic_img_size=False)
         mae_init_(self.backbone)
         embed_dim = self.backbone.embed_dim
         # zeros, as the reference
@@ -251,7 +164,7 @@ class SlotMIMStudent(nn.Module):
 def build_teacher(cfg: Config) -> SlotMIMTeacher:
     """An untrained teacher of the configured shape (to load weights into)."""
     m = cfg.model
-    backbone = create_backbone(m, 0.0)
+    backbone = create_vit(m, 0.0, dynamic_img_size=False)
     return SlotMIMTeacher(backbone, mlp(backbone.embed_dim, m.projector_hidden_dim, m.out_dim, m.projector_layers),
                           Prototypes(m.num_prototypes, m.out_dim))
 
@@ -259,35 +172,22 @@ def build_teacher(cfg: Config) -> SlotMIMTeacher:
 # Debugging (and the torchrun test): SLOTMIM_DUMP_SLOT_KEYS=<folder> makes every rank save, at every step,
 # its own slot keys and the gathered ones of both views (a host copy per step: not for real runs).
 DUMP_SLOT_KEYS = "SLOTMIM_DUMP_SLOT_KEYS"
-_dumped_steps: dict[str, int] = {}
 
 
-def dump_slot_keys(folder: str, local: list, gathered: list) -> None:
-    """<folder>/rank<r>-call<n>.pt: {"local": [(keys, valid)] per view, "gathered": [(keys, valid)] per view}."""
-    n = _dumped_steps[folder] = _dumped_steps.get(folder, 0) + 1
-    Path(folder).mkdir(parents=True, exist_ok=True)
-    torch.save({"local": [(k.cpu(), v.cpu()) for k, v in local],
-                "gathered": [(k.cpu(), v.cpu()) for k, v, _ in gathered]},
-               Path(folder) / f"rank{distributed.rank()}-call{n}.pt")
+class SlotKeyDump:
+    """<folder>/rank<r>-call<n>.pt per call: {"local": [(keys, valid)] per view, "gathered": [(keys, valid)]
+    per view}; `n` counts this object's calls (one object per model, made from the environment once)."""
 
+    def __init__(self, folder: str):
+        self.folder = Path(folder)
+        self.calls = 0
 
-@torch.no_grad()
-def ema_update(teacher: nn.Module, student: nn.Module, momentum: float, skip: torch.Tensor | None = None) -> None:
-    """teacher <- momentum * teacher + (1 - momentum) * student, for every teacher parameter.
-
-    `skip` (a 0/1 tensor on the parameters' device): 1 leaves the teacher as it is, decided on the
-    device (momentum 1), so that a skipped step needs no host round trip.
-    """
-    student_params = dict(student.named_parameters())
-    t_params = [p for _, p in teacher.named_parameters()]
-    s_params = [student_params[name].detach() for name, _ in teacher.named_parameters()]
-    if skip is None:
-        torch._foreach_mul_(t_params, momentum)
-        torch._foreach_add_(t_params, s_params, alpha=1.0 - momentum)
-        return
-    m = torch.where(skip > 0, 1.0, momentum).to(t_params[0].dtype)
-    torch._foreach_mul_(t_params, m)
-    torch._foreach_add_(t_params, torch._foreach_mul(s_params, 1.0 - m))
+    def __call__(self, local: list, gathered: list) -> None:
+        self.calls += 1
+        self.folder.mkdir(parents=True, exist_ok=True)
+        torch.save({"local": [(k.cpu(), v.cpu()) for k, v in local],
+                    "gathered": [(k.cpu(), v.cpu()) for k, v, _ in gathered]},
+                   self.folder / f"rank{distributed.rank()}-call{self.calls}.pt")
 
 
 @dataclass
@@ -304,44 +204,35 @@ class Views:
         return self.images.shape[0] // 2
 
 
-class QueuedCenter(nn.Module):
-    """An EMA center (a `center` buffer, `center_momentum`), shared by SlotMIM and the DINO/iBOT losses."""
+def to_views(batch: dict[str, torch.Tensor], device: torch.device) -> Views:
+    """Loader batch -> device tensors: photometric augmentation, then ImageNet normalisation.
 
-    center: torch.Tensor
-    center_momentum: float
-    _pending_center: tuple[torch.Tensor, torch.Tensor, Any] | None = None
+    Each (pinned, on CUDA) loader tensor is copied to the device as it is and joined there: a
+    host-side join would make a pageable copy, which waits for the device.
+    """
 
-    @torch.no_grad()
-    def queue_center(self, batch_center: torch.Tensor, apply: torch.Tensor) -> None:
-        """Start reducing this step's centering statistics over the ranks (asynchronously, as DINOv2's
-        iBOT patch loss does); they are applied when the next step starts (`apply_pending_center`, or
-        before a checkpoint), which gives the same center as updating at the end of this step. `apply`:
-        a bool tensor, False for a skipped step (no center update)."""
-        self.apply_pending_center()
-        batch_center = batch_center.detach().float().clone()
-        work = None
-        if distributed.is_on() and distributed.world_size() > 1:
-            work = torch.distributed.all_reduce(batch_center, async_op=True)
-        self._pending_center = (batch_center, apply, work)
+    def both(name: str) -> torch.Tensor:
+        return torch.cat([batch[f"{name}{view}"].to(device, non_blocking=True) for view in (1, 2)])
 
-    @torch.no_grad()
-    def apply_pending_center(self) -> None:
-        """center <- m * center + (1 - m) * (the queued statistics, averaged over ranks), if that step counted."""
-        if self._pending_center is None:
-            return
-        batch_center, apply, work = self._pending_center
-        self._pending_center = None
-        if work is not None:
-            work.wait()  # on NCCL: the stream waits, not the host
-            batch_center /= distributed.world_size()
-        m = self.center_momentum
-        self.center.copy_(torch.where(apply, self.center * m + batch_center * (1 - m), self.center))
+    images = both("view").float() / 255
+    images = photometric.apply(images, both("photometric"))
+    mean, std = normalisation(device)
+    images = (images - mean) / std
+    masks = both("mask") if "mask1" in batch else None
+    return Views(images=images, masks=masks, crops=both("crop"), flips=both("flip"))
 
 
-class SlotMIM(QueuedCenter):
+@METHODS.register("slotmim", description="SlotMIM: within-view, cross-view and slot losses (the paper's)")
+class SlotMIM(QueuedCenter, Method):
+    name = "slotmim"
+    stream = TwoViewStream
+    metrics = ("loss_within", "loss_cross", "loss_slot", "slots_per_image",
+               "slot_keys_local", "slot_keys_global", "slot_overflow")  # the slot ones: with loss.use_slot
+    kbar_metric = "slots_per_image"  # K-bar: its running mean over the epoch
+    peak_metric = "slot_keys_max"  # the most keys of one view on one rank: what the slot lists must hold
+
     def __init__(self, cfg: Config):
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         self.student = SlotMIMStudent(cfg)
         self.teacher = build_teacher(cfg)
         student_state = self.student.state_dict()
@@ -353,9 +244,89 @@ class SlotMIM(QueuedCenter):
         # per image (static shapes), adapted to what was seen at log steps (`adapt_slot_capacity`)
         self.slot_capacity_limit = min(cfg.model.num_prototypes, grid * grid)
         self.slot_capacity = max(1, min(cfg.loss.slot_capacity, self.slot_capacity_limit))
+        self.slot_keys_max = 0.0  # the most keys of one view on one rank since the last log step
+        self.slot_overflow_steps = 0  # steps redone with a larger slot capacity (their first try was skipped)
         self._pending_center: tuple[torch.Tensor, torch.Tensor, Any] | None = None
-        self._dump_slot_keys = os.environ.get(DUMP_SLOT_KEYS)  # read once, not every step
+        folder = os.environ.get(DUMP_SLOT_KEYS)  # read once, not every step
+        self._dump_slot_keys = SlotKeyDump(folder) if folder else None
 
+    # -- the Method interface
+    @property
+    def redo_metric(self) -> str | None:
+        """With the slot loss: a step whose present keys overflow the slot lists is skipped and redone."""
+        return "slot_overflow" if self.cfg.loss.use_slot else None
+
+    def hidden_metrics(self) -> tuple[str, ...]:
+        return () if self.cfg.loss.use_slot else ("slot_keys_local", "slot_keys_global", "slot_overflow")
+
+    def inputs(self, batch, device) -> Views:
+        return to_views(batch, device)
+
+    def compute_losses(self, views: Views, step: int, schedules, student: nn.Module | None = None):
+        return self.losses(views, schedules.teacher_temp_at(step), student=student)
+
+    def frozen_parameters(self) -> list[nn.Parameter]:
+        return list(self.student.prototype_layer.parameters())
+
+    @torch.no_grad()
+    def after_step(self, out, momentum: float, skip: torch.Tensor) -> None:
+        ema_update(self.teacher, self.student, momentum, skip)
+        if self.cfg.loss.teacher_assign == "center":
+            self.queue_center(out["batch_center"], skip == 0)
+
+    def apply_pending(self) -> None:
+        self.apply_pending_center()
+
+    def export_backbone(self) -> nn.Module:
+        return self.teacher.backbone
+
+    def export_heads(self) -> dict[str, torch.Tensor]:
+        heads = {f"projector.{k}": v for k, v in self.teacher.projector.state_dict().items()}
+        heads["prototype_layer.weight"] = self.teacher.prototype_layer.weight.detach()
+        return heads
+
+    @torch.no_grad()
+    def first_batch(self, batch: dict[str, torch.Tensor], device: torch.device, autocast) -> None:
+        """A fresh run's slot lists, sized for its first batch's observed key count (the teacher's present
+        prototypes of each view, the most over the ranks): one host read, once per run."""
+        if not self.cfg.loss.use_slot:
+            return
+        views = self.inputs(batch, device)
+        with autocast():
+            _, scores = self.teacher.heads(views.images)
+        present = present_prototypes(scores.float())
+        most = torch.stack([present[:views.batch].sum(), present[views.batch:].sum()]).max().float()
+        self.adapt_slot_capacity(float(distributed.all_reduce_max(most)))
+
+    def redo_steps(self, peak: float, count: int, before_step: int) -> str:
+        """Lists long enough for the window's most keys, before its overflowed steps are redone."""
+        self.adapt_slot_capacity(peak)
+        self.slot_overflow_steps += count
+        return (f"{count} step(s) before step {before_step} had more present slots than the slot lists held; "
+                f"redone with {self.slot_capacity} per image")
+
+    def log_fields(self) -> dict[str, Any]:
+        return {"slot_capacity": self.slot_capacity} if self.cfg.loss.use_slot else {}
+
+    def log_step(self, peak: float, at_log_step: bool) -> None:
+        """Slot lists adapted at log steps only (the same on resume) to the most keys seen since the last."""
+        if not self.cfg.loss.use_slot:
+            return
+        self.slot_keys_max = max(self.slot_keys_max, peak)
+        if at_log_step:
+            self.adapt_slot_capacity(self.slot_keys_max)
+            self.slot_keys_max = 0.0
+
+    def train_state(self) -> dict[str, Any]:
+        return {"slot_capacity": self.slot_capacity, "slot_keys_max": self.slot_keys_max,
+                "slot_overflow_steps": self.slot_overflow_steps}
+
+    def load_train_state(self, ckpt: dict[str, Any]) -> None:
+        self.slot_capacity = int(ckpt.get("slot_capacity", self.slot_capacity))
+        self.slot_keys_max = float(ckpt.get("slot_keys_max", 0.0))
+        self.slot_overflow_steps = int(ckpt.get("slot_overflow_steps", 0))
+
+    # -- SlotMIM itself
     def train(self, mode: bool = True):
         super().train(mode)
         self.teacher.eval()
@@ -395,8 +366,8 @@ class SlotMIM(QueuedCenter):
                     index, valid, count = compact_indices(present[v], capacity)
                     local.append((t_slots[v].flatten(0, 1)[index], valid))
                     keys.append((distributed.gather_fixed(local[-1][0]), distributed.gather_fixed(valid), count))
-                if self._dump_slot_keys:
-                    dump_slot_keys(self._dump_slot_keys, local, keys)
+                if self._dump_slot_keys is not None:
+                    self._dump_slot_keys(local, keys)
                 key_present = torch.cat([present[batch:], present[:batch]])  # view 1's queries meet view 2's keys
 
         out = student(views.images, views.masks, key_present, teacher_temp, capacity)
