@@ -56,7 +56,8 @@ class Runner:
         self.optimizer, self.scaler = build_optimizer(self.model, cfg, device)
         self.schedules = Schedules.from_config(cfg, 100, 10_000)
         self.state = TrainState(step=2000)  # past warm-up and last-layer freezing
-        self.batch = next(iter(make_loader(open_catalog(catalog), cfg, 0, 1, StreamPlan(), num_workers=0)))
+        self.batch = next(iter(make_loader(open_catalog(catalog), cfg, 0, 1, StreamPlan(), num_workers=0,
+                                           stream=self.model.stream)))
 
     def step(self) -> float:
         from slotmim.train import train_step

@@ -43,11 +43,13 @@ STREAMS = [  # (label, preset)
 def loader(catalog_path: Path, preset: str, batch_size: int):
     from slotmim.config import load_preset
     from slotmim.data import StreamPlan, make_loader, open_catalog
+    from slotmim.methods import method_class
 
     cfg = load_preset(preset)
     cfg.train.batch_size = batch_size
     cfg.train.shuffle_buffer = 64
-    return make_loader(open_catalog(catalog_path), cfg, 0, 1, StreamPlan(), num_workers=0), cfg
+    stream = method_class(cfg.method).stream  # the method's multi-crop stream
+    return make_loader(open_catalog(catalog_path), cfg, 0, 1, StreamPlan(), num_workers=0, stream=stream), cfg
 
 
 class Stream:

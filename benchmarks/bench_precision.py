@@ -64,13 +64,15 @@ def method_cfg(name: str, arch: str, img_size: int, batch_size: int, local_crops
 
 def first_batch(cfg, catalog: Path) -> dict[str, torch.Tensor]:
     from slotmim.data import StreamPlan, make_loader, open_catalog
+    from slotmim.methods import method_class
 
-    return next(iter(make_loader(open_catalog(catalog), cfg, 0, 1, StreamPlan(), num_workers=0)))
+    stream = method_class(cfg.method).stream
+    return next(iter(make_loader(open_catalog(catalog), cfg, 0, 1, StreamPlan(), num_workers=0, stream=stream)))
 
 
 def teacher_scores(name: str, model, inputs) -> tuple[torch.Tensor, float | None]:
     """The teacher's cosine scores [rows, C] (MAE: the predicted pixels) and the temperature they meet."""
-    from slotmim.methods.vit import random_masking
+    from slotmim.methods.mae import random_masking
 
     cfg = model.cfg
     if name == "slotmim":
@@ -147,7 +149,7 @@ def pos_interp_figures(args) -> None:
     import timm
     from timm.layers import resample_abs_pos_embed
 
-    from slotmim.methods.vit import dino_pos_embed
+    from slotmim.layers import dino_pos_embed
 
     torch.manual_seed(0)
     vit = timm.create_model("vit_base_patch16_224", pretrained=False, num_classes=0, dynamic_img_size=True)

@@ -40,9 +40,10 @@ import torch  # noqa: E402
 from slotmim.config import load_preset  # noqa: E402
 from slotmim.masking import BlockMasking  # noqa: E402
 from slotmim.methods import build_method  # noqa: E402
+from slotmim.methods.slotmim import to_views  # noqa: E402
 from slotmim.photometric import sample_params  # noqa: E402
 from slotmim.schedules import Schedules  # noqa: E402
-from slotmim.train import StepWindow, TrainState, build_optimizer, to_views, train_step  # noqa: E402
+from slotmim.train import StepWindow, TrainState, build_optimizer, train_step  # noqa: E402
 from slotmim.views import overlapping_crops  # noqa: E402
 
 

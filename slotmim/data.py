@@ -317,16 +317,14 @@ def steps_per_epoch(catalog: Catalog, global_batch: int) -> int:
 
 
 def make_loader(catalog: Catalog, cfg: Config, rank: int, world_size: int, plan: StreamPlan,
-                num_workers: int | None = None) -> DataLoader:
-    """The DataLoader over one epoch of this rank's batches, from `plan.start_step` on; the stream
-    (two views, or multi-crop) is the one of the config's method."""
-    from slotmim.methods import method_class  # the methods import this module
-
+                num_workers: int | None = None, stream: type[TwoViewStream] = TwoViewStream) -> DataLoader:
+    """The DataLoader over one epoch of this rank's batches, from `plan.start_step` on; `stream`: the method's
+    (`Method.stream`: two views, or multi-crop)."""
     per_rank = cfg.train.batch_size // world_size
     if cfg.train.open_shards == 0:  # auto
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, open_shards=AUTO_OPEN_SHARDS
                                                                  if catalog.grouped else 1))
-    dataset = method_class(cfg.method).stream([s for s, _ in catalog.shards], cfg,
+    dataset = stream([s for s, _ in catalog.shards], cfg,
                                               steps_per_epoch(catalog, cfg.train.batch_size),
                                               per_rank, rank, world_size, plan)
     workers = cfg.train.num_workers if num_workers is None else num_workers

@@ -287,7 +287,7 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
                 state.kbar = RunningMean()
             plan = StreamPlan(epoch=epoch, start_step=start, cursors=state.cursors, corrupt=state.corrupt)
             timer = StepTimer()
-            for batch in make_loader(catalog, cfg, rank, world, plan):
+            for batch in make_loader(catalog, cfg, rank, world, plan, stream=model.stream):
                 data_s = timer.lap()
                 note_stream(state, batch)
                 if state.step == 0:  # a fresh run (SlotMIM sizes its slot lists on the first batch)

@@ -125,10 +125,11 @@ def test_builders_import_graph_has_no_circle():
 
 
 def test_no_import_circle_within_or_across_the_packages():
-    """builders, slotmim, evals, slotmim_data, viewer (and study) together: no circle (evals may import
-    slotmim and builders, all may import slotmim_data; nothing imports back)."""
-    circles = circles_in(graph(ALL_PACKAGES))
-    assert not circles, f"import circles: {circles}"
+    """builders, slotmim, evals, slotmim_data, viewer (and study) together: no circle, counting every way a
+    module gets loaded at run time or for the type checker (`load_graph`: module-level, function-level,
+    `TYPE_CHECKING` imports and `importlib` string loads)."""
+    circles = circle_report(load_graph(REPO))
+    assert not circles, "import circles (each edge: file:line, how):\n" + "\n".join(circles)
 
 
 def circles_in(g: dict[str, set[str]]) -> list[list[str]]:
@@ -284,6 +285,102 @@ def loads_of(path: Path, module: str) -> list[tuple[int, str, str]]:
 
     walk(ast.parse(path.read_text(), filename=str(path)), "module-level")
     return found
+
+
+def member_loads_of(path: Path, module: str) -> list[tuple[int, str, str]]:
+    """`loads_of` plus what it leaves out for the stack check but a circle needs: relative imports (made
+    absolute) and, for ``from X import name``, the candidate submodule ``X.name`` (kept when it is a module)."""
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    found = loads_of(path, module)
+
+    def walk(node: ast.AST, how: str) -> None:
+        if isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                base = ".".join(parts[:len(parts) - (node.level - 1)] + ([node.module] if node.module else []))
+                found.append((node.lineno, base, how))
+            found.extend((node.lineno, f"{base}.{alias.name}", how) for alias in node.names)
+        inner = "function-level" if how == "module-level" and isinstance(
+            node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)) else how
+        for child in ast.iter_child_nodes(node):
+            guarded = isinstance(node, ast.If) and _is_type_checking(node) and child in node.body
+            walk(child, "TYPE_CHECKING" if guarded else inner)
+
+    walk(ast.parse(path.read_text(), filename=str(path)), "module-level")
+    return found
+
+
+def load_graph(root: Path, packages: tuple[str, ...] = ALL_PACKAGES) -> dict[str, dict[str, str]]:
+    """module -> {module it loads: "path:line how"} over ``root``'s packages, every kind of load counted
+    (`member_loads_of`); a name resolves to the longest known module it starts with, and a string load of a
+    package prefix (``f"slotmim.methods.{name}"``) to every module under it."""
+    files = {}
+    for package in packages:
+        for f in sorted((root / package).rglob("*.py")):
+            parts = list(f.relative_to(root).with_suffix("").parts)
+            files[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
+    out: dict[str, dict[str, str]] = {}
+    for module, f in files.items():
+        edges = out.setdefault(module, {})
+        for line, target, how in member_loads_of(f, module):
+            if target.endswith("."):
+                hits = [m for m in files if m.startswith(target)]
+            else:
+                name = target
+                while name and name not in files:
+                    name = name.rpartition(".")[0]
+                hits = [name] if name else []
+            for hit in hits:
+                if hit != module:
+                    edges.setdefault(hit, f"{f.relative_to(root).as_posix()}:{line} {how}")
+    return out
+
+
+def circle_report(g: dict[str, dict[str, str]]) -> list[str]:
+    """One line per circle: its modules, then each edge inside it with where and how it is loaded."""
+    lines = []
+    for circle in circles_in({m: set(t) for m, t in g.items()}):
+        members = set(circle)
+        edges = [f"{m} -> {t} ({where})" for m in circle for t, where in sorted(g[m].items()) if t in members]
+        lines.append(f"{', '.join(circle)}: " + "; ".join(edges))
+    return lines
+
+
+def test_the_circle_checker_sees_function_level_and_importlib_edges(tmp_path):
+    """The checker on a throwaway tree: a circle closed by a function-level import, one closed by an
+    `importlib` load (an f-string of a package prefix), one closed by a `TYPE_CHECKING` import and one by a
+    relative import are each reported; a tree without them has none."""
+    files = {
+        "slotmim/__init__.py": "",
+        "slotmim/config.py": "def validate():\n    from slotmim.methods import check  # closes a circle\n",
+        "slotmim/methods/__init__.py": "from slotmim.config import validate\n\n\ndef check():\n    pass\n",
+        "slotmim/data.py": "import importlib\n\n\ndef stream(name):\n"
+                           "    return importlib.import_module(f'slotmim.streams.{name}')\n",
+        "slotmim/streams/__init__.py": "",
+        "slotmim/streams/two.py": "from slotmim.data import stream\n",
+        "evals/__init__.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from evals.b import B\n",
+        "evals/b.py": "import evals\n",
+        "builders/__init__.py": "",
+        "builders/plan.py": "from builders import records\n",
+        "builders/records.py": "from .plan import Plan\n",
+    }
+    for rel, text in files.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    assert circle_report(load_graph(tmp_path)) == [
+        "builders.plan, builders.records: builders.plan -> builders.records (builders/plan.py:1 module-level); "
+        "builders.records -> builders.plan (builders/records.py:1 module-level)",
+        "evals, evals.b: evals -> evals.b (evals/__init__.py:3 TYPE_CHECKING); "
+        "evals.b -> evals (evals/b.py:1 module-level)",
+        "slotmim.config, slotmim.methods: slotmim.config -> slotmim.methods (slotmim/config.py:2 function-level); "
+        "slotmim.methods -> slotmim.config (slotmim/methods/__init__.py:1 module-level)",
+        "slotmim.data, slotmim.streams.two: slotmim.data -> slotmim.streams.two (slotmim/data.py:5 importlib); "
+        "slotmim.streams.two -> slotmim.data (slotmim/streams/two.py:1 module-level)",
+    ]
+    for rel in ("slotmim/config.py", "slotmim/data.py", "evals/__init__.py", "builders/records.py"):
+        (tmp_path / rel).write_text("import os\n")
+    assert circle_report(load_graph(tmp_path)) == []
 
 
 def stack_violations(root: Path) -> list[str]:

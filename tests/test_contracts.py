@@ -425,7 +425,7 @@ def _sinkhorn_inputs(rank: int):
 def _sinkhorn_on_rank(rank: int, out: str) -> None:
     import torch
 
-    from slotmim.losses import sinkhorn_knopp
+    from slotmim.methods.loss_slotmim import sinkhorn_knopp
 
     scores, weights = _sinkhorn_inputs(rank)
     torch.save({"plain": sinkhorn_knopp(scores, 0.1, 3), "weighted": sinkhorn_knopp(scores, 0.1, 3, weights)},
@@ -435,7 +435,7 @@ def _sinkhorn_on_rank(rank: int, out: str) -> None:
 def test_sinkhorn_over_two_gloo_ranks_equals_one_process_on_both_ranks_rows(gloo_ranks):
     import torch
 
-    from slotmim.losses import sinkhorn_knopp
+    from slotmim.methods.loss_slotmim import sinkhorn_knopp
 
     world = 2
     got = [torch.load(gloo_ranks / f"sk{r}.pt", weights_only=True) for r in range(world)]

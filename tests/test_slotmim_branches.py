@@ -15,9 +15,9 @@ from test_slotmim_fixtures import write_catalog
 from slotmim.config import ViewConfig, load_preset
 from slotmim.data import StreamPlan, _arch_patch_size, check_shard_name, make_loader, open_catalog
 from slotmim.errors import SlotMIMError
+from slotmim.layers import sincos_grid as grid_sincos
+from slotmim.layers import sincos_pos_embed
 from slotmim.methods import build_method, method_class
-from slotmim.methods.vit import sincos_pos_embed
-from slotmim.model import sincos_pos_embed as grid_sincos
 from slotmim.schedules import Schedules
 from slotmim.views import overlapping_crops, random_resized_crop
 from slotmim_data.atomic import pid_alive
@@ -203,8 +203,8 @@ def test_catalogs_root_and_names_that_leave_the_root(tmp_path, monkeypatch):
 def test_init_helpers_on_a_vit_without_cls_token_position_embedding_or_biases():
     from timm.models.vision_transformer import VisionTransformer
 
-    from slotmim.model import mae_init_
-    from slotmim.model import xavier_init_ as _xavier_  # what MAE's decoder init calls
+    from slotmim.layers import mae_init_
+    from slotmim.layers import xavier_init_ as _xavier_  # what MAE's decoder init calls
 
     torch.manual_seed(0)
     vit = VisionTransformer(img_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2, num_classes=0,

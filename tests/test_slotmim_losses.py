@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from slotmim.losses import (
+from slotmim.methods.loss_slotmim import (
     attentive_pool,
     compact_indices,
     cross_view_loss,

@@ -13,13 +13,14 @@ import torch.nn.functional as F
 from PIL import Image
 
 from slotmim.config import load_preset
+from slotmim.layers import create_vit, sincos_pos_embed, vit_tokens
 from slotmim.method_config import IBOTConfig, MultiCropConfig
 from slotmim.methods import build_method, method_names
 from slotmim.methods.heads import DINOHead, IBOTHead, WeightNormLinear
 from slotmim.methods.loss_dino import DINOClsLoss, cross_crop_loss
 from slotmim.methods.loss_ibot import IBOTPatchLoss, masked_patch_loss
 from slotmim.methods.loss_mae import mae_loss, patchify
-from slotmim.methods.vit import create_vit, random_masking, sincos_pos_embed, vit_tokens
+from slotmim.methods.mae import random_masking
 from slotmim.multicrop import IBOTMasking, MultiCropTransform
 
 torch.set_num_threads(1)
@@ -256,7 +257,7 @@ def test_bad_method_settings_are_one_line_errors():
 
 
 def test_to_crops_is_crop_major_and_normalised():
-    from slotmim.model import IMAGENET_MEAN, IMAGENET_STD
+    from slotmim.layers import IMAGENET_MEAN, IMAGENET_STD
     from slotmim.multicrop import to_crops
     from slotmim.photometric import NUM_PARAMS
 
@@ -371,7 +372,7 @@ def test_local_crop_losses_equal_the_official_position_interpolation(method):
 
 
 def test_dino_pos_embed_is_the_table_on_its_own_grid_and_refuses_nothing_else():
-    from slotmim.methods.vit import add_pos_embed, dino_pos_embed
+    from slotmim.layers import add_pos_embed, dino_pos_embed
 
     table = torch.randn(1, 1 + 49, 8)
     assert dino_pos_embed(table, 7, 7) is table

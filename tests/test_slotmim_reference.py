@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from torchvision.ops import roi_align
 
 from slotmim.config import load_preset
-from slotmim.model import SlotMIM, Views, patch_tokens
+from slotmim.methods.slotmim import SlotMIM, Views, patch_tokens
 from slotmim.schedules import Schedules
 
 torch.set_num_threads(1)

@@ -5,7 +5,7 @@ import torch
 
 from slotmim.config import Config, list_presets, load_preset, parse_override
 from slotmim.errors import SlotMIMError
-from slotmim.model import ema_update
+from slotmim.layers import ema_update
 from slotmim.schedules import Schedules
 from slotmim.train import clip_gradients, param_groups
 from slotmim_data.errors import UserError

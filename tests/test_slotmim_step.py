@@ -243,8 +243,8 @@ def test_sinkhorn_targets_in_a_real_step(monkeypatch):
     alone (zeros elsewhere), the cross-view ones over the view's aligned cells, with the preset's iterations
     and the step's teacher temperature; the center plays no part (the same losses for any center), while the
     default (centering) preset's losses do depend on it."""
-    import slotmim.model
-    from slotmim.losses import sinkhorn_knopp
+    import slotmim.methods.slotmim
+    from slotmim.methods.loss_slotmim import sinkhorn_knopp
 
     calls = []
 
@@ -253,7 +253,7 @@ def test_sinkhorn_targets_in_a_real_step(monkeypatch):
         calls.append((scores.clone(), temp, n_iters, None if weights is None else weights.clone(), out.clone()))
         return out
 
-    monkeypatch.setattr(slotmim.model, "sinkhorn_knopp", recorded)
+    monkeypatch.setattr(slotmim.methods.slotmim, "sinkhorn_knopp", recorded)
 
     def losses(preset, center):
         cfg = tiny_cfg(preset)
@@ -309,7 +309,7 @@ def test_overflowing_slot_lists_skip_the_step_and_the_log_step_redoes_it_with_no
         long.step(batch)
     assert short.state.step == long.state.step == 15
     short_records, long_records = short.window.flush_all(), long.window.flush_all()
-    assert short.state.slot_overflow_steps == 3 and long.state.slot_overflow_steps == 0
+    assert short.model.slot_overflow_steps == 3 and long.model.slot_overflow_steps == 0
     assert short.state.skipped_steps == long.state.skipped_steps == 0
     assert 1 < short.model.slot_capacity <= 16
     for a, b in zip(short_records, long_records):

@@ -110,7 +110,7 @@ def _ckpt(run):
 
 def assert_one_step_from(before: dict, after: dict, momentum: float) -> None:
     """`after` is one step on from the weights of `before`: its teacher is the EMA of `before`'s teacher
-    and its own student (as `slotmim.model.ema_update` makes it), and each student weight moved by at most
+    and its own student (as `slotmim.layers.ema_update` makes it), and each student weight moved by at most
     a few learning rates (one AdamW step from a fresh start would be nowhere near)."""
     assert after["step"] == before["step"] + 1
     teacher = [k for k in after["model"] if k.startswith("teacher.")]

@@ -16,6 +16,7 @@ import slotmim.train as train_module
 from slotmim.checkpoint import read_checkpoint
 from slotmim.config import load_preset
 from slotmim.errors import SlotMIMError
+from slotmim.methods.slotmim import SlotMIM
 from slotmim.metrics import MetricsLog
 from slotmim.train import _optimizer_step, autocast_for, clip_gradients, train
 
@@ -132,7 +133,7 @@ def test_a_run_whose_slot_lists_overflow_redoes_those_steps(tiny_catalog, tmp_pa
     step on its batch with longer lists, logs it as redone, and no key is left out of any logged step."""
     cfg = _tiny_cfg()
     cfg.loss.slot_capacity = 1
-    monkeypatch.setattr(train_module, "size_slot_capacity", lambda *args: None)
+    monkeypatch.setattr(SlotMIM, "first_batch", lambda *args: None)
     train(cfg, str(tiny_catalog), tmp_path / "run")
     assert "1 step(s) before step 1 had more present slots than the slot lists held; redone with" in \
         capsys.readouterr().out

@@ -8,9 +8,9 @@ import pytest
 import torch
 from PIL import Image
 
-from slotmim.alignment import align_to_overlap
 from slotmim.config import MaskConfig, ViewConfig
 from slotmim.masking import BlockMasking
+from slotmim.methods.alignment import align_to_overlap
 from slotmim.views import TwoViewTransform, overlap_fraction
 
 torch.set_num_threads(1)
