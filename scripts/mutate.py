@@ -58,6 +58,7 @@ FUZZ = T + "test_builders_image_fuzz.py"
 VERIFY = T + "test_builders_verify.py"
 EGO = T + "test_ego4d.py"
 LOSSES = T + "test_slotmim_losses.py"
+SLOT_LOSS = "slotmim/methods/loss_slotmim.py"
 STEP = T + "test_slotmim_step.py"
 DATA = T + "test_slotmim_data.py"
 TRAIN = T + "test_slotmim_train.py"
@@ -102,20 +103,20 @@ CURATED = [
       "return np.repeat(runs[:, 1], runs[:, 0].astype(np.uint32).astype(np.int64))",
       "return np.repeat(np.abs(runs[:, 1]), runs[:, 0].astype(np.uint32).astype(np.int64))", MUT, EGO),
     # losses
-    M("losses/sk-no-column-norm", "slotmim/losses.py",
+    M("losses/sk-no-column-norm", SLOT_LOSS,
       "q /= q.sum(dim=0, keepdim=True).clamp(min=torch.finfo(torch.float32).tiny)",
       "pass", LOSSES),
-    M("losses/within-view-unmasked", "slotmim/losses.py", "return (ce * mask).sum() / mask.sum().clamp(min=1.0)",
+    M("losses/within-view-unmasked", SLOT_LOSS, "return (ce * mask).sum() / mask.sum().clamp(min=1.0)",
       "return ce.mean()", LOSSES),
-    M("losses/contrastive-2tau", "slotmim/losses.py", "return loss * (2 * temp) if scale_2tau else loss",
+    M("losses/contrastive-2tau", SLOT_LOSS, "return loss * (2 * temp) if scale_2tau else loss",
       "return loss", LOSSES),
-    M("losses/ema-momentum", "slotmim/model.py", "torch._foreach_add_(t_params, s_params, alpha=1.0 - momentum)",
+    M("losses/ema-momentum", "slotmim/layers.py", "torch._foreach_add_(t_params, s_params, alpha=1.0 - momentum)",
       "torch._foreach_add_(t_params, s_params, alpha=1.0 - momentum + 1e-3)", SCHED, LOSSES),
     # alignment
-    M("alignment/no-flip-back", "slotmim/alignment.py",
+    M("alignment/no-flip-back", "slotmim/methods/alignment.py",
       "return torch.where(flipped.view(-1, 1, 1, 1), aligned.flip(-1), aligned)",
       "return aligned", LOSSES, REF),
-    M("alignment/intersection", "slotmim/alignment.py", "x0 = torch.maximum(box_a[:, 0], box_b[:, 0])",
+    M("alignment/intersection", "slotmim/methods/alignment.py", "x0 = torch.maximum(box_a[:, 0], box_b[:, 0])",
       "x0 = torch.minimum(box_a[:, 0], box_b[:, 0])", LOSSES, REF),
     # data loader: the (rank, role) deal
     M("data/same-shards-every-rank", "slotmim/data.py", "own = order[self.rank * num_workers + role:: streams]",
@@ -170,15 +171,15 @@ INDEPENDENT = [
     M("video/inner-size0", B + "sources/ego4d/mp4.py", "size = end - pos", "return", MUT, EGO),
     M("video/moof", B + "sources/ego4d/mp4.py",
       "break  # fragmented: FFmpeg's index is built lazily", "pass", MUT, EGO),
-    M("losses/sk-iterations", "slotmim/losses.py", "for _ in range(n_iters):", "for _ in range(max(1, n_iters - 2)):",
+    M("losses/sk-iterations", SLOT_LOSS, "for _ in range(n_iters):", "for _ in range(max(1, n_iters - 2)):",
       LOSSES),
-    M("losses/attentive-pool-norm", "slotmim/losses.py", "attn = attn / attn.sum(dim=1, keepdim=True)",
+    M("losses/attentive-pool-norm", SLOT_LOSS, "attn = attn / attn.sum(dim=1, keepdim=True)",
       "attn = attn / attn.sum(dim=2, keepdim=True)", LOSSES),
-    M("losses/invalid-keys", "slotmim/losses.py", "logits = logits.masked_fill(~key_valid.unsqueeze(0), -1e9)",
+    M("losses/invalid-keys", SLOT_LOSS, "logits = logits.masked_fill(~key_valid.unsqueeze(0), -1e9)",
       "logits = logits", LOSSES),
-    M("losses/ema-skip", "slotmim/model.py", "m = torch.where(skip > 0, 1.0, momentum).to(t_params[0].dtype)",
+    M("losses/ema-skip", "slotmim/layers.py", "m = torch.where(skip > 0, 1.0, momentum).to(t_params[0].dtype)",
       "m = torch.tensor(momentum).to(t_params[0].dtype)", SCHED, STEP),
-    M("alignment/box-y", "slotmim/alignment.py", "y1 = (region[:, 3] - crop[:, 1]) / ch * grid_h",
+    M("alignment/box-y", "slotmim/methods/alignment.py", "y1 = (region[:, 3] - crop[:, 1]) / ch * grid_h",
       "y1 = (region[:, 3] - crop[:, 1]) / cw * grid_h", LOSSES, REF),
     M("data/role-offset", "slotmim/data.py", "return (worker + self.plan.start_step) % num_workers, num_workers",
       "return worker % num_workers, num_workers", DATA, TRAIN),

@@ -4,7 +4,7 @@ Teacher targets: softmax((t - center) / tau_t) of each global crop; student: log
 of every crop. The loss is the mean, over all (teacher global crop q, student crop v) pairs with
 v != q, of the batch mean of -sum_k q_k log p_k (DINO main_dino.DINOLoss). The center is an EMA
 (momentum 0.9) of the teacher outputs' mean over the global batch, updated after each step (queued:
-`slotmim.model.QueuedCenter`).
+`slotmim.layers.QueuedCenter`).
 """
 
 from __future__ import annotations
