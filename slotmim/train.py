@@ -1,4 +1,4 @@
-"""The training loop: it only loops (model.py computes the loss, data.py feeds the batches)."""
+"""The training loop: it only loops (the `Method` computes the loss and keeps its state, data.py feeds batches)."""
 
 from __future__ import annotations
 
