@@ -175,8 +175,8 @@ class ReferenceRunner:
             warmup_teacher_temp=loss.warmup_teacher_temp, teacher_temp=loss.teacher_temp,
             warmup_teacher_temp_epochs=loss.warmup_teacher_temp_epochs, student_temp=loss.student_temp,
             center_momentum=loss.center_momentum, group_loss_weight=0.5, drop_path_rate=m.drop_path_rate,
-            use_sinkhorn=loss.teacher_assign == "sinkhorn", use_cross_patch_loss=loss.use_cross,
-            use_masked_patch_loss=loss.use_within, mask_loss_weight=1.0, cross_loss_weight=1.0,
+            use_sinkhorn=cfg.slotmim.teacher_assign == "sinkhorn", use_cross_patch_loss=cfg.slotmim.use_cross,
+            use_masked_patch_loss=cfg.slotmim.use_within, mask_loss_weight=1.0, cross_loss_weight=1.0,
             epochs=epochs, num_instances=100 * batch * epochs, world_size=1, batch_size=batch, start_epoch=epoch + 1,
         )
         self.slotmim_ref, self.vit_ref, self.epoch = slotmim_ref, vit_ref, epoch

@@ -33,6 +33,7 @@ from slotmim.method_config import (
     IBOTConfig,
     MAEConfig,
     MultiCropConfig,
+    SlotMIMConfig,
 )
 from slotmim_data import tomlcfg
 from slotmim_data.tomlcfg import ConfigError, Range, load_chain, load_toml, ranged, suggestion, unknown_key
@@ -56,29 +57,14 @@ class ModelConfig:
 
 @dataclass
 class LossConfig:
-    use_within: bool = True  # L_patch^within (iBOT MIM loss)
-    use_cross: bool = True  # L_patch^cross (ROI-aligned cross-view loss)
-    use_slot: bool = True  # L_slot (slot InfoNCE)
-    # weights of the symmetrised pairs (w1 + w2, c12 + c21, s12 + s21): the reference code's 0.25 each,
-    # slot terms also x 2 tau (= 0.1 per slot term); Sec. 4.2's text gives 0.5 / 0.5 / 1 without 2 tau
-    within_weight: float = ranged(0.25, AT_LEAST_0)
-    cross_weight: float = ranged(0.25, AT_LEAST_0)
-    slot_weight: float = ranged(0.25, AT_LEAST_0)
-    slot_scale_2tau: bool = True  # multiply L_slot by 2*tau (MoCo-v3 habit of the reference code)
-    within_mean: str = "batch"  # "batch": one mean over a view's masked patches (reference); "image": iBOT's
+    """The settings every self-distillation method shares (SlotMIM, DINO, iBOT); SlotMIM's own loss settings
+    are its `[slotmim]` section (`slotmim.method_config.SlotMIMConfig`)."""
+
     student_temp: float = ranged(0.1, ABOVE_0)
     teacher_temp: float = ranged(0.07, ABOVE_0)
     warmup_teacher_temp: float = ranged(0.04, ABOVE_0)
     warmup_teacher_temp_epochs: int = 50  # reference scripts (30 for 4M); paper text: 30. Stepped per epoch
-    slot_temp: float = ranged(0.2, ABOVE_0)
-    teacher_assign: str = "center"  # "center" (default) or "sinkhorn"
     center_momentum: float = ranged(0.9, UNIT)
-    sinkhorn_iters: int = ranged(3, Range(1, 1000))
-    roi_output_size: int | None = ranged(None, Range(1, 1024))  # None: the patch grid size
-    # slot lists have a fixed length per image (no host sync): this many until a fresh run sizes them on its
-    # first batch, then sized at log steps to what was seen; a step with more present slots than they hold is
-    # skipped and redone with longer lists at the next log step (no key is ever left out)
-    slot_capacity: int = ranged(32, DIM)
 
 
 @dataclass
@@ -141,6 +127,11 @@ class TrainConfig:
     threads: int = ranged(0, Range(0, 4096))
 
 
+# Keys that moved to another section, old "section.key" -> the section now holding it (the same name): SlotMIM's
+# loss settings left the shared [loss] for [slotmim]. Presets, `--set` and checkpoints' stored configs all go
+# through `Config.update`, so the old spelling keeps loading everywhere; `to_dict` writes the new one.
+MOVED_KEYS = {f"loss.{f.name}": "slotmim" for f in dataclasses.fields(SlotMIMConfig)}
+
 SECTIONS = {
     "model": ModelConfig,
     "loss": LossConfig,
@@ -160,6 +151,7 @@ class Config:
     views: ViewConfig = field(default_factory=ViewConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    slotmim: SlotMIMConfig = field(default_factory=SlotMIMConfig)
     multicrop: MultiCropConfig = field(default_factory=MultiCropConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
     ibot: IBOTConfig = field(default_factory=IBOTConfig)
@@ -188,25 +180,27 @@ class Config:
                 raise unknown_key(where, key, SECTIONS, kind="section")
             if not isinstance(value, dict):
                 raise ConfigError(f"{where}: [{key}] must be a table of settings, got {value!r}")
-            section = getattr(self, key)
             for name, item in value.items():
-                _set_field(section, name, item, f"{where}: [{key}]")
+                section = MOVED_KEYS.get(f"{key}.{name}", key)  # a key that moved to another section
+                _set_field(getattr(self, section), name, item, f"{where}: [{key}]")
         self.validate(where)
 
     def validate(self, where: str) -> None:
-        if self.loss.teacher_assign not in ("center", "sinkhorn"):
-            raise SlotMIMError(f"{where}: loss.teacher_assign must be 'center' or 'sinkhorn', "
-                               f"got {self.loss.teacher_assign!r}")
-        if self.loss.within_mean not in ("batch", "image"):
-            raise SlotMIMError(f"{where}: loss.within_mean must be 'batch' or 'image', got {self.loss.within_mean!r}")
+        s = self.slotmim
+        if s.teacher_assign not in ("center", "sinkhorn"):
+            raise SlotMIMError(f"{where}: slotmim.teacher_assign must be 'center' or 'sinkhorn', "
+                               f"got {s.teacher_assign!r}")
+        if s.within_mean not in ("batch", "image"):
+            raise SlotMIMError(f"{where}: slotmim.within_mean must be 'batch' or 'image', got {s.within_mean!r}")
         if self.loss.warmup_teacher_temp_epochs < 0:
             raise SlotMIMError(f"{where}: loss.warmup_teacher_temp_epochs must be >= 0")
         if self.train.precision not in ("bf16", "fp16", "fp32"):
             raise SlotMIMError(f"{where}: train.precision must be bf16, fp16 or fp32, got {self.train.precision!r}")
-        if not (self.loss.use_within or self.loss.use_cross or self.loss.use_slot):
-            raise SlotMIMError(f"{where}: every loss is switched off; enable one of loss.use_within/use_cross/use_slot")
-        if self.loss.use_within and not self.mask.enabled:
-            raise SlotMIMError(f"{where}: loss.use_within needs mask.enabled "
+        if not (s.use_within or s.use_cross or s.use_slot):
+            raise SlotMIMError(f"{where}: every loss is switched off; enable one of "
+                               "slotmim.use_within/use_cross/use_slot")
+        if s.use_within and not self.mask.enabled:
+            raise SlotMIMError(f"{where}: slotmim.use_within needs mask.enabled "
                                "(the within-view loss is computed on masked patches)")
         if not 0 <= self.mask.ratio_min <= self.mask.ratio_max < 1:
             raise SlotMIMError(f"{where}: need 0 <= mask.ratio_min <= mask.ratio_max < 1")

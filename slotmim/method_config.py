@@ -1,7 +1,9 @@
-"""Config sections of the other pre-training methods (MAE, DINO, iBOT) and of the multi-crop loader.
+"""Config sections of the pre-training methods (SlotMIM's `[slotmim]`, MAE, DINO, iBOT) and of the multi-crop
+loader.
 
 They join the sections of `slotmim.config` (model, loss, mask, views, optim, train), which every
-method shares: the backbone (`model.arch/img_size/patch_size/depth/drop_path_rate`), temperatures
+method shares (mask and views: the two-view stream's): the backbone
+(`model.arch/img_size/patch_size/depth/drop_path_rate`), temperatures
 (`loss.student_temp/teacher_temp/warmup_teacher_temp/warmup_teacher_temp_epochs/center_momentum`),
 optimisation (`optim.*`; `optim.freeze_prototypes_epochs` freezes DINO/iBOT's last head layer, their
 `freeze_last_layer`) and the run (`train.*`). The defaults here are main_dino.py's / main_ibot.py's /
@@ -41,6 +43,31 @@ HEAD_LAYERS = Range(1, 16)
 
 # position embeddings of crops off the img_size grid (`slotmim.layers.add_pos_embed`)
 POS_INTERPS = ("dino", "timm")
+
+
+@dataclass
+class SlotMIMConfig:
+    """SlotMIM's own loss settings (Sec. 4.2); before this section existed they sat in `[loss]`, and such
+    presets, `--set loss.<key>` and checkpoints' stored configs still load (`slotmim.config.MOVED_KEYS`)."""
+
+    use_within: bool = True  # L_patch^within (iBOT MIM loss)
+    use_cross: bool = True  # L_patch^cross (ROI-aligned cross-view loss)
+    use_slot: bool = True  # L_slot (slot InfoNCE)
+    # weights of the symmetrised pairs (w1 + w2, c12 + c21, s12 + s21): the reference code's 0.25 each,
+    # slot terms also x 2 tau (= 0.1 per slot term); Sec. 4.2's text gives 0.5 / 0.5 / 1 without 2 tau
+    within_weight: float = ranged(0.25, AT_LEAST_0)
+    cross_weight: float = ranged(0.25, AT_LEAST_0)
+    slot_weight: float = ranged(0.25, AT_LEAST_0)
+    slot_scale_2tau: bool = True  # multiply L_slot by 2*tau (MoCo-v3 habit of the reference code)
+    within_mean: str = "batch"  # "batch": one mean over a view's masked patches (reference); "image": iBOT's
+    slot_temp: float = ranged(0.2, ABOVE_0)
+    teacher_assign: str = "center"  # "center" (default) or "sinkhorn"
+    sinkhorn_iters: int = ranged(3, Range(1, 1000))
+    roi_output_size: int | None = ranged(None, Range(1, 1024))  # None: the patch grid size
+    # slot lists have a fixed length per image (no host sync): this many until a fresh run sizes them on its
+    # first batch, then sized at log steps to what was seen; a step with more present slots than they hold is
+    # skipped and redone with longer lists at the next log step (no key is ever left out)
+    slot_capacity: int = ranged(32, DIM)
 
 
 @dataclass
@@ -110,7 +137,8 @@ class MAEConfig:
     norm_pix_loss: bool = True
 
 
-METHOD_SECTIONS = {"multicrop": MultiCropConfig, "head": HeadConfig, "ibot": IBOTConfig, "mae": MAEConfig}
+METHOD_SECTIONS = {"slotmim": SlotMIMConfig, "multicrop": MultiCropConfig, "head": HeadConfig, "ibot": IBOTConfig,
+                   "mae": MAEConfig}
 METHOD_PAIRS = ("multicrop.global_scale", "multicrop.local_scale", "multicrop.crop_ratio")  # (min, max)
 
 

@@ -119,17 +119,18 @@ def test_load_chain_base_must_be_a_name(tmp_path):
 @pytest.mark.parametrize("data, message", [
     ({"modle": {"depth": 2}}, "cfg: unknown section 'modle' (did you mean 'model'?)"),
     ({"model": 3}, "cfg: [model] must be a table of settings, got 3"),
-    ({"loss": {"teacher_assign": "argmax"}}, "cfg: loss.teacher_assign must be 'center' or 'sinkhorn', got 'argmax'"),
-    ({"loss": {"within_mean": "pixel"}}, "cfg: loss.within_mean must be 'batch' or 'image', got 'pixel'"),
+    ({"loss": {"teacher_assign": "argmax"}},  # an old-layout key: the message names its new place
+     "cfg: slotmim.teacher_assign must be 'center' or 'sinkhorn', got 'argmax'"),
+    ({"loss": {"within_mean": "pixel"}}, "cfg: slotmim.within_mean must be 'batch' or 'image', got 'pixel'"),
     ({"loss": {"warmup_teacher_temp_epochs": -1}}, "cfg: loss.warmup_teacher_temp_epochs must be >= 0"),
     ({"train": {"precision": "fp8"}}, "cfg: train.precision must be bf16, fp16 or fp32, got 'fp8'"),
     ({"loss": {"use_within": False, "use_cross": False, "use_slot": False}},
-     "cfg: every loss is switched off; enable one of loss.use_within/use_cross/use_slot"),
+     "cfg: every loss is switched off; enable one of slotmim.use_within/use_cross/use_slot"),
     ({"mask": {"ratio_min": 0.6, "ratio_max": 0.5}}, "cfg: need 0 <= mask.ratio_min <= mask.ratio_max < 1"),
     ({"views": {"flip_p": 1.5}}, "cfg: views.flip_p must be a finite number in [0, 1], got 1.5"),
     ({"model": {"drop_path_rate": 1.0}}, "cfg: model.drop_path_rate must be a finite number in [0, 1), got 1.0"),
     ({"model": {"depth": 0}}, "cfg: model.depth must be a finite number in [1, 64], got 0"),
-    ({"loss": {"slot_temp": 0}}, "cfg: loss.slot_temp must be a finite number above 0, got 0.0"),
+    ({"loss": {"slot_temp": 0}}, "cfg: slotmim.slot_temp must be a finite number above 0, got 0.0"),
     ({"loss": {"use_slot": 1}}, "cfg: [loss]: use_slot must be true or false, got 1"),
 ])
 def test_config_rejects_with_one_line(data, message):

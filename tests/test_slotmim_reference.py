@@ -139,7 +139,7 @@ def reference_loss(model: SlotMIM, views: Views, teacher_temp: float) -> dict[st
     student, teacher = model.student, model.teacher
     batch = views.batch
     grid = views.images.shape[-1] // teacher.patch_size
-    ts, tt, iters, assign = cfg.loss.student_temp, teacher_temp, cfg.loss.sinkhorn_iters, cfg.loss.teacher_assign
+    ts, tt, iters, assign = cfg.loss.student_temp, teacher_temp, cfg.slotmim.sinkhorn_iters, cfg.slotmim.teacher_assign
     with torch.no_grad():
         t_feat, t_scores = teacher.heads(views.images)
     t_feat, t_scores = t_feat.double(), t_scores.double()
@@ -181,7 +181,7 @@ def reference_loss(model: SlotMIM, views: Views, teacher_temp: float) -> dict[st
                 # a query slot exists where the STUDENT's masked-view argmax picks c, and the key exists
                 if c in present(s_scores[b]) and (o, c) in key_ids:
                     query = student.predictor(pool_slot(features[b], s_scores[b], c, tt).float()[None])[0].double()
-                    logits = [F.cosine_similarity(query, k, dim=0) / cfg.loss.slot_temp for k in keys]
+                    logits = [F.cosine_similarity(query, k, dim=0) / cfg.slotmim.slot_temp for k in keys]
                     positive = key_ids.index((o, c))
                     terms.append(-logits[positive] + torch.log(sum(torch.exp(v) for v in logits)))
         slot.append(sum(terms) / len(terms))  # the InfoNCE itself; its weights are the test's
@@ -207,7 +207,7 @@ def test_total_loss_and_gradients_equal_the_reference_formulation(preset):
     ref_total = w_within * ref["within"] + w_cross * ref["cross"] + w_slot * ref["slot"]
     for name in ("within", "cross"):
         assert ours[f"loss_{name}"].item() == pytest.approx(ref[name].item(), rel=1e-5), name
-    assert (cfg.loss.slot_weight * ours["loss_slot"]).item() == pytest.approx(w_slot * ref["slot"].item(), rel=1e-5)
+    assert (cfg.slotmim.slot_weight * ours["loss_slot"]).item() == pytest.approx(w_slot * ref["slot"].item(), rel=1e-5)
     assert ours["loss"].item() == pytest.approx(ref_total.item(), rel=1e-5)
     # gradients of the within and slot terms alone, and of the total, over every student parameter
     loss_cfg = model.cfg.loss
@@ -325,7 +325,7 @@ def test_sinkhorn_targets_are_balanced_per_view_over_its_masked_patches():
         got = model._assign(t_scores[half].flatten(0, 1), 0.05, masks[half].flatten())
         flat, chosen = t_scores[half].flatten(0, 1), masks[half].flatten()
         rows = [(i, flat[i].double()) for i in range(batch * grid * grid) if chosen[i]]
-        expected = sinkhorn_slow([r for _, r in rows], 0.05, cfg.loss.sinkhorn_iters)
+        expected = sinkhorn_slow([r for _, r in rows], 0.05, cfg.slotmim.sinkhorn_iters)
         for (i, _), q in zip(rows, expected):
             assert got[i].tolist() == pytest.approx(q.tolist(), rel=1e-5, abs=1e-9)
         unmasked = ~masks[half].flatten()

@@ -98,7 +98,7 @@ def test_every_preset_loads_and_states_its_values():
     assert load_preset("slotmim-vitb16-241k").model.num_prototypes == 1024
     assert load_preset("slotmim-vitb16-4m").train.epochs == 200
     ibot = load_preset("ibot-vitb16-coco-plus")
-    assert ibot.model.num_prototypes == 8192 and not ibot.loss.use_slot and not ibot.loss.use_cross
+    assert ibot.model.num_prototypes == 8192 and not ibot.slotmim.use_slot and not ibot.slotmim.use_cross
     assert not load_preset("ablation-row1-cross").mask.enabled
 
 

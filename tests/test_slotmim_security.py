@@ -204,7 +204,7 @@ def test_shard_paths_stay_inside_the_catalog(tiny_catalog, tiny_run, tmp_path, k
     (["--set", "model.arch=nosuch"], "model.arch 'nosuch' is not a timm architecture"),
     (["--set", "model.arch=resnet18"], "model.arch 'resnet18' does not build"),
     (["--set", "train.num_workers=-1"], "train.num_workers must be a finite number in [0, 256], got -1"),
-    (["--set", "loss.slot_temp=nan"], "loss.slot_temp must be a finite number above 0"),
+    (["--set", "loss.slot_temp=nan"], "slotmim.slot_temp must be a finite number above 0"),  # old key, new name
     (["--set", "views.crop_scale=[0.9, 0.2]"], "views.crop_scale is a (min, max) pair"),
 ])
 def test_bad_lengths_and_values_are_one_line_and_write_nothing(tiny_catalog, tmp_path, capsys, args, message):

@@ -266,7 +266,7 @@ def test_sinkhorn_targets_in_a_real_step(monkeypatch):
 
     center = torch.randn(16, generator=torch.Generator().manual_seed(3))
     cfg, record, plain = losses("slotmim-vitb16-coco-plus-sinkhorn", torch.zeros(16))
-    assert cfg.loss.teacher_assign == "sinkhorn" and cfg.loss.sinkhorn_iters == 3
+    assert cfg.slotmim.teacher_assign == "sinkhorn" and cfg.slotmim.sinkhorn_iters == 3
     assert len(calls) == 4  # 2 views x (within, cross)
     within, cross = [c for c in calls if c[3] is not None], [c for c in calls if c[3] is None]
     assert len(within) == len(cross) == 2

@@ -201,7 +201,7 @@ def test_bad_input_gives_one_line_errors(tiny_catalog, tiny_run, tmp_path, capsy
         (["--catalog", str(tiny_catalog), *TINY, "--out", str(tmp_path / "fresh"), "--resume"], "no checkpoint"),
         (["--catalog", str(tiny_catalog), *TINY, "--out", str(tiny_run)], "already holds a run"),
         (["--catalog", str(tiny_catalog), *TINY, "--batch-size", "8", "--out", str(tiny_run), "--resume",
-          "--set", "loss.slot_temp=0.3"], "used other settings (loss.slot_temp)"),
+          "--set", "loss.slot_temp=0.3"], "used other settings (slotmim.slot_temp)"),
         (["--catalog", str(tiny_catalog), *TINY, "--batch-size", "64"], "fewer than one global batch"),
         (["export", str(tmp_path / "none.pt"), str(tmp_path / "o.safetensors")], "does not exist"),
     ]

@@ -38,7 +38,7 @@ def _tiny_cfg():
 def test_checkpoint_inside_the_run_and_slot_lists_sized_on_the_first_batch(tiny_catalog, tmp_path, monkeypatch,
                                                                            capsys):
     cfg = _tiny_cfg()
-    cfg.loss.slot_capacity = 1  # the preset's capacity below the slots present at init (K-bar starts above it)
+    cfg.slotmim.slot_capacity = 1  # the preset's capacity below the slots present at init (K-bar starts above it)
     saved = []
     real_save = train_module._save
     monkeypatch.setattr(train_module, "_save", lambda out, model, opt, scaler, state, *rest: (
@@ -132,7 +132,7 @@ def test_a_run_whose_slot_lists_overflow_redoes_those_steps(tiny_catalog, tmp_pa
     """Without the first-batch sizing, lists of 1 per image overflow at once: the loop's log step redoes the
     step on its batch with longer lists, logs it as redone, and no key is left out of any logged step."""
     cfg = _tiny_cfg()
-    cfg.loss.slot_capacity = 1
+    cfg.slotmim.slot_capacity = 1
     monkeypatch.setattr(SlotMIM, "first_batch", lambda *args: None)
     train(cfg, str(tiny_catalog), tmp_path / "run")
     assert "1 step(s) before step 1 had more present slots than the slot lists held; redone with" in \

@@ -124,7 +124,7 @@ class SlotMIMStudent(nn.Module):
         self.mask_token = nn.Parameter(torch.zeros(1, embed_dim)) if cfg.mask.enabled else None
         self.projector = mlp(embed_dim, m.projector_hidden_dim, m.out_dim, m.projector_layers)
         self.prototype_layer = Prototypes(m.num_prototypes, m.out_dim)
-        self.predictor = mlp(m.out_dim, m.predictor_hidden_dim, m.out_dim, 2) if cfg.loss.use_slot else None
+        self.predictor = mlp(m.out_dim, m.predictor_hidden_dim, m.out_dim, 2) if cfg.slotmim.use_slot else None
 
     def encode(self, images: torch.Tensor, mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Projected patch features [B, N, D] and prototype scores [B, N, C] of (masked) images."""
@@ -227,7 +227,7 @@ class SlotMIM(QueuedCenter, Method):
     name = "slotmim"
     stream = TwoViewStream
     metrics = ("loss_within", "loss_cross", "loss_slot", "slots_per_image",
-               "slot_keys_local", "slot_keys_global", "slot_overflow")  # the slot ones: with loss.use_slot
+               "slot_keys_local", "slot_keys_global", "slot_overflow")  # the slot ones: with slotmim.use_slot
     kbar_metric = "slots_per_image"  # K-bar: its running mean over the epoch
     peak_metric = "slot_keys_max"  # the most keys of one view on one rank: what the slot lists must hold
 
@@ -243,7 +243,7 @@ class SlotMIM(QueuedCenter, Method):
         # present prototypes per image can be at most min(C, patches); the slot lists hold `slot_capacity`
         # per image (static shapes), adapted to what was seen at log steps (`adapt_slot_capacity`)
         self.slot_capacity_limit = min(cfg.model.num_prototypes, grid * grid)
-        self.slot_capacity = max(1, min(cfg.loss.slot_capacity, self.slot_capacity_limit))
+        self.slot_capacity = max(1, min(cfg.slotmim.slot_capacity, self.slot_capacity_limit))
         self.slot_keys_max = 0.0  # the most keys of one view on one rank since the last log step
         self.slot_overflow_steps = 0  # steps redone with a larger slot capacity (their first try was skipped)
         self._pending_center: tuple[torch.Tensor, torch.Tensor, Any] | None = None
@@ -254,10 +254,10 @@ class SlotMIM(QueuedCenter, Method):
     @property
     def redo_metric(self) -> str | None:
         """With the slot loss: a step whose present keys overflow the slot lists is skipped and redone."""
-        return "slot_overflow" if self.cfg.loss.use_slot else None
+        return "slot_overflow" if self.cfg.slotmim.use_slot else None
 
     def hidden_metrics(self) -> tuple[str, ...]:
-        return () if self.cfg.loss.use_slot else ("slot_keys_local", "slot_keys_global", "slot_overflow")
+        return () if self.cfg.slotmim.use_slot else ("slot_keys_local", "slot_keys_global", "slot_overflow")
 
     def inputs(self, batch, device) -> Views:
         return to_views(batch, device)
@@ -271,7 +271,7 @@ class SlotMIM(QueuedCenter, Method):
     @torch.no_grad()
     def after_step(self, out, momentum: float, skip: torch.Tensor) -> None:
         ema_update(self.teacher, self.student, momentum, skip)
-        if self.cfg.loss.teacher_assign == "center":
+        if self.cfg.slotmim.teacher_assign == "center":
             self.queue_center(out["batch_center"], skip == 0)
 
     def apply_pending(self) -> None:
@@ -289,7 +289,7 @@ class SlotMIM(QueuedCenter, Method):
     def first_batch(self, batch: dict[str, torch.Tensor], device: torch.device, autocast) -> None:
         """A fresh run's slot lists, sized for its first batch's observed key count (the teacher's present
         prototypes of each view, the most over the ranks): one host read, once per run."""
-        if not self.cfg.loss.use_slot:
+        if not self.cfg.slotmim.use_slot:
             return
         views = self.inputs(batch, device)
         with autocast():
@@ -306,11 +306,11 @@ class SlotMIM(QueuedCenter, Method):
                 f"redone with {self.slot_capacity} per image")
 
     def log_fields(self) -> dict[str, Any]:
-        return {"slot_capacity": self.slot_capacity} if self.cfg.loss.use_slot else {}
+        return {"slot_capacity": self.slot_capacity} if self.cfg.slotmim.use_slot else {}
 
     def log_step(self, peak: float, at_log_step: bool) -> None:
         """Slot lists adapted at log steps only (the same on resume) to the most keys seen since the last."""
-        if not self.cfg.loss.use_slot:
+        if not self.cfg.slotmim.use_slot:
             return
         self.slot_keys_max = max(self.slot_keys_max, peak)
         if at_log_step:
@@ -345,7 +345,7 @@ class SlotMIM(QueuedCenter, Method):
         the centering statistics of the previous step are applied first (`queue_center`).
         """
         self.apply_pending_center()
-        cfg = self.cfg.loss
+        cfg, student_temp = self.cfg.slotmim, self.cfg.loss.student_temp
         student = student if student is not None else self.student
         batch = views.batch
         grid = views.images.shape[-1] // self.teacher.patch_size
@@ -380,7 +380,7 @@ class SlotMIM(QueuedCenter, Method):
             with torch.no_grad():  # targets per view (Sinkhorn-Knopp over that view's masked patches)
                 targets = [self._assign(t_scores[v].flatten(0, 1), teacher_temp, masks[v].flatten())
                            .view_as(t_scores[v]) for v in halves]
-            parts["within"] = sum(within_view_loss(s_scores[v], q, masks[v], cfg.student_temp, cfg.within_mean)
+            parts["within"] = sum(within_view_loss(s_scores[v], q, masks[v], student_temp, cfg.within_mean)
                                   for v, q in zip(halves, targets))
         if cfg.use_cross:
             out_size = cfg.roi_output_size or grid
@@ -393,8 +393,8 @@ class SlotMIM(QueuedCenter, Method):
                 t_1, t_2 = (self._assign(t_aligned[v].reshape(-1, num_prototypes), teacher_temp).view_as(t_aligned[v])
                             for v in halves)
             # student view 1 against teacher view 2, and the other way round
-            parts["cross"] = cross_view_loss(s_aligned[:batch], t_2, cfg.student_temp) + cross_view_loss(
-                s_aligned[batch:], t_1, cfg.student_temp
+            parts["cross"] = cross_view_loss(s_aligned[:batch], t_2, student_temp) + cross_view_loss(
+                s_aligned[batch:], t_1, student_temp
             )
         stats: dict[str, torch.Tensor] = {}
         if cfg.use_slot:
@@ -429,8 +429,8 @@ class SlotMIM(QueuedCenter, Method):
 
     def _assign(self, scores: torch.Tensor, teacher_temp: float, weights: torch.Tensor | None = None) -> torch.Tensor:
         """Teacher targets for [M, C] scores: centering, or Sinkhorn-Knopp balanced over the rows of weight 1."""
-        if self.cfg.loss.teacher_assign == "sinkhorn":
-            return sinkhorn_knopp(scores, teacher_temp, self.cfg.loss.sinkhorn_iters, weights)
+        if self.cfg.slotmim.teacher_assign == "sinkhorn":
+            return sinkhorn_knopp(scores, teacher_temp, self.cfg.slotmim.sinkhorn_iters, weights)
         return teacher_assignments(scores, self.center, teacher_temp)
 
     @property
