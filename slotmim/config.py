@@ -41,7 +41,7 @@ from slotmim_data.tomlcfg import ConfigError, Range, load_chain, load_toml, rang
 PRESET_DIR = Path(__file__).parent / "presets"
 
 
-@dataclass
+@dataclass(slots=True)
 class ModelConfig:
     arch: str = "vit_base_patch16_224"  # any timm VisionTransformer name
     img_size: int = ranged(224, Range(1, 4096))
@@ -55,7 +55,7 @@ class ModelConfig:
     num_prototypes: int = ranged(1024, DIM)  # appendix A.1: 512 for COCO+, 1024 otherwise
 
 
-@dataclass
+@dataclass(slots=True)
 class LossConfig:
     """The settings every self-distillation method shares (SlotMIM, DINO, iBOT); SlotMIM's own loss settings
     are its `[slotmim]` section (`slotmim.method_config.SlotMIMConfig`)."""
@@ -67,7 +67,7 @@ class LossConfig:
     center_momentum: float = ranged(0.9, UNIT)
 
 
-@dataclass
+@dataclass(slots=True)
 class MaskConfig:
     enabled: bool = True
     ratio_min: float = 0.1  # appendix A.1: r ~ U(0.3 - 0.2, 0.3 + 0.2)
@@ -76,7 +76,7 @@ class MaskConfig:
     aspect_min: float = ranged(0.3, SCALE)  # aspect log-uniform in (0.3, 1/0.3)
 
 
-@dataclass
+@dataclass(slots=True)
 class ViewConfig:
     crop_scale: tuple[float, float] = ranged((0.08, 1.0), SCALE)
     crop_ratio: tuple[float, float] = ranged((3 / 4, 4 / 3), ABOVE_0)
@@ -89,7 +89,7 @@ class ViewConfig:
     solarize_p: tuple[float, float] = ranged((0.0, 0.2), UNIT)
 
 
-@dataclass
+@dataclass(slots=True)
 class OptimConfig:
     base_lr: float = ranged(1.5e-4, ABOVE_0)  # lr = base_lr * batch_size / 256
     min_lr: float = ranged(2e-6, AT_LEAST_0)
@@ -103,7 +103,7 @@ class OptimConfig:
     teacher_momentum: float = ranged(0.996, UNIT)  # cosine to 1.0 per iteration
 
 
-@dataclass
+@dataclass(slots=True)
 class TrainConfig:
     epochs: float = ranged(800.0, ABOVE_0)
     max_steps: int | None = ranged(None, AT_LEAST_1)  # when set, the run (and every schedule) spans this many steps
@@ -143,7 +143,7 @@ SECTIONS = {
 }
 
 
-@dataclass
+@dataclass(slots=True)
 class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)

@@ -45,7 +45,7 @@ HEAD_LAYERS = Range(1, 16)
 POS_INTERPS = ("dino", "timm")
 
 
-@dataclass
+@dataclass(slots=True)
 class SlotMIMConfig:
     """SlotMIM's own loss settings (Sec. 4.2); before this section existed they sat in `[loss]`, and such
     presets, `--set loss.<key>` and checkpoints' stored configs still load (`slotmim.config.MOVED_KEYS`)."""
@@ -70,7 +70,7 @@ class SlotMIMConfig:
     slot_capacity: int = ranged(32, DIM)
 
 
-@dataclass
+@dataclass(slots=True)
 class MultiCropConfig:
     """DINO/iBOT multi-crop (and MAE's single crop): crop counts, sizes, scales, photometric ops.
 
@@ -97,7 +97,7 @@ class MultiCropConfig:
     pos_interp: str = "dino"
 
 
-@dataclass
+@dataclass(slots=True)
 class HeadConfig:
     """DINO head (3-layer MLP, L2-normalised bottleneck, weight-normalised last layer); iBOT's too."""
 
@@ -110,7 +110,7 @@ class HeadConfig:
     patch_out_dim: int = ranged(8192, DIM)  # iBOT, when not shared_head
 
 
-@dataclass
+@dataclass(slots=True)
 class IBOTConfig:
     """iBOT's masked patch self-distillation (main_ibot.py / loader.py)."""
 
@@ -126,7 +126,7 @@ class IBOTConfig:
     pred_aspect_min: float = ranged(0.3, SCALE)  # block aspect log-uniform in (0.3, 1/0.3)
 
 
-@dataclass
+@dataclass(slots=True)
 class MAEConfig:
     """MAE (models_mae.py, main_pretrain.py)."""
 

@@ -210,7 +210,7 @@ def test_total_loss_and_gradients_equal_the_reference_formulation(preset):
     assert (cfg.slotmim.slot_weight * ours["loss_slot"]).item() == pytest.approx(w_slot * ref["slot"].item(), rel=1e-5)
     assert ours["loss"].item() == pytest.approx(ref_total.item(), rel=1e-5)
     # gradients of the within and slot terms alone, and of the total, over every student parameter
-    loss_cfg = model.cfg.loss
+    loss_cfg = model.cfg.slotmim
     for name, weight in (("within", w_within), ("slot", w_slot)):
         loss_cfg.use_within, loss_cfg.use_cross, loss_cfg.use_slot = name == "within", False, name == "slot"
         g_ours = grads(model.losses(views, teacher_temp=0.05)["loss"], model)
