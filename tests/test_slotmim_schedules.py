@@ -5,7 +5,7 @@ import torch
 
 from slotmim.config import Config, list_presets, load_preset, parse_override
 from slotmim.errors import SlotMIMError
-from slotmim.model import ema_update
+from slotmim.layers import ema_update
 from slotmim.schedules import Schedules
 from slotmim.train import clip_gradients, param_groups
 from slotmim_data.errors import UserError
@@ -98,7 +98,7 @@ def test_every_preset_loads_and_states_its_values():
     assert load_preset("slotmim-vitb16-241k").model.num_prototypes == 1024
     assert load_preset("slotmim-vitb16-4m").train.epochs == 200
     ibot = load_preset("ibot-vitb16-coco-plus")
-    assert ibot.model.num_prototypes == 8192 and not ibot.loss.use_slot and not ibot.loss.use_cross
+    assert ibot.model.num_prototypes == 8192 and not ibot.slotmim.use_slot and not ibot.slotmim.use_cross
     assert not load_preset("ablation-row1-cross").mask.enabled
 
 

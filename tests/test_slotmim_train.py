@@ -110,7 +110,7 @@ def _ckpt(run):
 
 def assert_one_step_from(before: dict, after: dict, momentum: float) -> None:
     """`after` is one step on from the weights of `before`: its teacher is the EMA of `before`'s teacher
-    and its own student (as `slotmim.model.ema_update` makes it), and each student weight moved by at most
+    and its own student (as `slotmim.layers.ema_update` makes it), and each student weight moved by at most
     a few learning rates (one AdamW step from a fresh start would be nowhere near)."""
     assert after["step"] == before["step"] + 1
     teacher = [k for k in after["model"] if k.startswith("teacher.")]
@@ -201,7 +201,7 @@ def test_bad_input_gives_one_line_errors(tiny_catalog, tiny_run, tmp_path, capsy
         (["--catalog", str(tiny_catalog), *TINY, "--out", str(tmp_path / "fresh"), "--resume"], "no checkpoint"),
         (["--catalog", str(tiny_catalog), *TINY, "--out", str(tiny_run)], "already holds a run"),
         (["--catalog", str(tiny_catalog), *TINY, "--batch-size", "8", "--out", str(tiny_run), "--resume",
-          "--set", "loss.slot_temp=0.3"], "used other settings (loss.slot_temp)"),
+          "--set", "loss.slot_temp=0.3"], "used other settings (slotmim.slot_temp)"),
         (["--catalog", str(tiny_catalog), *TINY, "--batch-size", "64"], "fewer than one global batch"),
         (["export", str(tmp_path / "none.pt"), str(tmp_path / "o.safetensors")], "does not exist"),
     ]
