@@ -30,7 +30,7 @@ and the grouped one (the default), with the shard size set so the plan has about
 ego-241k has (~25). Reported: wall time of the whole build, video opens, frames decoded per frame kept;
 the two catalogs must hold the same frames (frame index and sha256 per id). Target: >= 2x.
 
-`mixing`: the training loader (slotmim.data) over shards laid out by the real planner from Ego4D-like
+`mixing`: the training loader (slotmim.loader) over shards laid out by the real planner from Ego4D-like
 candidates (metadata only, a tenth of Ego4D: 960 videos, log-normal lengths averaging ~23 min; sample of
 24,169 = ego-241k / 10; shards a tenth of 1 GB, so about as many as ego-241k's), written with the real
 shard writer with 1-byte images (the loader's raw stream does not decode). Reported: the fraction of
@@ -299,7 +299,7 @@ def write_layout(folder: Path, shards: list, order: str) -> list[str]:
 
 def distinct_fraction(shards: list[str], open_shards: int, buffer: int, windows: int = 20) -> float:
     from slotmim.config import load_preset
-    from slotmim.data import StreamPlan, TwoViewStream
+    from slotmim.loader import StreamPlan, TwoViewStream
 
     cfg = load_preset("cpu-smoke")
     cfg.train.open_shards, cfg.train.shuffle_buffer = open_shards, buffer

@@ -37,7 +37,7 @@ PRESETS = {"slotmim": "slotmim-vitb16-241k", "mae": "mae-vitb16-241k", "dino": "
 class Runner:
     def __init__(self, preset: str, catalog: Path, args, device: torch.device):
         from slotmim.config import load_preset
-        from slotmim.data import StreamPlan, make_loader, open_catalog
+        from slotmim.loader import StreamPlan, make_loader, open_catalog
         from slotmim.methods import build_method
         from slotmim.schedules import Schedules
         from slotmim.train import TrainState, build_optimizer

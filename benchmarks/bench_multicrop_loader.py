@@ -1,7 +1,7 @@
 """Loader throughput of the methods' views: DINO/iBOT's 2 global 224 + 10 local 96 crops and MAE's one
 crop vs SlotMIM's two-view stream, on the same catalog, in one process on one core.
 
-Every stream is the real `slotmim.data` stream (shards, shuffle buffer, JPEG draft decoding, crop +
+Every stream is the real `slotmim.loader` stream (shards, shuffle buffer, JPEG draft decoding, crop +
 resize + flip in the loader, photometric parameters drawn there); the photometric ops themselves run
 on the device in training, so the first figure leaves them out and the second charges them to this
 CPU (batched `slotmim.photometric.apply`, per crop size).
@@ -42,7 +42,7 @@ STREAMS = [  # (label, preset)
 
 def loader(catalog_path: Path, preset: str, batch_size: int):
     from slotmim.config import load_preset
-    from slotmim.data import StreamPlan, make_loader, open_catalog
+    from slotmim.loader import StreamPlan, make_loader, open_catalog
 
     cfg = load_preset(preset)
     cfg.train.batch_size = batch_size

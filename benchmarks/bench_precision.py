@@ -63,7 +63,7 @@ def method_cfg(name: str, arch: str, img_size: int, batch_size: int, local_crops
 
 
 def first_batch(cfg, catalog: Path) -> dict[str, torch.Tensor]:
-    from slotmim.data import StreamPlan, make_loader, open_catalog
+    from slotmim.loader import StreamPlan, make_loader, open_catalog
 
     return next(iter(make_loader(open_catalog(catalog), cfg, 0, 1, StreamPlan(), num_workers=0)))
 

@@ -3,7 +3,7 @@
 Both pipelines produce the same thing (two 224 views with iBOT's augmentations and two blockwise
 masks per image) in one process on one core. The baseline reads the raw JPEGs at their original
 size with torchvision's ImageFolder and applies torchvision transforms; ours streams the catalog's
-shards (images stored with the shorter side <= 512) through `slotmim.data`. Our loader leaves the
+shards (images stored with the shorter side <= 512) through `slotmim.loader`. Our loader leaves the
 photometric ops to the device (`slotmim.photometric.apply`, batched); the second ratio charges
 their cost on this CPU to the loader too, for CPU-only training.
 
@@ -115,7 +115,7 @@ def baseline_loader(raw: Path, batch_size: int):
 
 def ours_loader(catalog_path: Path, batch_size: int):
     from slotmim.config import load_preset
-    from slotmim.data import StreamPlan, make_loader, open_catalog
+    from slotmim.loader import StreamPlan, make_loader, open_catalog
 
     cfg = load_preset("slotmim-vitb16-coco-plus")
     cfg.train.batch_size = batch_size

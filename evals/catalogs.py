@@ -22,7 +22,7 @@ import torch
 from PIL import Image
 
 from evals.errors import EvalInputError
-from slotmim.data import check_shard_name
+from slotmim.loader import check_shard_name
 from slotmim.errors import SlotMIMError
 from slotmim_data.catalogs import CatalogNotFound, catalog_file
 

@@ -118,9 +118,9 @@ CURATED = [
     M("alignment/intersection", "slotmim/alignment.py", "x0 = torch.maximum(box_a[:, 0], box_b[:, 0])",
       "x0 = torch.minimum(box_a[:, 0], box_b[:, 0])", LOSSES, REF),
     # data loader: the (rank, role) deal
-    M("data/same-shards-every-rank", "slotmim/data.py", "own = order[self.rank * num_workers + role:: streams]",
+    M("data/same-shards-every-rank", "slotmim/loader.py", "own = order[self.rank * num_workers + role:: streams]",
       "own = order[role:: streams]", DATA, MUT),
-    M("data/epoch-not-reshuffled", "slotmim/data.py", 'random.Random(_seed(self.seed, "shards", epoch)).shuffle(order)',
+    M("data/epoch-not-reshuffled", "slotmim/loader.py", 'random.Random(_seed(self.seed, "shards", epoch)).shuffle(order)',
       'random.Random(_seed(self.seed, "shards", 0)).shuffle(order)', DATA, MUT),
     # distributed
     M("distributed/gather-own-only", "slotmim/distributed.py", "dist.all_gather(gathered, send)",
@@ -180,7 +180,7 @@ INDEPENDENT = [
       "m = torch.tensor(momentum).to(t_params[0].dtype)", SCHED, STEP),
     M("alignment/box-y", "slotmim/alignment.py", "y1 = (region[:, 3] - crop[:, 1]) / ch * grid_h",
       "y1 = (region[:, 3] - crop[:, 1]) / cw * grid_h", LOSSES, REF),
-    M("data/role-offset", "slotmim/data.py", "return (worker + self.plan.start_step) % num_workers, num_workers",
+    M("data/role-offset", "slotmim/loader.py", "return (worker + self.plan.start_step) % num_workers, num_workers",
       "return worker % num_workers, num_workers", DATA, TRAIN),
     M("distributed/max-is-sum", "slotmim/distributed.py", "dist.all_reduce(tensor, op=dist.ReduceOp.MAX)",
       "dist.all_reduce(tensor)", TRAIN, MUT),

@@ -113,7 +113,7 @@ def train_command(
         raise SlotMIMError(f"--stop-at must be a step of 1 or more, got {stop_at}")
     if allow_other_catalog and not resume:
         raise SlotMIMError("--allow-other-catalog only applies with --resume")
-    from slotmim.data import open_catalog
+    from slotmim.loader import open_catalog
     from slotmim.train import train
 
     opened = open_catalog(catalog)

@@ -29,7 +29,7 @@ from PIL import Image
 
 from slotmim import photometric
 from slotmim.config import Config
-from slotmim.data import TwoViewStream
+from slotmim.loader import TwoViewStream
 from slotmim.masking import BlockMasking
 from slotmim.method_config import IBOTConfig, MultiCropConfig
 from slotmim.views import random_resized_crop, to_uint8_tensor
@@ -108,13 +108,13 @@ class MultiCropTransform:
 
 
 def patch_grid(cfg: Config) -> int:
-    from slotmim.data import _arch_patch_size
+    from slotmim.loader import _arch_patch_size
 
     return cfg.model.img_size // (cfg.model.patch_size or _arch_patch_size(cfg.model.arch))
 
 
 class MultiCropStream(TwoViewStream):
-    """The catalog stream of `slotmim.data` (shards, roles, shuffle, exact resume) with multi-crop samples."""
+    """The catalog stream of `slotmim.loader` (shards, roles, shuffle, exact resume) with multi-crop samples."""
 
     masked = False  # set by the method: iBOT draws masks for its global crops
 

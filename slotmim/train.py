@@ -1,4 +1,4 @@
-"""The training loop: it only loops (model.py computes the loss, data.py feeds the batches)."""
+"""The training loop: it only loops (model.py computes the loss, loader.py feeds the batches)."""
 
 from __future__ import annotations
 
@@ -29,8 +29,8 @@ from slotmim.checkpoint import (
     sweep_stale_temps,
 )
 from slotmim.config import Config
-from slotmim.data import StreamPlan, make_loader, open_catalog, steps_per_epoch
 from slotmim.errors import SlotMIMError
+from slotmim.loader import ResumableLoader, loader_state, open_catalog, steps_per_epoch
 from slotmim.losses import present_prototypes
 from slotmim.methods import build_method
 from slotmim.methods.base import Method
@@ -84,9 +84,6 @@ def apply_threads(cfg: Config) -> str:
 class TrainState:
     step: int = 0
     skipped_steps: int = 0
-    cursors: dict[int, int] = dataclasses.field(default_factory=dict)
-    corrupt: dict[int, int] = dataclasses.field(default_factory=dict)
-    corrupt_total: int = 0  # corrupt samples of finished epochs
     kbar: RunningMean = dataclasses.field(default_factory=RunningMean)
     num_workers: int = 0
     world_size: int = 1
@@ -184,7 +181,7 @@ def _restore(ckpt: dict, ckpt_path: Path, model: Method, optimizer, scaler, rank
     """Load a resumed run's state; an entry that does not fit this run (a tensor of another shape, no rank
     states, optimizer groups of another model, a K-bar state of other fields, a negative step) is one line
     naming it, before anything is written."""
-    for key in ("step", "skipped_steps", "corrupt_total"):
+    for key in ("step", "skipped_steps", "corrupt_total"):  # corrupt_total: the loader's (ResumableLoader)
         if ckpt[key] < 0:
             raise SlotMIMError(f"--resume: checkpoint {ckpt_path} is damaged: its {key!r} is {ckpt[key]}, expected a "
                                "count of 0 or more; resume from another checkpoint")
@@ -211,7 +208,7 @@ def _restore(ckpt: dict, ckpt_path: Path, model: Method, optimizer, scaler, rank
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vars(kbar).values()):
             raise TypeError(f"values {vars(kbar)}")
         entry = "slot state"
-        state = TrainState(step=ckpt["step"], skipped_steps=ckpt["skipped_steps"], corrupt_total=ckpt["corrupt_total"],
+        state = TrainState(step=ckpt["step"], skipped_steps=ckpt["skipped_steps"],
                            kbar=kbar, num_workers=cfg.train.num_workers, world_size=world)
         model.slot_capacity = int(ckpt.get("slot_capacity", model.slot_capacity))
         state.slot_keys_max = float(ckpt.get("slot_keys_max", 0.0))
@@ -286,16 +283,14 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
     random.seed(cfg.train.seed + rank)
     np.random.seed(cfg.train.seed + rank)
     if ckpt is not None:
-        state, saved = _restore(ckpt, ckpt_path, model, optimizer, scaler, rank, world, cfg)
-        if ckpt["world_size"] == world and ckpt["num_workers"] == cfg.train.num_workers:
-            try:
-                state.cursors, state.corrupt = dict(saved["cursors"]), dict(saved["corrupt"])
-            except (KeyError, TypeError, ValueError) as exc:
-                raise SlotMIMError(f"--resume: checkpoint {ckpt_path} is damaged: its loader positions do not read "
-                                   f"({type(exc).__name__}: {exc}); resume from another checkpoint") from None
-        elif rank == 0:
-            logger.warning("resuming with %d ranks x %d workers instead of %d x %d: the data order of this epoch "
-                           "restarts", world, cfg.train.num_workers, ckpt["world_size"], ckpt["num_workers"])
+        state, _ = _restore(ckpt, ckpt_path, model, optimizer, scaler, rank, world, cfg)
+    loader = ResumableLoader(catalog, cfg, rank, world)  # the one owner of the stream's position
+    if ckpt is not None:
+        try:
+            loader.load_state_dict(loader_state(ckpt, rank))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SlotMIMError(f"--resume: checkpoint {ckpt_path} is damaged: its loader positions do not read "
+                               f"({type(exc).__name__}: {exc}); resume from another checkpoint") from None
 
     if rank == 0:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -315,42 +310,30 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
     window = StepWindow(model, state, cfg, device, log, redo)
     try:
         while state.step < end:
-            epoch, start = divmod(state.step, spe)
-            if start == 0:  # a new epoch: fresh stream positions and K-bar
-                state.corrupt_total += sum(state.corrupt.values())
-                state.cursors, state.corrupt = {}, {}
+            if state.step % spe == 0:  # a new epoch: a fresh K-bar (and, in the loader, fresh stream positions)
                 state.kbar = RunningMean()
-            plan = StreamPlan(epoch=epoch, start_step=start, cursors=state.cursors, corrupt=state.corrupt)
             timer = StepTimer()
-            for batch in make_loader(catalog, cfg, rank, world, plan):
+            for batch in loader:  # the rest of this epoch
                 data_s = timer.lap()
-                note_stream(state, batch)
                 if state.step == 0 and model.slot_lists:  # a fresh run: slot lists sized on its first batch
                     size_slot_capacity(model, batch, device, cfg)
                 step_record = train_step(model, student, optimizer, scaler, schedules, state, batch, device, cfg)
                 step_record.update(epoch=state.step / spe, data_s=data_s,
-                                   corrupt_samples=state.corrupt_total + sum(state.corrupt.values()))
+                                   corrupt_samples=loader.corrupt_samples)
                 window.add(step_record)
                 timer.lap()
                 checkpoint = state.step % cfg.train.checkpoint_every == 0 and state.step < end
                 if state.step % cfg.train.log_every == 0 or checkpoint or state.step >= end:
                     record = window.flush() or record  # the only host synchronisation: every log_every steps
                 if checkpoint:
-                    _save(out_dir, model, optimizer, scaler, state, cfg, catalog, pretrain_dataset)
+                    _save(out_dir, model, optimizer, scaler, state, cfg, catalog, pretrain_dataset, loader)
                 if state.step >= end:
                     break
             record = window.flush() or record  # the epoch's K-bar is complete before it resets
-        _save(out_dir, model, optimizer, scaler, state, cfg, catalog, pretrain_dataset)  # the end of this invocation
+        _save(out_dir, model, optimizer, scaler, state, cfg, catalog, pretrain_dataset, loader)  # this invocation ends
     finally:
         log.close()
     return record
-
-
-def note_stream(state: TrainState, batch: dict[str, torch.Tensor]) -> None:
-    """Remember the loader stream's position (host tensors from the loader, read on the host)."""
-    role = int(batch["role"])
-    state.cursors[role] = int(batch["cursor"])
-    state.corrupt[role] = int(batch["corrupt"])
 
 
 def step_stats(model: Method) -> tuple[str, ...]:
@@ -574,10 +557,11 @@ def resumed_pretrain_dataset(ckpt: dict[str, Any], catalog, out_dir: Path, allow
 
 
 def _save(out_dir: Path, model: Method, optimizer, scaler, state: TrainState, cfg: Config, catalog,
-          pretrain_dataset: str) -> None:
+          pretrain_dataset: str, loader: ResumableLoader) -> None:
     """Every rank contributes its RNG and stream position; rank 0 writes the file."""
     model.apply_pending()  # centers queued by the last step
-    mine = {"rng": rng_state(), "cursors": dict(state.cursors), "corrupt": dict(state.corrupt)}
+    position = loader.state_dict()
+    mine = {"rng": rng_state(), "cursors": position["cursors"], "corrupt": position["corrupt"]}
     if distributed.world_size() > 1:
         ranks: list[Any] = [None] * distributed.world_size()
         torch.distributed.all_gather_object(ranks, mine)
@@ -596,7 +580,7 @@ def _save(out_dir: Path, model: Method, optimizer, scaler, state: TrainState, cf
             "optimizer": optimizer.state_dict(),
             "scaler": scaler.state_dict(),
             "skipped_steps": state.skipped_steps,
-            "corrupt_total": state.corrupt_total,
+            "corrupt_total": position["corrupt_total"],
             "kbar": state.kbar.state(),
             "world_size": state.world_size,
             "num_workers": state.num_workers,

@@ -324,7 +324,7 @@ def test_the_stack_checker_sees_every_kind_of_load(tmp_path):
                                "    from builders.plan import Plan  # sideways\nelse:\n    Plan = None\n",
         "slotmim/methods.py": "from importlib import import_module\n\n\ndef method(name):\n"
                               "    return import_module(f'evals.methods.{name}')  # up\n",
-        "slotmim/data.py": "import builders.plan  # sideways\n",
+        "slotmim/loader.py": "import builders.plan  # sideways\n",
         "evals/__init__.py": "import builders\nfrom slotmim import methods\nfrom slotmim_data.core import late\n",
         "viewer/__init__.py": "import evals\nfrom builders import plan\n\n\ndef f():\n    import slotmim_data\n",
     }
@@ -335,7 +335,7 @@ def test_the_stack_checker_sees_every_kind_of_load(tmp_path):
         "slotmim_data/core.py:2: slotmim_data imports evals.report (function-level; up)",
         "builders/load.py:2: builders imports viewer.app (importlib; up)",
         "slotmim/__init__.py:3: slotmim imports builders.plan (TYPE_CHECKING; sideways)",
-        "slotmim/data.py:1: slotmim imports builders.plan (module-level; sideways)",
+        "slotmim/loader.py:1: slotmim imports builders.plan (module-level; sideways)",
         "slotmim/methods.py:5: slotmim imports evals.methods (importlib; up)",
     ]
     (tmp_path / "study").mkdir()  # the top of the stack, beside the viewer: the viewer may not import it

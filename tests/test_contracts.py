@@ -328,7 +328,7 @@ def _own_shards(monkeypatch, shards_list, rank, world, role, workers, epoch):
     import webdataset as wds
 
     from slotmim.config import load_preset
-    from slotmim.data import StreamPlan, TwoViewStream
+    from slotmim.loader import StreamPlan, TwoViewStream
 
     monkeypatch.setattr(wds, "tarfile_to_samples", lambda handler: (lambda urls: iter([{"url": next(urls)["url"]}])))
     cfg = load_preset("cpu-smoke")

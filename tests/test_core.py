@@ -38,7 +38,7 @@ def test_one_catalog_rule_for_every_command(demo_build, tmp_path, monkeypatch):
         catalogs.resolve_catalog("../nowhere/demo")
     # the same name works in all three CLIs (slotmim-eval kbar used to need a folder path)
     from evals.catalogs import read_catalog
-    from slotmim.data import open_catalog
+    from slotmim.loader import open_catalog
 
     assert read_catalog("demo").path == parquet
     assert open_catalog("demo").path == parquet

@@ -13,7 +13,7 @@ import torch
 from test_slotmim_fixtures import write_catalog
 
 from slotmim.config import ViewConfig, load_preset
-from slotmim.data import StreamPlan, _arch_patch_size, check_shard_name, make_loader, open_catalog
+from slotmim.loader import StreamPlan, _arch_patch_size, check_shard_name, make_loader, open_catalog
 from slotmim.errors import SlotMIMError
 from slotmim.methods import build_method, method_class
 from slotmim.methods.vit import sincos_pos_embed
@@ -266,7 +266,7 @@ def test_samples_without_an_image_are_skipped_and_counted(tmp_path):
 
 @pytest.mark.parametrize("buffer_size", [1, 3, 8])
 def test_shuffle_buffer_yields_each_sample_once(buffer_size, tiny_catalog):
-    from slotmim.data import TwoViewStream
+    from slotmim.loader import TwoViewStream
 
     cfg = load_preset("cpu-smoke")
     cfg.train.shuffle_buffer = buffer_size

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from slotmim.config import load_preset
-from slotmim.data import StreamPlan, make_loader, open_catalog, resolve_catalog, steps_per_epoch
+from slotmim.loader import StreamPlan, make_loader, open_catalog, resolve_catalog, steps_per_epoch
 from slotmim.errors import SlotMIMError
 
 torch.set_num_threads(1)
@@ -120,7 +120,7 @@ def test_shards_without_samples_are_an_error_not_a_hang(tmp_path, tiny_catalog):
 
 
 def test_open_shards_interleave_and_resume_exactly(tiny_catalog):
-    from slotmim.data import TwoViewStream
+    from slotmim.loader import TwoViewStream
 
     cfg = _cfg(batch_size=4)
     catalog = open_catalog(tiny_catalog)

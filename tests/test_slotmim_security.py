@@ -233,7 +233,7 @@ def test_resume_on_another_catalog_is_refused_unless_allowed(tiny_catalog, tiny_
 
 
 def test_a_rebuilt_or_moved_catalog_is_the_same_catalog(tiny_catalog, tmp_path):
-    from slotmim.data import open_catalog
+    from slotmim.loader import open_catalog
     from slotmim.errors import SlotMIMError
     from slotmim.train import resumed_pretrain_dataset
 

@@ -221,7 +221,7 @@ def test_help_lists_presets():
 
 def test_a_non_finite_step_is_skipped_and_counted(tiny_catalog):
     from slotmim.config import load_preset
-    from slotmim.data import StreamPlan, make_loader, open_catalog
+    from slotmim.loader import StreamPlan, make_loader, open_catalog
     from slotmim.methods import build_method
     from slotmim.schedules import Schedules
     from slotmim.train import StepWindow, TrainState, build_optimizer, train_step
@@ -259,7 +259,7 @@ def test_a_non_finite_step_is_skipped_and_counted(tiny_catalog):
 def test_an_fp16_overflow_skips_the_step_the_ema_and_the_center(tiny_catalog):
     """The grad scaler's skipped step (inf gradients) must leave student, teacher and center alone."""
     from slotmim.config import load_preset
-    from slotmim.data import StreamPlan, make_loader, open_catalog
+    from slotmim.loader import StreamPlan, make_loader, open_catalog
     from slotmim.methods import build_method
     from slotmim.schedules import Schedules
     from slotmim.train import StepWindow, TrainState, build_optimizer, train_step

@@ -14,7 +14,7 @@ from slotmim.model import ema_update
 
 class Method(nn.Module):
     name: ClassVar[str] = ""
-    stream: ClassVar[type]  # a slotmim.data.TwoViewStream subclass
+    stream: ClassVar[type]  # a slotmim.loader.TwoViewStream subclass
     # scalar tensors of `compute_losses` logged (averaged over ranks at log steps); a missing one logs 0
     metrics: ClassVar[tuple[str, ...]] = ()
     kbar_metric: ClassVar[str | None] = None  # a metric whose running epoch mean is logged as K-bar
@@ -80,7 +80,7 @@ class Method(nn.Module):
 
 
 def check_vit_grid(cfg: Config, where: str, size: int, name: str) -> None:
-    from slotmim.data import _arch_patch_size
+    from slotmim.loader import _arch_patch_size
 
     patch = cfg.model.patch_size or _arch_patch_size(cfg.model.arch)
     if size % patch:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from slotmim.data import TwoViewStream
+from slotmim.loader import TwoViewStream
 from slotmim.model import SlotMIM, ema_update
 
 

@@ -7,15 +7,18 @@ shard list is shuffled with (seed, epoch) and dealt out over all (rank, role) st
 whose shards run out before its quota resamples shards at random, so every rank sees the same
 number of steps. Samples pass a seeded shuffle buffer; corrupt ones are skipped and counted.
 
-Exact resume: each batch reports, per role, how many samples its stream has consumed. The loop
-keeps the latest count per role in its checkpoint; on resume role r skips that many raw samples
-(no decoding) and the augmentation of a batch depends only on (seed, epoch, rank, step), so the
-resumed run sees bit-identical batches as long as world size and worker count are unchanged.
+Exact resume: each batch of a stream reports, per role, how many samples the role has consumed.
+`ResumableLoader` (the model: mosaicml streaming's `StreamingDataLoader`) is the one owner of that
+position: it takes the counts off each batch, and its `state_dict()` / `load_state_dict()` are what a
+checkpoint keeps and a resumed run starts from. On resume role r skips that many raw samples (no
+decoding) and the augmentation of a batch depends only on (seed, epoch, rank, step), so the resumed
+run sees bit-identical batches as long as world size and worker count are unchanged.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import random
 import warnings
@@ -36,6 +39,8 @@ from slotmim.errors import SlotMIMError
 from slotmim.masking import BlockMasking
 from slotmim.views import TwoViewTransform
 from slotmim_data.catalogs import BUILD_FILE, BadCatalog, CatalogNotFound, catalog_file, read_build_info, shard_path
+
+logger = logging.getLogger(__name__)
 
 CATALOG_FILE = "catalog.parquet"
 AUTO_OPEN_SHARDS = 16  # train.open_shards = 0 on a grouped catalog (benchmarks/bench_ego4d.py --case mixing)
@@ -340,3 +345,86 @@ def make_loader(catalog: Catalog, cfg: Config, rank: int, world_size: int, plan:
         # a private generator, so creating the loader never draws from the training RNG
         generator=torch.Generator().manual_seed(cfg.train.seed),
     )
+
+
+# The entries of a batch that carry the stream's position from a loader worker to `ResumableLoader`.
+POSITION_KEYS = ("role", "cursor", "corrupt")
+
+
+class ResumableLoader:
+    """This rank's batches, epoch after epoch, and the one owner of where its stream stands.
+
+    Iterating yields the batches from the current step to the end of its epoch (one DataLoader per
+    epoch, as `make_loader` builds it); the next iteration goes on where the last batch taken left
+    off, in the next epoch once one is spent. The position entries (`POSITION_KEYS`) are taken off
+    each batch. `state_dict()` is the position after the last batch taken:
+
+        {"step": global step of the next batch, "cursors": {role: raw samples consumed this epoch},
+         "corrupt": {role: corrupt samples this epoch}, "corrupt_total": corrupt samples of finished
+         epochs, "world_size": ranks, "num_workers": loader workers per rank}
+
+    and `load_state_dict(state)` continues from one. A state saved with another world size or worker
+    count keeps its step and corrupt count but restarts the epoch's data order (with a warning on rank 0).
+    """
+
+    def __init__(self, catalog: Catalog, cfg: Config, rank: int, world_size: int, num_workers: int | None = None):
+        self.catalog, self.cfg, self.rank, self.world_size = catalog, cfg, rank, world_size
+        self.num_workers = cfg.train.num_workers if num_workers is None else num_workers
+        self.steps_per_epoch = steps_per_epoch(catalog, cfg.train.batch_size)
+        self.step = 0
+        self.cursors: dict[int, int] = {}
+        self.corrupt: dict[int, int] = {}
+        self.corrupt_total = 0
+
+    @property
+    def epoch(self) -> int:
+        return self.step // self.steps_per_epoch
+
+    @property
+    def corrupt_samples(self) -> int:
+        """Corrupt samples passed over so far, in all epochs."""
+        return self.corrupt_total + sum(self.corrupt.values())
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        epoch, start = divmod(self.step, self.steps_per_epoch)
+        if start == 0:  # a new epoch: fresh stream positions
+            self.corrupt_total += sum(self.corrupt.values())
+            self.cursors, self.corrupt = {}, {}
+        plan = StreamPlan(epoch=epoch, start_step=start, cursors=dict(self.cursors), corrupt=dict(self.corrupt))
+        for batch in make_loader(self.catalog, self.cfg, self.rank, self.world_size, plan, self.num_workers):
+            role = int(batch.pop("role"))
+            self.cursors[role] = int(batch.pop("cursor"))
+            self.corrupt[role] = int(batch.pop("corrupt"))
+            self.step += 1
+            yield batch
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"step": self.step, "cursors": dict(self.cursors), "corrupt": dict(self.corrupt),
+                "corrupt_total": self.corrupt_total, "world_size": self.world_size, "num_workers": self.num_workers}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue from `state` (as `state_dict` gives it); a malformed one raises KeyError, TypeError or
+        ValueError before anything changes."""
+        step, corrupt_total = int(state["step"]), int(state["corrupt_total"])
+        if (state["world_size"], state["num_workers"]) == (self.world_size, self.num_workers):
+            cursors, corrupt = dict(state["cursors"]), dict(state["corrupt"])
+        else:
+            if self.rank == 0:
+                logger.warning("resuming with %d ranks x %d workers instead of %d x %d: the data order of this "
+                               "epoch restarts", self.world_size, self.num_workers, state["world_size"],
+                               state["num_workers"])
+            cursors, corrupt = {}, {}
+        self.step, self.corrupt_total, self.cursors, self.corrupt = step, corrupt_total, cursors, corrupt
+
+
+def loader_state(ckpt: dict[str, Any], rank: int) -> dict[str, Any]:
+    """A training checkpoint's loader position for `rank`, as `ResumableLoader.load_state_dict` takes it.
+
+    The checkpoint keeps it split as it always has (so every checkpoint written so far reads the same): the
+    step, `corrupt_total`, `world_size` and `num_workers` at the top, each rank's `cursors` and `corrupt`
+    in its entry of `ranks` (rank 0's for a rank the checkpoint has no entry for)."""
+    saved = ckpt["ranks"][rank] if rank < len(ckpt["ranks"]) else ckpt["ranks"][0]
+    state = {key: ckpt[key] for key in ("step", "corrupt_total", "world_size", "num_workers")}
+    state.update({key: saved[key] for key in ("cursors", "corrupt") if key in saved})  # read only if they apply
+    return state
+
