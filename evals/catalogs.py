@@ -22,8 +22,8 @@ import torch
 from PIL import Image
 
 from evals.errors import EvalInputError
-from slotmim.loader import check_shard_name
 from slotmim.errors import SlotMIMError
+from slotmim.loader import check_shard_name
 from slotmim_data.catalogs import CatalogNotFound, catalog_file
 
 REQUIRED_COLUMNS = ("id", "shard", "offset", "size")

@@ -13,8 +13,8 @@ import torch
 from test_slotmim_fixtures import write_catalog
 
 from slotmim.config import ViewConfig, load_preset
-from slotmim.loader import StreamPlan, _arch_patch_size, check_shard_name, make_loader, open_catalog
 from slotmim.errors import SlotMIMError
+from slotmim.loader import StreamPlan, _arch_patch_size, check_shard_name, make_loader, open_catalog
 from slotmim.methods import build_method, method_class
 from slotmim.methods.vit import sincos_pos_embed
 from slotmim.model import sincos_pos_embed as grid_sincos

@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from slotmim.config import load_preset
-from slotmim.loader import StreamPlan, make_loader, open_catalog, resolve_catalog, steps_per_epoch
 from slotmim.errors import SlotMIMError
+from slotmim.loader import StreamPlan, make_loader, open_catalog, resolve_catalog, steps_per_epoch
 
 torch.set_num_threads(1)
 

@@ -233,8 +233,8 @@ def test_resume_on_another_catalog_is_refused_unless_allowed(tiny_catalog, tiny_
 
 
 def test_a_rebuilt_or_moved_catalog_is_the_same_catalog(tiny_catalog, tmp_path):
-    from slotmim.loader import open_catalog
     from slotmim.errors import SlotMIMError
+    from slotmim.loader import open_catalog
     from slotmim.train import resumed_pretrain_dataset
 
     moved = tmp_path / "moved"
