@@ -120,7 +120,8 @@ CURATED = [
     # data loader: the (rank, role) deal
     M("data/same-shards-every-rank", "slotmim/loader.py", "own = order[self.rank * num_workers + role:: streams]",
       "own = order[role:: streams]", DATA, MUT),
-    M("data/epoch-not-reshuffled", "slotmim/loader.py", 'random.Random(_seed(self.seed, "shards", epoch)).shuffle(order)',
+    M("data/epoch-not-reshuffled", "slotmim/loader.py",
+      'random.Random(_seed(self.seed, "shards", epoch)).shuffle(order)',
       'random.Random(_seed(self.seed, "shards", 0)).shuffle(order)', DATA, MUT),
     # distributed
     M("distributed/gather-own-only", "slotmim/distributed.py", "dist.all_gather(gathered, send)",
