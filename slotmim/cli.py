@@ -18,21 +18,9 @@ from typing import Optional
 
 import typer
 
-try:  # recent typer carries its own copy of click
-    from typer._click.exceptions import ClickException
-except ImportError:  # older typer runs on click itself
-    from click.exceptions import ClickException
-try:
-    from click.exceptions import Abort as ClickAbort
-    from click.exceptions import Exit as ClickExit
-except ImportError:
-    ClickAbort = ClickExit = typer.Exit
-
 from slotmim.config import Config, list_presets, load_preset, parse_override
 from slotmim.errors import SlotMIMError
 from slotmim_data.cli import App
-from slotmim_data.errors import UserError
-from slotmim_data.log import setup_logging
 
 PROG = "slotmim-train"
 
@@ -113,8 +101,8 @@ def train_command(
         raise SlotMIMError(f"--stop-at must be a step of 1 or more, got {stop_at}")
     if allow_other_catalog and not resume:
         raise SlotMIMError("--allow-other-catalog only applies with --resume")
-    from slotmim.loader import open_catalog
-    from slotmim.train import train
+    from slotmim.loader import open_catalog  # start-up time: torch loads only when a command needs it
+    from slotmim.train import train  # start-up time, as above
 
     opened = open_catalog(catalog)
     cfg = build_config(preset, overrides, epochs, max_steps, batch_size, opened.name, opened.num_rows)
@@ -136,7 +124,7 @@ def export_command(
                                "in .safetensors writes the older file pair instead"),
 ) -> None:
     """Write the teacher backbone as a timm model folder (and its heads beside it)."""
-    from slotmim.checkpoint import export_teacher
+    from slotmim.checkpoint import export_teacher  # start-up time: torch and timm load only for an export
 
     backbone, heads = export_teacher(checkpoint, out)
     print(f"{PROG}: wrote {backbone}" + (f" and {heads}" if heads else ""))
@@ -149,26 +137,8 @@ def presets_command() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    setup_logging()  # library warnings (e.g. a resume with another world size) go to stderr through rich
-    command = typer.main.get_command(app)
-    try:
-        result = command.main(args=argv, prog_name=PROG, standalone_mode=False)
-        return result if isinstance(result, int) else 0
-    except UserError as exc:  # SlotMIMError and the shared layer's (catalog, config) errors
-        message = str(exc).strip()
-        if "Original Traceback" in message:  # raised in a DataLoader worker: keep the original message
-            message = message.splitlines()[-1].split(": ", 1)[-1]
-        print(f"{PROG}: error: {message}", file=sys.stderr)
-        return 2
-    except (typer.Exit, ClickExit) as exc:
-        return exc.exit_code
-    except ClickException as exc:  # usage errors: unknown option, missing value, ...
-        print(f"{PROG}: error: {exc.format_message()}", file=sys.stderr)
-        return exc.exit_code
-    except (KeyboardInterrupt, typer.Abort, ClickAbort):
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    """`slotmim-train`'s entry point: the exit status (2 and one `slotmim-train: error: ...` line for bad input)."""
+    return app.run(argv, prog_name=PROG)
 
 
 if __name__ == "__main__":

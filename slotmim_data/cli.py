@@ -12,6 +12,11 @@ try:  # recent typer carries its own copy of click
     from typer._click.exceptions import ClickException
 except ImportError:  # older typer runs on click itself
     from click.exceptions import ClickException
+try:
+    from click.exceptions import Abort as ClickAbort
+    from click.exceptions import Exit as ClickExit
+except ImportError:
+    ClickAbort = ClickExit = typer.Exit  # type: ignore[assignment,misc]
 try:  # click >= 8.2: a group called without arguments raises this to print its help
     from typer._click.exceptions import NoArgsIsHelpError
 except ImportError:
@@ -110,3 +115,30 @@ class App(typer.Typer):
         except UserError as exc:
             print_error(str(exc))
             sys.exit(2)
+
+    def run(self, argv: list[str] | None = None, prog_name: str | None = None) -> int:
+        """Run the command on ``argv`` (default: ``sys.argv[1:]``) and return its exit status instead of leaving
+        through ``sys.exit``, for a ``main(argv) -> int`` (slotmim-train's): a :class:`UserError` or a usage error
+        is one plain ``PROG: error: MESSAGE`` line on stderr (status 2, a usage error its own), an interrupt
+        ``PROG: interrupted`` (status 130)."""
+        setup_logging()
+        argv = list(sys.argv[1:] if argv is None else argv)
+        prog = prog_name or self.info.name or "command"
+        command = typer.main.get_command(self)
+        try:
+            result = command.main(args=argv, prog_name=prog, standalone_mode=False)
+            return result if isinstance(result, int) else 0
+        except UserError as exc:
+            message = str(exc).strip()
+            if "Original Traceback" in message:  # raised in a DataLoader worker: keep the original message
+                message = one_line(message)
+            print(f"{prog}: error: {message}", file=sys.stderr)
+            return 2
+        except (typer.Exit, ClickExit) as exc:
+            return exc.exit_code
+        except ClickException as exc:  # usage errors: unknown option, missing value, ...
+            print(f"{prog}: error: {exc.format_message()}", file=sys.stderr)
+            return exc.exit_code
+        except (KeyboardInterrupt, typer.Abort, ClickAbort):
+            print(f"{prog}: interrupted", file=sys.stderr)
+            return 130
