@@ -6,7 +6,7 @@ projector ``projector_k`` and prototypes ``grouping_k``), a ``slotmim-train`` ch
 SlotMIM with its heads), an export (folder or ``.safetensors`` pair: rewritten as a folder), and DINO, iBOT, MAE,
 DINOv2 or plain timm state dicts (teacher or encoder backbone; their projection heads are not prototypes and no
 evaluation reads them, so they are dropped and named). The export is a timm model folder (``config.json``,
-``model.safetensors``, ``model.heads.safetensors`` where there are prototypes; :func:`slotmim.checkpoint.write_export`)
+``model.safetensors``, ``model.heads.safetensors`` where there are prototypes; :func:`slotmim.export.write_export`)
 whose metadata records the method, step and source format the file itself states, never one guessed from its name.
 What cannot be converted (no ViT backbone, a layout none of the readers knows) is refused with one line that names
 the key prefixes found and the layouts known.
@@ -29,10 +29,10 @@ from evals.encoders import (
     unwrap_state_dict,
 )
 from evals.errors import EvalInputError
-from slotmim.checkpoint import (
-    CHECKPOINT_FORMAT,
+from slotmim.checkpoint import CHECKPOINT_FORMAT
+from slotmim.errors import SlotMIMError
+from slotmim.export import (
     EXPORT_FORMAT,
-    REFERENCE_FORMAT,
     create_timm_backbone,
     export_build_args,
     export_metadata,
@@ -40,14 +40,11 @@ from slotmim.checkpoint import (
     export_weights_file,
     heads_metadata,
     heads_path,
-    infer_vit,
     is_export_folder,
-    is_reference_checkpoint,
-    key_prefixes,
-    reference_teacher,
     write_export,
 )
-from slotmim.errors import SlotMIMError
+from slotmim.reference import REFERENCE_FORMAT, infer_vit, is_reference_checkpoint, reference_teacher
+from slotmim.safeload import key_prefixes
 
 FORMAT_NAMES = {REFERENCE_FORMAT: "CVMI-Lab SlotMIM", CHECKPOINT_FORMAT: "slotmim-train checkpoint",
                 EXPORT_FORMAT: "slotmim export", "dino": "DINO", "ibot": "iBOT", "mae": "MAE",

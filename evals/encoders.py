@@ -10,7 +10,7 @@ Spec grammar (``slotmim-eval encoders`` prints this list)::
     timm:<arch>@<weights file>       local weights in timm form (.safetensors, .pth, .pt, .bin):
                                      DINO, iBOT, MAE, DINOv2, our exported teacher backbone, ...
     slotmim:<run dir | .pt | ckpt_epoch_*.pth | export folder | .safetensors>
-                                     our SlotMIM teacher via ``slotmim.checkpoint.load_teacher``: a run folder
+                                     our SlotMIM teacher via ``slotmim.teacher.load_teacher``: a run folder
                                      (its checkpoints/last.pt), a training checkpoint, a CVMI-Lab SlotMIM
                                      checkpoint (encoder_k + projector_k + grouping_k), or an export folder /
                                      ``slotmim-train export`` file with its ``.heads.safetensors`` beside it
@@ -67,25 +67,19 @@ from safetensors import safe_open
 from safetensors.torch import load_file
 
 from evals.errors import EvalInputError
-from slotmim.checkpoint import (
-    CHECKPOINT_FORMAT,
+from slotmim.checkpoint import CHECKPOINT_FORMAT, load_backbone
+from slotmim.errors import SlotMIMError
+from slotmim.export import (
     EXPORT_FORMAT,
-    KNOWN_LAYOUTS,
-    REFERENCE_FORMAT,
-    SAFE_PICKLE_GLOBALS,
-    NoPrototypesError,
     export_build_args,
     export_int,
     export_weights_file,
     heads_path,
     is_export_folder,
-    is_reference_checkpoint,
-    key_prefixes,
-    load_backbone,
-    load_teacher,
-    load_weights_only,
 )
-from slotmim.errors import SlotMIMError
+from slotmim.reference import REFERENCE_FORMAT, is_reference_checkpoint
+from slotmim.safeload import SAFE_PICKLE_GLOBALS, key_prefixes, load_weights_only
+from slotmim.teacher import KNOWN_LAYOUTS, NoPrototypesError, load_teacher
 from slotmim_data.errors import path_kind, require_file
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

@@ -124,7 +124,7 @@ def export_command(
                                "in .safetensors writes the older file pair instead"),
 ) -> None:
     """Write the teacher backbone as a timm model folder (and its heads beside it)."""
-    from slotmim.checkpoint import export_teacher  # start-up time: torch and timm load only for an export
+    from slotmim.export import export_teacher  # start-up time: torch and timm load only for an export
 
     backbone, heads = export_teacher(checkpoint, out)
     print(f"{PROG}: wrote {backbone}" + (f" and {heads}" if heads else ""))

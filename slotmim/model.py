@@ -4,7 +4,7 @@
   and (when the slot loss is on) the predictor h applied to the student's slots. Initialised as the
   reference code does: MAE's xavier linears, a 2-D sin-cos `pos_embed` (then learnt), a zero mask token.
 - `SlotMIMTeacher`: the EMA copy of backbone, projector and prototypes; no masking, no drop-path.
-  It is also what evaluation loads (`slotmim.checkpoint.load_teacher`).
+  It is also what evaluation loads (`slotmim.teacher.load_teacher`).
 - `SlotMIM`: holds both plus the centering state and computes the symmetrised loss of a batch.
 """
 

@@ -31,8 +31,8 @@ from evals.manipulation.train import ManipulationConfig, evaluate_manipulation
 from evals.objectness import evaluate_objectness, kbar_over_catalog, objectness_records
 from evals.results import make_record, write_result
 from evals.voc import VOCSegmentation
-from slotmim.checkpoint import export_teacher
 from slotmim.config import load_preset, parse_override
+from slotmim.export import export_teacher
 from slotmim.train import train
 from slotmim_data.cli import one_line
 from slotmim_data.errors import UserError

@@ -20,22 +20,13 @@ from safetensors.torch import load_file, save_file
 
 from evals.encoders import Encoder, load_encoder, load_timm_weights, read_state_dict, torch_threads, unwrap_state_dict
 from evals.errors import EvalInputError
-from slotmim.checkpoint import (
-    CHECKPOINT_FORMAT,
-    NoPrototypesError,
-    UnsafePickleError,
-    create_timm_backbone,
-    export_teacher,
-    heads_path,
-    load_teacher,
-    load_weights_only,
-    read_checkpoint,
-    rng_state,
-    set_rng_state,
-)
+from slotmim.checkpoint import CHECKPOINT_FORMAT, read_checkpoint, rng_state, set_rng_state
 from slotmim.config import load_preset
 from slotmim.errors import SlotMIMError
+from slotmim.export import create_timm_backbone, export_teacher, heads_path
 from slotmim.methods import build_method
+from slotmim.safeload import UnsafePickleError, load_weights_only
+from slotmim.teacher import NoPrototypesError, load_teacher
 
 SIZE = 32
 

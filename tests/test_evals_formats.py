@@ -25,7 +25,7 @@ from evals.encoders import load_encoder
 from evals.errors import EvalInputError
 from evals.report import build_report
 from evals.results import make_record, write_result
-from slotmim.checkpoint import load_teacher
+from slotmim.teacher import load_teacher
 from viewer import results as results_page
 
 torch.set_num_threads(2)

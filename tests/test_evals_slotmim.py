@@ -52,7 +52,7 @@ def run_dir(data):
 
 
 def test_checkpoint_export_and_backbone_only(run_dir, tmp_path):
-    from slotmim.checkpoint import export_teacher  # what `slotmim-train export` runs
+    from slotmim.export import export_teacher  # what `slotmim-train export` runs
 
     native = load_encoder(f"slotmim:{run_dir}", img_size=SIZE)
     assert native.has_prototypes and native.num_prototypes == 64 and "trained_img_size" not in native.info

@@ -436,8 +436,9 @@ def test_files_that_are_not_files_are_named_as_what_they_are(tiny_catalog, tmp_p
     reported as "does not exist" (or a read would block or never end); a --catalog whose build.json is a list
     was a traceback."""
     from evals.encoders import load_encoder
-    from slotmim.checkpoint import create_timm_backbone, read_checkpoint
+    from slotmim.checkpoint import read_checkpoint
     from slotmim.cli import main
+    from slotmim.export import create_timm_backbone
     from slotmim_data.errors import UserError
 
     os.mkfifo(tmp_path / "fifo.pt")

@@ -12,9 +12,10 @@ import timm
 import torch
 from test_slotmim_fixtures import BIN, SUBPROCESS_ENV, TINY
 
-from slotmim.checkpoint import create_timm_backbone, export_teacher, load_teacher
 from slotmim.cli import main
 from slotmim.errors import SlotMIMError
+from slotmim.export import create_timm_backbone, export_teacher
+from slotmim.teacher import load_teacher
 
 torch.set_num_threads(1)
 
