@@ -37,6 +37,8 @@ from evals.cli_common import load_encoder as _load
 from evals.errors import EvalInputError
 from evals.manipulation.cli import app as manipulation_app
 from evals.manipulation.cli import robot_objectness_command
+from evals.report import build_report
+from evals.results import make_record, write_result
 from slotmim_data.cli import App
 
 app = App(
@@ -49,7 +51,7 @@ app = App(
 @app.command("encoders")
 def encoders_command() -> None:
     """List the encoder kinds the registry resolves, with examples."""
-    from evals.encoders import list_encoder_kinds
+    from evals.encoders import list_encoder_kinds  # start-up time: loads torch (slotmim-eval --help stays fast)
 
     for kind, description in list_encoder_kinds().items():
         typer.echo(f"{kind:<8} {description}")
@@ -83,9 +85,11 @@ def objectness_command(
     threads: ThreadsOpt = None,
 ) -> None:
     """Jaccard index of attention heads / prototype maps on Pascal VOC 2012 (void-correct and void-buggy)."""
-    from evals.objectness import evaluate_objectness, objectness_records
-    from evals.results import write_result
-    from evals.voc import VOCSegmentation
+    from evals.objectness import (  # start-up time: loads torch (slotmim-eval --help stays fast)
+        evaluate_objectness,
+        objectness_records,
+    )
+    from evals.voc import VOCSegmentation  # start-up time: loads torch (slotmim-eval --help stays fast)
 
     dataset = VOCSegmentation(voc_root or default_data_root(), split=split, size=img_size, limit=limit)
     enc = _load(encoder, img_size, device, threads)
@@ -131,9 +135,8 @@ def kbar_command(
 ) -> None:
     """Eval-time K̄: active prototypes per image of a frozen SlotMIM encoder over any catalog. (The paper's
     Tables 3/5 K̄ is training-time: the running mean slotmim-train logs over training crops.)"""
-    from evals.catalogs import read_catalog
-    from evals.objectness import kbar_over_catalog
-    from evals.results import make_record, write_result
+    from evals.catalogs import read_catalog  # start-up time: loads torch (slotmim-eval --help stays fast)
+    from evals.objectness import kbar_over_catalog  # start-up time: loads torch (slotmim-eval --help stays fast)
 
     rows = read_catalog(catalog, where=where, limit=limit)
     enc = _load(encoder, img_size, device, threads)
@@ -177,9 +180,8 @@ def knn_command(
     threads: ThreadsOpt = None,
 ) -> None:
     """Weighted k-NN (DINO voting) of frozen features with labelled train/test catalogs."""
-    from evals.catalogs import read_catalog
-    from evals.knn import evaluate_knn
-    from evals.results import make_record, write_result
+    from evals.catalogs import read_catalog  # start-up time: loads torch (slotmim-eval --help stays fast)
+    from evals.knn import evaluate_knn  # start-up time: loads torch (slotmim-eval --help stays fast)
 
     train_rows = read_catalog(train, require_labels=True, where=train_where, limit=limit_train)
     test_rows = read_catalog(test, require_labels=True, where=test_where, limit=limit_test)
@@ -211,12 +213,15 @@ def _picture_images(voc_root: Optional[Path], catalog: Optional[Path], where: Op
     import torch
 
     if catalog is not None:
-        from evals.catalogs import CatalogImages, read_catalog
+        from evals.catalogs import (  # start-up time: loads torch (slotmim-eval --help stays fast)
+            CatalogImages,
+            read_catalog,
+        )
 
         ds = CatalogImages(read_catalog(catalog, where=where, limit=num_images), img_size)
         images = torch.stack([ds[i][1] for i in range(len(ds))])
         return images, None, list(ds.rows.ids)
-    from evals.voc import VOCSegmentation
+    from evals.voc import VOCSegmentation  # start-up time: loads torch (slotmim-eval --help stays fast)
 
     ds = VOCSegmentation(voc_root or default_data_root(), split=split, size=img_size, limit=num_images)
     items = [ds[i] for i in range(len(ds))]
@@ -242,7 +247,7 @@ def maps_command(
     threads: ThreadsOpt = None,
 ) -> None:
     """PNG grid of attention / prototype maps over images (the paper's Fig. 1d and 4a)."""
-    from evals.pictures import map_grid
+    from evals.pictures import map_grid  # start-up time: loads torch (slotmim-eval --help stays fast)
 
     images, masks, ids = _picture_images(voc_root, catalog, where, split, num_images, img_size)
     enc = _load(encoder, img_size, device, threads)
@@ -270,7 +275,7 @@ def segments_command(
     threads: ThreadsOpt = None,
 ) -> None:
     """Top segments retrieved per prototype (the paper's Fig. 4b)."""
-    from evals.pictures import prototype_segments
+    from evals.pictures import prototype_segments  # start-up time: loads torch (slotmim-eval --help stays fast)
 
     images, _, ids = _picture_images(voc_root, catalog, where, split, num_images, img_size)
     enc = _load(encoder, img_size, device, threads)
@@ -298,7 +303,7 @@ def convert_command(
     pretrain_dataset: PretrainDatasetOpt = None,
 ) -> None:
     """Convert a released or trained checkpoint into this project's export, prototypes included where it has them."""
-    from evals.convert import convert
+    from evals.convert import convert  # start-up time: loads torch (slotmim-eval --help stays fast)
 
     summary = convert(src, out, arch=arch, method=method, pretrain_dataset=pretrain_dataset)
     carried = "backbone" + (f" + projector + {summary['num_prototypes']} prototypes" if summary["heads"] else
@@ -322,7 +327,6 @@ def report_command(
         "success_rate", help="manipulation metric on the y axis (the best evaluation of each run, or the last)"),
 ) -> None:
     """Collect result JSONs into per-dataset tables (Markdown + CSV) and the objectness-vs-success scatter."""
-    from evals.report import build_report
 
     summary = build_report(results or [Path("runs")], out, objectness_metric=objectness_metric,
                            success_metric=success_metric)

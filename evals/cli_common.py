@@ -8,20 +8,27 @@ flags and help text.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 import re
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from evals.errors import EvalInputError
+from evals.results import infer_method
+from slotmim_data.catalogs import data_root
+from slotmim_data.cli import one_line
 from slotmim_data.errors import UserError
-from slotmim_data.log import ProgressLines
+from slotmim_data.log import ProgressLines, setup_logging
+from slotmim_data.tomlcfg import Range, field_range, ranged
 
 console = Console(stderr=True)
 
@@ -48,8 +55,6 @@ FractionOpt = Annotated[Optional[float], typer.Option(
 
 
 def default_data_root() -> Path:
-    from slotmim_data.catalogs import data_root
-
     return data_root()
 
 
@@ -58,44 +63,71 @@ def default_results_dir() -> Path:
 
 
 def fail(message: str, code: int = 2) -> None:
-    from rich.markup import escape
-
-    from slotmim_data.cli import one_line
-
     console.print(f"[bold red]error:[/] {escape(one_line(message))}", highlight=False, soft_wrap=True, markup=True)
     raise typer.Exit(code)
 
 
-# Options every command checks by the same rule before it runs (by parameter name; absent or None is fine).
-POSITIVE_INTS = {"img_size", "batch_size", "limit", "limit_train", "limit_test", "num_images", "columns", "top", "k",
-                 "num_prototypes", "threads", "steps", "eval_every", "eval_episodes", "demos_per_task", "every"}
-NON_NEGATIVE_INTS = {"workers", "envs_per_worker"}
-POSITIVE_FLOATS = {"temperature", "lr"}
-NON_NEGATIVE_FLOATS = {"score_threshold"}
-FRACTIONS = {"fraction"}  # mass kept per map: (0, 1]
+# The ranges of the numeric options the commands share, by kind (the message wording goes with the kind).
+POSITIVE_INT = Range(1, None)
+NON_NEGATIVE_INT = Range(0, None)
+POSITIVE_FLOAT = Range(0, None, low_open=True)
+NON_NEGATIVE_FLOAT = Range(0, None)
+FRACTION = Range(0, 1, low_open=True)  # mass kept per map: (0, 1]
+
+
+@dataclass
+class CommandOptions:
+    """The numeric options of the ``slotmim-eval`` commands (and ``slotmim-eval manipulation``), each with its
+    range next to it (:func:`slotmim_data.tomlcfg.ranged`). A command's options of these names are checked
+    before it runs (:func:`check_values`); absent or None is fine."""
+
+    img_size: Optional[int] = ranged(None, POSITIVE_INT)
+    batch_size: Optional[int] = ranged(None, POSITIVE_INT)
+    limit: Optional[int] = ranged(None, POSITIVE_INT)
+    limit_train: Optional[int] = ranged(None, POSITIVE_INT)
+    limit_test: Optional[int] = ranged(None, POSITIVE_INT)
+    num_images: Optional[int] = ranged(None, POSITIVE_INT)
+    columns: Optional[int] = ranged(None, POSITIVE_INT)
+    top: Optional[int] = ranged(None, POSITIVE_INT)
+    k: Optional[int] = ranged(None, POSITIVE_INT)
+    num_prototypes: Optional[int] = ranged(None, POSITIVE_INT)
+    threads: Optional[int] = ranged(None, POSITIVE_INT)
+    steps: Optional[int] = ranged(None, POSITIVE_INT)
+    eval_every: Optional[int] = ranged(None, POSITIVE_INT)
+    eval_episodes: Optional[int] = ranged(None, POSITIVE_INT)
+    demos_per_task: Optional[int] = ranged(None, POSITIVE_INT)
+    every: Optional[int] = ranged(None, POSITIVE_INT)
+    workers: Optional[int] = ranged(None, NON_NEGATIVE_INT)
+    envs_per_worker: Optional[int] = ranged(None, NON_NEGATIVE_INT)
+    temperature: Optional[float] = ranged(None, POSITIVE_FLOAT)
+    lr: Optional[float] = ranged(None, POSITIVE_FLOAT)
+    score_threshold: Optional[float] = ranged(None, NON_NEGATIVE_FLOAT)
+    fraction: Optional[float] = ranged(None, FRACTION)
+
+
+_OPTION_TYPES = {f.name: str(f.type) for f in dataclasses.fields(CommandOptions)}
+
+
+def _out_of_range(flag: str, rule: Range, integer: bool, value) -> str:
+    if rule == FRACTION:
+        return f"{flag} is the share of attention/assignment mass kept per map: a number in (0, 1], got {value}"
+    if integer:
+        return f"{flag} must be {'a positive integer' if rule.low == 1 else '0 or more'}, got {value}"
+    return f"{flag} must be a finite number {'above 0' if rule.low_open else 'of 0 or more'}, got {value}"
 
 
 def check_values(values: dict) -> None:
-    """One-line :class:`EvalInputError` for a count below its minimum or a float outside its range (NaN too),
-    before a command loads anything or writes a result."""
-    import math
-
-    for name, value in values.items():
-        if value is None or isinstance(value, bool):
+    """One-line :class:`EvalInputError` for a command option outside its :class:`CommandOptions` range (a count
+    below its minimum, a float outside its range, NaN too), before a command loads anything or writes a result."""
+    for name, value in values.items():  # in the command's own order: its first bad option is named
+        if name not in _OPTION_TYPES or value is None or isinstance(value, bool):
             continue
-        flag = "--" + name.replace("_", "-")
-        if name in POSITIVE_INTS and value < 1:
-            hint = "; leave it out to use every image" if name.startswith("limit") else ""
-            raise EvalInputError(f"{flag} must be a positive integer, got {value}{hint}")
-        if name in NON_NEGATIVE_INTS and value < 0:
-            raise EvalInputError(f"{flag} must be 0 or more, got {value}")
-        if name in POSITIVE_FLOATS and not (math.isfinite(value) and value > 0):
-            raise EvalInputError(f"{flag} must be a finite number above 0, got {value}")
-        if name in NON_NEGATIVE_FLOATS and not (math.isfinite(value) and value >= 0):
-            raise EvalInputError(f"{flag} must be a finite number of 0 or more, got {value}")
-        if name in FRACTIONS and not (math.isfinite(value) and 0 < value <= 1):
-            raise EvalInputError(f"{flag} is the share of attention/assignment mass kept per map: a number in (0, 1], "
-                                 f"got {value}")
+        rule = field_range(CommandOptions, name)
+        if not rule.contains(value):
+            message = _out_of_range("--" + name.replace("_", "-"), rule, "int" in _OPTION_TYPES[name], value)
+            if name.startswith("limit"):
+                message += "; leave it out to use every image"
+            raise EvalInputError(message)
 
 
 def friendly(fn: Callable) -> Callable:
@@ -105,8 +137,6 @@ def friendly(fn: Callable) -> Callable:
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from slotmim_data.log import setup_logging
-
         setup_logging()
         try:
             check_values(kwargs)
@@ -182,7 +212,7 @@ class Progress:
 def load_encoder(encoder: str, img_size: int, device: str, threads: Optional[int]):
     import torch
 
-    from evals.encoders import load_encoder as load
+    from evals.encoders import load_encoder as load  # start-up time: loads torch and timm
 
     if threads:
         torch.set_num_threads(threads)
@@ -191,8 +221,6 @@ def load_encoder(encoder: str, img_size: int, device: str, threads: Optional[int
 
 def labels(enc, method: Optional[str], pretrain_dataset: Optional[str]) -> tuple[str, str]:
     """(method, pre-training dataset) labels of an encoder's results."""
-    from evals.results import infer_method
-
     # A random init was trained on nothing; a checkpoint records its catalog's recipe (slotmim-train). A method
     # or dataset the file does not state is "unknown" (the report keeps each such encoder in its own row).
     default = "none" if enc.info.get("init") == "random" else "unknown"

@@ -22,13 +22,13 @@ import timm
 from safetensors.torch import load_file
 from timm.models.vision_transformer import VisionTransformer
 
-from evals.encoders import (
+from evals.errors import EvalInputError
+from evals.weights import (
     identify_source,
     load_timm_weights,
     load_weights_object,
     unwrap_state_dict,
 )
-from evals.errors import EvalInputError
 from slotmim.checkpoint import CHECKPOINT_FORMAT
 from slotmim.errors import SlotMIMError
 from slotmim.export import (
@@ -56,11 +56,7 @@ def convert(src: Path | str, out: Path | str, *, arch: Optional[str] = None, met
     """Convert ``src`` to an export at ``out``; returns {"format", "method", "step", "backbone", "heads",
     "num_prototypes", "dropped"}. ``method``/``pretrain_dataset`` label a file that does not say (an explicit
     value that contradicts what the file says is refused)."""
-    src, out = Path(src), Path(out)
-    try:
-        return _convert(src, out, arch, method, pretrain_dataset)
-    except SlotMIMError as exc:
-        raise EvalInputError(str(exc)) from None
+    return _convert(Path(src), Path(out), arch, method, pretrain_dataset)
 
 
 def _labels(stated: dict, method: Optional[str], pretrain_dataset: Optional[str], src: Path) -> dict[str, str]:

@@ -18,13 +18,16 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from evals.encoders import Encoder, load_encoder, load_timm_weights, read_state_dict, torch_threads, unwrap_state_dict
+from evals.encoder import Encoder, torch_threads
+from evals.encoders import load_encoder
 from evals.errors import EvalInputError
+from evals.weights import load_timm_weights, read_state_dict, unwrap_state_dict
 from slotmim.checkpoint import CHECKPOINT_FORMAT, read_checkpoint, rng_state, set_rng_state
 from slotmim.config import load_preset
 from slotmim.errors import SlotMIMError
 from slotmim.export import create_timm_backbone, export_teacher, heads_path
 from slotmim.methods import build_method
+from slotmim_data.errors import UserError
 from slotmim.safeload import UnsafePickleError, load_weights_only
 from slotmim.teacher import NoPrototypesError, load_teacher
 
@@ -245,7 +248,7 @@ def test_export_without_heads_and_with_bad_metadata(files, tmp_path, images):
     assert _message(EvalInputError, load_encoder, f"slotmim:{plain}") == (
         f"{plain} carries no 'timm_model' metadata (not a slotmim-train export); load it as timm:<arch>@{plain}")
     save_file(backbone, str(plain), metadata={"timm_model": "vit_tiny_patch16_224", "timm_kwargs": "[8]"})
-    assert _message(EvalInputError, load_encoder, f"slotmim:{plain}") == (
+    assert _message(UserError, load_encoder, f"slotmim:{plain}") == (  # slotmim's own error, passed through
         f"{plain}: its timm_kwargs metadata is not a JSON object; export it again")
 
 

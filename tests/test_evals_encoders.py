@@ -6,8 +6,9 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from evals.encoders import list_encoder_kinds, load_encoder, unwrap_state_dict
+from evals.encoders import list_encoder_kinds, load_encoder
 from evals.errors import EvalInputError
+from evals.weights import unwrap_state_dict
 
 torch.set_num_threads(2)
 ARCH = "vit_tiny_patch16_224"

@@ -17,7 +17,7 @@ ENCODER = "timm:vit_tiny_patch16_224"
 @pytest.fixture(autouse=True)
 def one_torch_thread():
     """Tiny models on a shared 2-core box: one thread is many times faster than two spinning ones."""
-    from evals.encoders import torch_threads
+    from evals.encoder import torch_threads
 
     with torch_threads(1):
         yield

@@ -114,7 +114,7 @@ def test_bc_evaluation_and_robot_objectness_on_kitchen(catalog_dir, tmp_path):
     from typer.testing import CliRunner
 
     from evals.cli import app
-    from evals.encoders import torch_threads
+    from evals.encoder import torch_threads
     from evals.results import read_records
 
     out, encoder = tmp_path / "runs", "timm:vit_tiny_patch16_224"

@@ -26,7 +26,7 @@ from evals.manipulation.train import ManipulationConfig, evaluation_points, roll
 
 @pytest.fixture(autouse=True)
 def one_torch_thread():
-    from evals.encoders import torch_threads
+    from evals.encoder import torch_threads
 
     with torch_threads(1):
         yield

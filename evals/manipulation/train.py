@@ -28,7 +28,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from evals.encoders import Encoder, torch_threads
+from evals.encoder import Encoder, torch_threads
 from evals.manipulation.demos import DemoSet
 from evals.manipulation.features import demo_tokens, encode_frames
 from evals.manipulation.policy import MLPS, POOL_HEADS, AttentivePolicy, default_num_heads
