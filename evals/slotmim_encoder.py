@@ -10,7 +10,6 @@ import timm
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from safetensors import safe_open
 
 from evals.encoder import Encoder
 from evals.errors import EvalInputError
@@ -25,7 +24,7 @@ from evals.weights import (
 )
 from slotmim.checkpoint import CHECKPOINT_FORMAT, load_backbone
 from slotmim.errors import SlotMIMError
-from slotmim.export import export_build_args, export_weights_file, heads_path, is_export_folder
+from slotmim.export import export_build_args, export_weights_file, heads_path, is_export_folder, safetensors_metadata
 from slotmim.teacher import NoPrototypesError, load_teacher
 from slotmim_data.errors import path_kind
 
@@ -145,11 +144,9 @@ def _load_method_checkpoint(spec: str, path: Path, *, img_size: int) -> Encoder:
 
 
 def _load_slotmim_export(spec: str, path: Path, *, img_size: int) -> Encoder:
-    try:
-        with safe_open(str(path), framework="pt") as handle:
-            metadata = handle.metadata() or {}
-    except Exception as exc:  # not safetensors, a truncated header, ...
-        raise EvalInputError(f"weights file {path} is not a readable safetensors file ({exc})") from None
+    """An export's backbone without its heads file, built at ``img_size`` from the export's own metadata
+    (:func:`slotmim.export.safetensors_metadata`, :func:`slotmim.export.export_build_args`)."""
+    metadata = safetensors_metadata(path, "weights file")
     if not metadata.get("timm_model"):
         raise EvalInputError(f"{path} carries no 'timm_model' metadata (not a slotmim-train export); "
                              f"load it as timm:<arch>@{path}")

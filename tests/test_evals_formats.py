@@ -22,10 +22,10 @@ from evals.cli import app
 from evals.cli_common import labels
 from evals.convert import convert
 from evals.encoders import load_encoder
-from evals.errors import EvalInputError
 from evals.report import build_report
 from evals.results import make_record, write_result
 from slotmim.teacher import load_teacher
+from slotmim_data.errors import UserError
 from viewer import results as results_page
 
 torch.set_num_threads(2)
@@ -34,7 +34,7 @@ TINY = "vit_tiny_patch16_224"
 
 
 def _one_line(fn, *args, **kwargs) -> str:
-    with pytest.raises(EvalInputError) as info:
+    with pytest.raises(UserError) as info:  # EvalInputError, or slotmim's own error passed through
         fn(*args, **kwargs)
     assert "\n" not in str(info.value)
     return str(info.value)
