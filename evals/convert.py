@@ -6,7 +6,7 @@ projector ``projector_k`` and prototypes ``grouping_k``), a ``slotmim-train`` ch
 SlotMIM with its heads), an export (folder or ``.safetensors`` pair: rewritten as a folder), and DINO, iBOT, MAE,
 DINOv2 or plain timm state dicts (teacher or encoder backbone; their projection heads are not prototypes and no
 evaluation reads them, so they are dropped and named). The export is a timm model folder (``config.json``,
-``model.safetensors``, ``model.heads.safetensors`` where there are prototypes; :func:`slotmim.checkpoint.write_export`)
+``model.safetensors``, ``model.heads.safetensors`` where there are prototypes; :func:`slotmim.export.write_export`)
 whose metadata records the method, step and source format the file itself states, never one guessed from its name.
 What cannot be converted (no ViT backbone, a layout none of the readers knows) is refused with one line that names
 the key prefixes found and the layouts known.
@@ -22,17 +22,17 @@ import timm
 from safetensors.torch import load_file
 from timm.models.vision_transformer import VisionTransformer
 
-from evals.encoders import (
+from evals.errors import EvalInputError
+from evals.weights import (
     identify_source,
     load_timm_weights,
     load_weights_object,
     unwrap_state_dict,
 )
-from evals.errors import EvalInputError
-from slotmim.checkpoint import (
-    CHECKPOINT_FORMAT,
+from slotmim.checkpoint import CHECKPOINT_FORMAT
+from slotmim.errors import SlotMIMError
+from slotmim.export import (
     EXPORT_FORMAT,
-    REFERENCE_FORMAT,
     create_timm_backbone,
     export_build_args,
     export_metadata,
@@ -40,14 +40,11 @@ from slotmim.checkpoint import (
     export_weights_file,
     heads_metadata,
     heads_path,
-    infer_vit,
     is_export_folder,
-    is_reference_checkpoint,
-    key_prefixes,
-    reference_teacher,
     write_export,
 )
-from slotmim.errors import SlotMIMError
+from slotmim.reference import REFERENCE_FORMAT, infer_vit, is_reference_checkpoint, reference_teacher
+from slotmim.safeload import key_prefixes
 
 FORMAT_NAMES = {REFERENCE_FORMAT: "CVMI-Lab SlotMIM", CHECKPOINT_FORMAT: "slotmim-train checkpoint",
                 EXPORT_FORMAT: "slotmim export", "dino": "DINO", "ibot": "iBOT", "mae": "MAE",
@@ -59,11 +56,7 @@ def convert(src: Path | str, out: Path | str, *, arch: Optional[str] = None, met
     """Convert ``src`` to an export at ``out``; returns {"format", "method", "step", "backbone", "heads",
     "num_prototypes", "dropped"}. ``method``/``pretrain_dataset`` label a file that does not say (an explicit
     value that contradicts what the file says is refused)."""
-    src, out = Path(src), Path(out)
-    try:
-        return _convert(src, out, arch, method, pretrain_dataset)
-    except SlotMIMError as exc:
-        raise EvalInputError(str(exc)) from None
+    return _convert(Path(src), Path(out), arch, method, pretrain_dataset)
 
 
 def _labels(stated: dict, method: Optional[str], pretrain_dataset: Optional[str], src: Path) -> dict[str, str]:

@@ -29,8 +29,8 @@ from PIL import Image
 
 from slotmim import photometric
 from slotmim.config import Config
-from slotmim.data import TwoViewStream
 from slotmim.layers import normalisation
+from slotmim.loader import TwoViewStream
 from slotmim.masking import BlockMasking
 from slotmim.method_config import IBOTConfig, MultiCropConfig, model_patch_size
 from slotmim.views import random_resized_crop, to_uint8_tensor
@@ -113,7 +113,7 @@ def patch_grid(cfg: Config) -> int:
 
 
 class MultiCropStream(TwoViewStream):
-    """The catalog stream of `slotmim.data` (shards, roles, shuffle, exact resume) with multi-crop samples."""
+    """The catalog stream of `slotmim.loader` (shards, roles, shuffle, exact resume) with multi-crop samples."""
 
     masked = False  # set by the method: iBOT draws masks for its global crops
 

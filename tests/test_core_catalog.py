@@ -18,8 +18,8 @@ from builders.query import built_catalogs
 from builders.verify import verify
 from evals.catalogs import CatalogImages, read_catalog
 from evals.manipulation.demos import read_demos
-from slotmim.data import open_catalog
 from slotmim.errors import SlotMIMError
+from slotmim.loader import open_catalog
 from slotmim_data.catalogs import (
     BUILD_FORMAT,
     BadCatalog,

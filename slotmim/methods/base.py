@@ -26,7 +26,7 @@ class Method(nn.Module):
     """
 
     name: ClassVar[str] = ""
-    stream: ClassVar[type]  # a slotmim.data.TwoViewStream subclass
+    stream: ClassVar[type]  # a slotmim.loader.TwoViewStream subclass
     # scalar tensors of `compute_losses` logged (averaged over ranks at log steps); a missing one logs 0
     metrics: ClassVar[tuple[str, ...]] = ()
     kbar_metric: ClassVar[str | None] = None  # a metric whose running epoch mean is logged as K-bar

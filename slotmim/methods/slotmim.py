@@ -4,12 +4,12 @@
   and (when the slot loss is on) the predictor h applied to the student's slots. Initialised as the
   reference code does: MAE's xavier linears, a 2-D sin-cos `pos_embed` (then learnt), a zero mask token.
 - `SlotMIMTeacher`: the EMA copy of backbone, projector and prototypes; no masking, no drop-path.
-  It is also what evaluation loads (`slotmim.checkpoint.load_teacher`).
+  It is also what evaluation loads (`slotmim.teacher.load_teacher`).
 - `SlotMIM`: holds both plus the centering state (state dict student.*, teacher.*, center) and the
   fixed-capacity slot lists' state (`train_state`: slot_capacity, slot_keys_max, slot_overflow_steps),
   which the loop handles through the `Method` hooks only.
 The losses are in `loss_slotmim.py`, the cross-view alignment in `alignment.py`; the two-view loader
-stream is `slotmim.data.TwoViewStream` (views: `slotmim.views`).
+stream is `slotmim.loader.TwoViewStream` (views: `slotmim.views`).
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ import torch.nn.functional as F
 
 from slotmim import distributed, photometric
 from slotmim.config import Config
-from slotmim.data import TwoViewStream
 from slotmim.layers import (
     QueuedCenter,
     create_vit,
@@ -37,6 +36,7 @@ from slotmim.layers import (
     normalisation,
     vit_tokens,
 )
+from slotmim.loader import TwoViewStream
 from slotmim.methods.alignment import align_to_overlap
 from slotmim.methods.base import METHODS, Method
 from slotmim.methods.loss_slotmim import (
