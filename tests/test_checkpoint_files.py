@@ -27,9 +27,9 @@ from slotmim.config import load_preset
 from slotmim.errors import SlotMIMError
 from slotmim.export import create_timm_backbone, export_teacher, heads_path
 from slotmim.methods import build_method
-from slotmim_data.errors import UserError
 from slotmim.safeload import UnsafePickleError, load_weights_only
 from slotmim.teacher import NoPrototypesError, load_teacher
+from slotmim_data.errors import UserError
 
 SIZE = 32
 
