@@ -27,11 +27,11 @@ from pathlib import Path
 from slotmim_data.atomic import fsync_dir, write_atomic, write_error
 from slotmim_data.catalogs import BadName, inside
 
-from . import __version__, content, runner, schemas
+from . import __version__, content, runner, schemas, shard_task
 from . import plan as planning
 from .recipes import UNION_VIEW, Recipe, RecipeError, get_recipe, view_name
 from .records import BuildError, LayoutError
-from .runner import ShardTask, shard_name
+from .shard_task import ShardTask, shard_name
 from .sources import get_source
 
 __all__ = ["BuildError", "BuildOptions", "Reporter", "build", "open_readers", "resolve_data_root"]
@@ -224,7 +224,7 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
                "sidecar": "all-keys"})
 
     stats: dict = {}
-    inputs = [runner.inputs_digest(root, shard, stats) for shard in plan.shards]
+    inputs = [shard_task.inputs_digest(root, shard, stats) for shard in plan.shards]
     # The finished build is this very plan: a rerun whose every shard is still complete (same input files)
     # changes no shard and refreshes its catalog and build.json in place, one atomic rename each. Any shard to
     # redo (an input file changed) is written in the staging folder, the unchanged shards linked into it,
@@ -243,10 +243,10 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
     readers = {name: src.fresh() for name, src in plan.readers.items()}
     for index, (shard, first_key) in enumerate(zip(plan.shards, plan.first_keys())):
         name = shard_name(index)
-        done = runner.completed_shard(parts_dir, shard_dir, index, name, inputs=inputs[index])
+        done = shard_task.completed_shard(parts_dir, shard_dir, index, name, inputs=inputs[index])
         if not done and adopt_from is not None and _completed(adopt_from, index, inputs[index]):
             _link_shard(adopt_from, out_dir, index)
-            done = runner.completed_shard(parts_dir, shard_dir, index, name, inputs=inputs[index])
+            done = shard_task.completed_shard(parts_dir, shard_dir, index, name, inputs=inputs[index])
         if done:
             results.append(done)
         else:
@@ -261,8 +261,8 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
     rep.advance(skipped_images)
     t1 = time.perf_counter()
     engine_options = {"address": opts.ray_address} if opts.engine == "ray" else {}
-    # runner.run_shard looked up at call time (a test wraps it to kill a Ray worker once).
-    results += runner.run(runner.run_shard, tasks, workers=workers, engine=opts.engine, on_progress=rep.advance,
+    # shard_task.run_shard looked up at call time (a test wraps it to kill a Ray worker once).
+    results += runner.run(shard_task.run_shard, tasks, workers=workers, engine=opts.engine, on_progress=rep.advance,
                           **engine_options)
     rep.done()
     timings["write_s"] = time.perf_counter() - t1
@@ -270,9 +270,9 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
     # Catalog: merge the parts in shard order; completeness markers last.
     results.sort(key=lambda r: r.index)
     t2 = time.perf_counter()
-    nrows = schemas.merge([runner.part_path(parts_dir, r.index) for r in results], schemas.CATALOG,
+    nrows = schemas.merge([shard_task.part_path(parts_dir, r.index) for r in results], schemas.CATALOG,
                           out_dir / "catalog.parquet.new")
-    schemas.merge([runner.part_path(parts_dir, r.index, "rejects") for r in results], schemas.REJECTS,
+    schemas.merge([shard_task.part_path(parts_dir, r.index, "rejects") for r in results], schemas.REJECTS,
                   out_dir / "rejects.parquet")
     timings["merge_s"] = time.perf_counter() - t2
     timings["total_s"] = time.perf_counter() - t0
@@ -316,8 +316,8 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
 
 # ----------------------------------------------------------------------------- the build folder
 
-def _completed(build_dir: Path, index: int, inputs: str) -> runner.ShardResult | None:
-    return runner.completed_shard(build_dir / STATE_DIR / "parts", build_dir / "shards", index, shard_name(index),
+def _completed(build_dir: Path, index: int, inputs: str) -> shard_task.ShardResult | None:
+    return shard_task.completed_shard(build_dir / STATE_DIR / "parts", build_dir / "shards", index, shard_name(index),
                                   inputs=inputs)
 
 
@@ -325,8 +325,8 @@ def _link_shard(src_dir: Path, dst_dir: Path, index: int) -> None:
     """Shard `index` of the finished build `src_dir` (its tar and catalog parts) into the staging folder `dst_dir`
     as hard links: finished shard files are only ever replaced by a rename, never written in place, so sharing
     them is safe. A copy where links are not possible. The tar goes last: it is what makes the shard count."""
-    files = [(runner.part_path(src_dir / STATE_DIR / "parts", index, kind),
-              runner.part_path(dst_dir / STATE_DIR / "parts", index, kind)) for kind in ("rejects", "")]
+    files = [(shard_task.part_path(src_dir / STATE_DIR / "parts", index, kind),
+              shard_task.part_path(dst_dir / STATE_DIR / "parts", index, kind)) for kind in ("rejects", "")]
     files.append((src_dir / "shards" / shard_name(index), dst_dir / "shards" / shard_name(index)))
     for src, dst in files:
         tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")

@@ -8,6 +8,7 @@ bytes (`Source.payload_kind == "bytes"`) are hashed; decoded frames and renders 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import logging
@@ -32,9 +33,7 @@ CACHE_COLUMNS = tuple(schemas.HASH_CACHE.names)
 
 # ------------------------------------------------------------------------------------------- pHash
 
-_DCT = None
-
-
+@functools.cache
 def _dct_matrix(n: int = 32) -> np.ndarray:
     k = np.arange(n)[:, None]
     x = np.arange(n)[None, :]
@@ -45,13 +44,11 @@ def _dct_matrix(n: int = 32) -> np.ndarray:
 
 def phash(img) -> int:
     """64-bit perceptual hash: 8x8 lowest DCT frequencies of the 32x32 grey image vs their median."""
-    global _DCT
-    if _DCT is None:
-        _DCT = _dct_matrix(32)
     from PIL import Image
 
+    dct = _dct_matrix(32)
     grey = np.asarray(img.convert("L").resize((32, 32), Image.Resampling.BILINEAR), dtype=np.float64)
-    low = (_DCT @ grey @ _DCT.T)[:8, :8].ravel()
+    low = (dct @ grey @ dct.T)[:8, :8].ravel()
     bits = low > np.median(low[1:])  # the DC term would dominate the median
     return int(np.packbits(bits).view(">u8")[0])
 
@@ -94,8 +91,9 @@ class HashJob:
     want: tuple[bool, bool, bool]
 
 
-def run_hash_job(job: HashJob) -> list[tuple]:
-    """Rows (id, path, size, mtime_ns, offset, sha, pix, phash) for the job's records."""
+def run_hash_job(job: HashJob, progress: runner.ProgressFn) -> list[tuple]:
+    """Rows (id, path, size, mtime_ns, offset, sha, pix, phash) for the job's records (a task of the runner's
+    engines: the count done goes to `progress`)."""
     data_root = Path(job.data_root)
     want_bytes, want_pixels, want_phash = job.want
     stats: dict = {}
@@ -121,7 +119,7 @@ def run_hash_job(job: HashJob) -> list[tuple]:
             else:  # a Reject (missing, unreadable): no hash, the build reports it
                 sha = pix = ph = None
             out.append((rec.id, *stamps[rec.id], sha, pix, ph))
-    runner.progress(len(out))
+    progress(len(out))
     return out
 
 

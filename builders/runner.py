@@ -1,62 +1,71 @@
-"""Where stage work runs: one signature, several engines (the model is img2dataset's `distributor.py`).
+"""Where stage work runs: one signature, several engines (the model is img2dataset's `distributor.py`; what
+one shard's work is lives apart, in `shard_task.py`).
 
     for result in runner.run(fn, tasks, workers=8, on_progress=advance):
         ...
 
-`fn` is a module-level function of one picklable task; results come back in completion order. Inside
-`fn`, `runner.progress(n)` reports n items done, whatever process it runs in; the engine carries the
-counts to `on_progress` in the calling process. Engines:
+`fn` is a module-level function `fn(task, progress)` of one picklable task; results come back in completion
+order. `progress(n)` reports n items done, whatever process the task runs in: each engine hands its task a
+`progress` that carries the counts to `on_progress` in the calling process. Engines (`ENGINES`, a
+`slotmim_data.registry.Registry`):
 
 * `serial`: in the calling process (one worker, one task, or a pool that would cost more to start
   than it saves);
-* `processes`: a spawn pool of up to `workers` processes (spawn, not fork: workers start without the
+* `processes`: up to `workers` spawned worker processes (spawn, not fork: workers start without the
   parent's threads and locks). Ctrl-C reaches the whole process group; workers ignore it and the
-  calling process ends the pool.
-
+  calling process ends them.
 * `ray`: Ray tasks, one CPU each, on a Ray cluster (or a local Ray instance); see `RayEngine` and
   docs/distributed.md.
 
-"local" names the default choice (serial or processes). Another engine (a cluster scheduler)
-registers itself with `register_engine(name, cls)`: a class constructed with `workers` (and the
-keyword options `run` is given) whose `map(fn, tasks, on_progress)` yields the results.
-
-This module also holds the shard task (`ShardTask` -> `run_shard` -> `ShardResult`): one worker writes
-one whole shard, its catalog part and its rejects part; the catalog part is written last, and its
-presence (with the tar at the recorded size) is what marks the shard as complete.
+"local" names the default choice (serial or processes). Another engine (a cluster scheduler) is one more
+entry, `ENGINES.add(name, cls, description)`: a class constructed with `workers` (and the keyword options
+`run` is given) whose `map(fn, tasks, on_progress)` yields the results.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import multiprocessing as mp
-import time
-from collections import Counter
+import multiprocessing.pool
+import pickle
+import queue
+import signal
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
 
-import pyarrow as pa
-import pyarrow.parquet as pq
+from slotmim_data.extras import require
+from slotmim_data.registry import Registry
 
-from . import images, schemas
-from .records import Record, Reject, stamp
-from .shards import ShardWriter
+from .records import BuildError
 
 ProgressFn = Callable[[int], None]
 
-# ----------------------------------------------------------------------------------------- engines
 
-_sink: ProgressFn | None = None  # where progress() goes in this process
+class Progress:
+    """A task's `progress`: `progress(n)` passes n > 0 on to `sink` (none: counts go nowhere)."""
+
+    def __init__(self, sink: ProgressFn | None = None):
+        self.sink = sink
+
+    def __call__(self, n: int) -> None:
+        if n and self.sink is not None:
+            self.sink(n)
 
 
-def progress(n: int) -> None:
-    """Report n items done (call from inside a task)."""
-    if _sink is not None and n:
-        _sink(n)
+class _SharedCount:
+    """A worker process's `progress`: adds to a counter shared with the calling process, which relays it."""
+
+    def __init__(self, counter):
+        self.counter = counter
+
+    def __call__(self, n: int) -> None:
+        if n:
+            with self.counter.get_lock():
+                self.counter.value += n
 
 
+ENGINES: Registry[type] = Registry("engine", error=BuildError)
+
+
+@ENGINES.register("serial", "in the calling process")
 class SerialEngine:
     name = "serial"
 
@@ -64,32 +73,31 @@ class SerialEngine:
         self.workers = 1
 
     def map(self, fn: Callable, tasks: list, on_progress: ProgressFn | None = None) -> Iterator:
-        global _sink
-        previous, _sink = _sink, on_progress
-        try:
-            for task in tasks:
-                yield fn(task)
-        finally:
-            _sink = previous
+        progress = Progress(on_progress)
+        for task in tasks:
+            yield fn(task, progress)
 
 
-_counter = None  # a worker's shared progress counter
-
-
-def _count(n: int) -> None:
-    with _counter.get_lock():
-        _counter.value += n
-
-
-def _init_pool_worker(counter) -> None:
-    # Ctrl-C signals the whole process group; only the calling process handles it (it terminates
-    # the pool). A worker dying of KeyboardInterrupt prints a traceback and can leave the pool hung.
-    import signal
+def _worker(fn: Callable, todo, done, counter) -> None:
+    """A worker process: runs fn on tasks from `todo` until None, sending ("ok", result) or ("error", exception)
+    to `done`. Ctrl-C signals the whole process group; only the calling process handles it (it ends the
+    workers): a worker dying of KeyboardInterrupt would print a traceback for nothing."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    global _counter, _sink
-    _counter, _sink = counter, _count
+    progress = _SharedCount(counter)
+    while (task := todo.get()) is not None:
+        try:
+            done.put(("ok", fn(task, progress)))
+        except BaseException as exc:  # the calling process raises it
+            try:
+                pickle.dumps(exc)
+            except Exception:  # an exception that cannot cross processes: its type and text do
+                exc = RuntimeError(f"{type(exc).__name__}: {exc}")
+            # raised in the calling process with the worker's traceback as its cause, as a Pool does
+            done.put(("error", multiprocessing.pool.ExceptionWithTraceback(exc, exc.__traceback__)))
+            return
 
 
+@ENGINES.register("processes", "a pool of spawned worker processes on this machine")
 class ProcessEngine:
     name = "processes"
     poll_s = 0.2
@@ -102,6 +110,13 @@ class ProcessEngine:
             return
         ctx = mp.get_context("spawn")
         counter = ctx.Value("q", 0)
+        todo, done = ctx.Queue(), ctx.Queue()
+        n = min(self.workers, len(tasks))
+        for task in tasks:
+            todo.put(task)
+        for _ in range(n):
+            todo.put(None)
+        procs = [ctx.Process(target=_worker, args=(fn, todo, done, counter), daemon=True) for _ in range(n)]
         seen = 0
 
         def relay() -> None:
@@ -111,38 +126,50 @@ class ProcessEngine:
                 on_progress(now - seen)
             seen = now
 
-        with ctx.Pool(min(self.workers, len(tasks)), initializer=_init_pool_worker, initargs=(counter,)) as pool:
-            pending = pool.imap_unordered(fn, tasks)
-            while True:
+        try:
+            for proc in procs:
+                proc.start()
+            left = len(tasks)
+            while left:
                 try:
-                    result = pending.next(timeout=self.poll_s)
-                except mp.TimeoutError:
+                    kind, value = done.get(timeout=self.poll_s)
+                except queue.Empty:
                     relay()
+                    dead = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
+                    if dead and done.empty():
+                        raise BuildError(f"a worker process died (exit code {dead[0]}); rerun the build: "
+                                         "finished shards are kept") from None
                     continue
-                except StopIteration:
-                    break
                 relay()
-                yield result
+                if kind == "error":
+                    raise value
+                left -= 1
+                yield value
             relay()
+        finally:
+            for proc in procs:
+                if proc.is_alive():
+                    proc.terminate()
+            for proc in procs:
+                if proc.pid is not None:
+                    proc.join()
+            todo.cancel_join_thread()
+            done.cancel_join_thread()
 
 
 def _ray_task(fn: Callable, task):
-    """Runs on a Ray worker: fn(task), and the items it reported through progress(), returned with the
-    result (the driver advances its progress as results arrive; an attempt that dies adds nothing)."""
-    global _sink
+    """Runs on a Ray worker: fn(task, progress), and the items it reported, returned with the result (the
+    driver advances its progress as results arrive; an attempt that dies adds nothing)."""
     done = 0
 
     def count(n: int) -> None:
         nonlocal done
         done += n
 
-    previous, _sink = _sink, count
-    try:
-        return fn(task), done
-    finally:
-        _sink = previous
+    return fn(task, count), done
 
 
+@ENGINES.register("ray", "Ray tasks, one CPU each, on a Ray cluster or a local Ray instance")
 class RayEngine:
     """Tasks as Ray tasks (one CPU each) on the Ray cluster at `address`: None connects to the cluster
     named by RAY_ADDRESS, else uses the Ray instance this process already started, else starts a local
@@ -166,8 +193,6 @@ class RayEngine:
     def map(self, fn: Callable, tasks: list, on_progress: ProgressFn | None = None) -> Iterator:
         if not tasks:
             return
-        from slotmim_data.extras import require
-
         ray = require("ray", "--engine ray", "ray")
         started = not ray.is_initialized()
         if started:
@@ -194,217 +219,11 @@ class RayEngine:
                 ray.shutdown()
 
 
-ENGINES: dict[str, type] = {"serial": SerialEngine, "processes": ProcessEngine, "ray": RayEngine}
-
-
-def register_engine(name: str, cls: type) -> None:
-    ENGINES[name] = cls
-
-
 def run(fn: Callable, tasks: Iterable, *, workers: int, engine: str = "auto",
         on_progress: ProgressFn | None = None, **engine_options) -> Iterator:
-    """Results of fn(task) for every task, in completion order. engine "auto" (or "local"): serial for
-    one worker or one task, else processes. `engine_options` go to the engine (ray: address)."""
+    """Results of fn(task, progress) for every task, in completion order. engine "auto" (or "local"): serial
+    for one worker or one task, else processes. `engine_options` go to the engine (ray: address)."""
     tasks = list(tasks)
     if engine in ("auto", "local"):
         engine = "serial" if workers <= 1 or len(tasks) <= 1 else "processes"
-    if engine not in ENGINES:
-        raise ValueError(f"unknown engine {engine!r}; known: local, {', '.join(sorted(ENGINES))}")
-    return ENGINES[engine](workers, **engine_options).map(fn, tasks, on_progress)
-
-
-# -------------------------------------------------------------------------------------- shard task
-
-def shard_name(index: int) -> str:
-    return f"{index:06d}.tar"
-
-
-@dataclass
-class ShardTask:
-    index: int
-    name: str
-    first_key: int
-    records: list[Record]
-    readers: dict[str, Any]  # reader name -> a fresh Source instance (pickled to the worker)
-    data_root: str
-    max_side: int
-    quality: int
-    decode_check: bool
-    shard_dir: str
-    parts_dir: str
-    # Write the shard's images in a fixed pseudo-random order (by a hash of each id) instead of the
-    # order the readers produce them: for shards laid out by locality (Ego4D: runs of whole videos in
-    # time order), so that a loader reading a shard sequentially does not get one video at a time.
-    shuffle: bool = False
-
-
-def write_order(record_id: str) -> bytes:
-    """The position of an image in a shuffled shard: a hash of its id (independent of workers and runs)."""
-    return hashlib.blake2b(record_id.encode(), digest_size=8, person=b"shard-order").digest()
-
-
-@dataclass
-class ShardResult:
-    index: int
-    name: str
-    count: int
-    bytes: int
-    sha256: str
-    rejects: dict[str, int] = field(default_factory=dict)  # reason -> count
-    passthrough: int = 0
-    seconds: float = 0.0
-    skipped: bool = False
-    kept_by_source: dict[str, int] = field(default_factory=dict)
-    rejected_by_source: dict[str, int] = field(default_factory=dict)
-
-    inputs: str = ""  # inputs_digest() of the records' files when the shard was written
-
-    def meta(self) -> dict:
-        return {"index": self.index, "name": self.name, "count": self.count, "bytes": self.bytes,
-                "sha256": self.sha256, "rejects": self.rejects, "passthrough": self.passthrough,
-                "kept_by_source": self.kept_by_source, "rejected_by_source": self.rejected_by_source,
-                "inputs": self.inputs}
-
-
-def inputs_digest(data_root: str | Path, records: list[Record], stats: dict | None = None) -> str:
-    """A digest of (id, size, mtime_ns) of the files a shard's records are read from: a file changed after a
-    build (same name, other bytes) changes it, so a rerun redoes exactly the shards whose inputs changed."""
-    stats = {} if stats is None else stats
-    h = hashlib.blake2b(digest_size=16)
-    root = Path(data_root)
-    for rec in records:
-        path, size, mtime_ns, offset = stamp(root, rec, stats)
-        h.update(f"{rec.id}\0{path}\0{size}\0{mtime_ns}\0{offset}\n".encode("utf-8", "surrogateescape"))
-    return h.hexdigest()
-
-
-def part_path(parts_dir: Path, index: int, kind: str = "") -> Path:
-    return Path(parts_dir) / f"{index:06d}{'.' + kind if kind else ''}.parquet"
-
-
-def run_shard(task: ShardTask) -> ShardResult:
-    """Write one whole shard and its catalog + rejects parts. Runs in a worker process."""
-    start = time.perf_counter()
-    inputs = inputs_digest(task.data_root, task.records)  # before reading: a file changed meanwhile is redone
-    writer = ShardWriter(Path(task.shard_dir) / task.name)
-    rows, rejects = [], []
-    reasons: Counter[str] = Counter()
-    kept: Counter[str] = Counter()
-    rejected: Counter[str] = Counter()
-    passthrough = 0
-    keys = {rec.id: task.first_key + i for i, rec in enumerate(task.records)}
-    pending = 0
-    spool = _Spool(Path(task.shard_dir) / task.name) if task.shuffle else None
-    try:
-        for rec, payload in _load(task):
-            stored = images.process(payload, task.max_side, task.quality, task.decode_check)
-            if isinstance(stored, Reject):
-                reasons[stored.reason] += 1
-                rejected[rec.source] += 1
-                rejects.append({"id": rec.id, "source": rec.source, "source_path": rec.source_path,
-                                "reason": stored.reason, "detail": stored.detail})
-            else:
-                key = f"{keys[rec.id]:09d}"
-                row = rec.to_row()
-                row.update(orig_width=stored.orig_width, orig_height=stored.orig_height,
-                           width=stored.width, height=stored.height,
-                           sha256=hashlib.sha256(stored.data).hexdigest())
-                # Every key in every sample, null where a source has no value: readers that infer one schema
-                # from the first samples (Hugging Face `datasets`) then keep num_objects and meta for all rows.
-                sidecar = {k: v for k, v in row.items() if k != "meta"}
-                sidecar["meta"] = rec.meta or None
-                side = json.dumps(sidecar, sort_keys=True).encode()
-                row.update(shard=task.name, key=key, size=len(stored.data))
-                if spool is not None:
-                    spool.add(write_order(rec.id), stored.data, side, row)
-                else:
-                    row["offset"] = writer.add(key, stored.data, side)
-                rows.append(row)
-                kept[rec.source] += 1
-                passthrough += stored.passthrough
-            pending += 1
-            if pending >= 16:
-                progress(pending)
-                pending = 0
-        if spool is not None:
-            rows = spool.write_to(writer)
-        nbytes, digest = writer.finish()
-    except BaseException:
-        writer.abort()
-        raise
-    finally:
-        if spool is not None:
-            spool.close()
-    progress(pending)
-    result = ShardResult(task.index, task.name, len(rows), nbytes, digest, dict(reasons), passthrough,
-                         time.perf_counter() - start, kept_by_source=dict(kept), rejected_by_source=dict(rejected),
-                         inputs=inputs)
-    schemas.write_table(rejects, schemas.REJECTS, part_path(task.parts_dir, task.index, "rejects"))
-    # The catalog part is written last: its presence is what marks the shard as complete.
-    schemas.write_table(rows, schemas.CATALOG, part_path(task.parts_dir, task.index),
-                        metadata={"shard": json.dumps(result.meta())})
-    return result
-
-
-class _Spool:
-    """Stored images on their way to a shuffled shard: appended to a temporary file beside the shard as
-    they come (memory holds only offsets and rows), then copied into the tar in `write_order`."""
-
-    def __init__(self, shard_path: Path):
-        from slotmim_data.atomic import temp_path
-
-        self.path = temp_path(shard_path.with_name(shard_path.name + ".spool"))
-        self.file = open(self.path, "w+b")
-        self.entries: list[tuple[bytes, int, int, int, dict]] = []
-
-    def add(self, order: bytes, data: bytes, sidecar: bytes, row: dict) -> None:
-        pos = self.file.tell()
-        self.file.write(data)
-        self.file.write(sidecar)
-        self.entries.append((order, pos, len(data), len(sidecar), row))
-
-    def write_to(self, writer: ShardWriter) -> list[dict]:
-        """Copy every image into the tar in write order; the catalog rows in that order, offsets set."""
-        rows = []
-        for _, pos, n_data, n_side, row in sorted(self.entries, key=lambda e: (e[0], e[4]["key"])):
-            self.file.seek(pos)
-            data = self.file.read(n_data)
-            row["offset"] = writer.add(row["key"], data, self.file.read(n_side))
-            rows.append(row)
-        return rows
-
-    def close(self) -> None:
-        self.file.close()
-        self.path.unlink(missing_ok=True)
-
-
-def _load(task: ShardTask):
-    """Payloads of a shard's records, reader by reader (in order of first appearance in the plan)."""
-    by_source: dict[str, list[Record]] = {}
-    for rec in task.records:
-        by_source.setdefault(rec.source, []).append(rec)
-    for name, recs in by_source.items():
-        src = task.readers[name]
-        yield from src.load(Path(task.data_root) / src.dirname, recs)
-
-
-def completed_shard(parts_dir: Path, shard_dir: Path, index: int, name: str,
-                    inputs: str | None = None) -> ShardResult | None:
-    """The result of a shard an earlier run finished, or None when it must be (re)written: also when
-    `inputs` (the current inputs_digest of its records) differs from the one it was written from."""
-    part = part_path(parts_dir, index)
-    if not part.exists() or not part_path(parts_dir, index, "rejects").exists():
-        return None
-    try:
-        meta = json.loads(pq.read_schema(part).metadata[b"shard"])
-        result = ShardResult(index, name, meta["count"], meta["bytes"], meta["sha256"], meta["rejects"],
-                             meta["passthrough"], 0.0, skipped=True, kept_by_source=meta["kept_by_source"],
-                             rejected_by_source=meta["rejected_by_source"], inputs=meta.get("inputs", ""))
-    except (OSError, KeyError, TypeError, ValueError, pa.ArrowException):
-        return None  # unreadable or written by an older version: redo the shard
-    if inputs is not None and result.inputs != inputs:
-        return None  # an input file changed since the shard was written
-    tar = Path(shard_dir) / name
-    if not tar.exists() or tar.stat().st_size != result.bytes:
-        return None
-    return result
+    return ENGINES.get(engine)(workers, **engine_options).map(fn, tasks, on_progress)

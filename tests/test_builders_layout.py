@@ -15,7 +15,7 @@ driver. Groups and what each may import (besides the standard library and third-
 | -------- | ---------------------------------------------------------- | ----------------------- |
 | core     | records, schemas, listing, recipes, the package            | core                    |
 | readers  | sources/**                                                 | core, readers           |
-| tools    | sampling, images, shards, runner, hashing                  | core, tools             |
+| tools    | sampling, images, shards, runner, shard_task, hashing      | core, tools             |
 | stages   | plan, content                                              | core, tools, stages     |
 | driver   | build, stats, verify, query, sample_data, anything new     | all but cli             |
 | cli      | cli                                                        | all                     |
@@ -31,7 +31,8 @@ PACKAGE = REPO / "builders"
 
 GROUPS = {
     "core": {"builders", "builders.records", "builders.schemas", "builders.listing", "builders.recipes"},
-    "tools": {"builders.sampling", "builders.images", "builders.shards", "builders.runner", "builders.hashing"},
+    "tools": {"builders.sampling", "builders.images", "builders.shards", "builders.runner", "builders.shard_task",
+              "builders.hashing"},
     "stages": {"builders.plan", "builders.content"},
     "cli": {"builders.cli"},
 }

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from builders import runner
+from builders import shard_task
 from builders.build import BuildOptions, build
 
 ray = pytest.importorskip("ray")
@@ -37,10 +37,13 @@ def opts(sample_root: Path, out: Path, **kw) -> BuildOptions:
     return BuildOptions(recipe="demo", data_root=sample_root, out=out, shard_size_mb=0.4, check_leakage=False, **kw)
 
 
-def crash_once(task):
+original_run_shard = shard_task.run_shard
+
+
+def crash_once(task, progress):
     """The shard task, then (first attempt of shard 1 only) the worker dies before its result is sent:
     the shard is on disk, Ray never got the result."""
-    result = runner.run_shard(task)
+    result = original_run_shard(task, progress)
     marker = Path(task.parts_dir) / f"crashed-{task.index}"
     if task.index == 1 and not marker.exists():
         marker.touch()
@@ -73,12 +76,11 @@ def test_ray_engine_equals_local_byte_for_byte_resumes_and_retries(ray_local, sa
 
     # A worker dying after writing shard 1: Ray runs the task again; one result per shard, same bytes.
     (tmp_path / "retry").mkdir()
-    original = runner.run_shard
-    runner.run_shard = crash_once
+    shard_task.run_shard = crash_once
     try:
         retried = build(opts(sample_root, tmp_path / "retry", engine="ray"))
     finally:
-        runner.run_shard = original
+        shard_task.run_shard = original_run_shard
     assert (tmp_path / "retry" / "demo" / ".build" / "parts" / "crashed-1").exists()
     assert [s["name"] for s in retried["shards"]] == [s["name"] for s in local["shards"]]
     assert files(tmp_path / "retry" / "demo") == reference

@@ -5,13 +5,19 @@ from __future__ import annotations
 import pytest
 
 from builders import runner
+from builders.records import BuildError
 from builders.sources import get_source, source_names
 from builders.sources.base import Source
+from slotmim_data.registry import Registry
 
 
-def square_and_report(x: int) -> int:
-    runner.progress(x)  # reported from whatever process runs the task
+def square_and_report(x: int, progress) -> int:
+    progress(x)  # reported from whatever process runs the task
     return x * x
+
+
+def absolute(x: int, progress) -> int:
+    return abs(x)
 
 
 @pytest.mark.parametrize("engine", ["serial", "processes", "auto"])
@@ -22,26 +28,26 @@ def test_engines_return_every_result_and_carry_progress(engine):
     assert sum(seen) == sum(range(1, 8))  # every count arrives, whatever the batching
 
 
-def test_progress_outside_a_run_goes_nowhere():
-    runner.progress(5)  # no engine running: a no-op, not an error
+def test_progress_without_a_sink_goes_nowhere():
+    runner.Progress()(5)  # nobody listening: a no-op, not an error
 
 
-def test_an_engine_registers_under_its_name():
+def test_an_engine_registers_under_its_name(monkeypatch):
     class Reversed:
         def __init__(self, workers: int):
             self.workers = workers
 
         def map(self, fn, tasks, on_progress=None):
             for task in reversed(tasks):
-                yield fn(task)
+                yield fn(task, runner.Progress(on_progress))
 
-    runner.register_engine("reversed-test", Reversed)
-    try:
-        assert list(runner.run(abs, [-1, -2, -3], workers=1, engine="reversed-test")) == [3, 2, 1]
-    finally:
-        runner.ENGINES.pop("reversed-test")
-    with pytest.raises(ValueError, match="unknown engine 'nope'"):
-        runner.run(abs, [1], workers=1, engine="nope")
+    engines = Registry("engine", error=BuildError)
+    engines.add("reversed-test", Reversed, "test")
+    monkeypatch.setattr(runner, "ENGINES", engines)
+    assert list(runner.run(absolute, [-1, -2, -3], workers=1, engine="reversed-test")) == [3, 2, 1]
+    monkeypatch.undo()
+    with pytest.raises(BuildError, match="unknown engine 'nope'"):
+        runner.run(absolute, [1], workers=1, engine="nope")
 
 
 def test_unknown_engine_is_a_build_error(tmp_path):

@@ -17,8 +17,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from builders import runner, sampling, schemas, shards
+from builders import sampling, schemas, shard_task, shards
 from builders.records import Record
+from builders.runner import Progress
 
 
 def _rec(i: int | str, source: str = "demo") -> Record:
@@ -107,11 +108,12 @@ class _FailingSource:
 def test_a_worker_exception_aborts_its_shard_and_removes_the_temporary(tmp_path):
     (tmp_path / "shards").mkdir()
     (tmp_path / "parts").mkdir()
-    task = runner.ShardTask(index=0, name=runner.shard_name(0), first_key=0, records=[_rec(i) for i in range(4)],
-                            readers={"demo": _FailingSource()}, data_root=str(tmp_path), max_side=0, quality=90,
-                            decode_check=False, shard_dir=str(tmp_path / "shards"), parts_dir=str(tmp_path / "parts"))
+    task = shard_task.ShardTask(index=0, name=shard_task.shard_name(0), first_key=0,
+                                records=[_rec(i) for i in range(4)], readers={"demo": _FailingSource()},
+                                data_root=str(tmp_path), max_side=0, quality=90, decode_check=False,
+                                shard_dir=str(tmp_path / "shards"), parts_dir=str(tmp_path / "parts"))
     with pytest.raises(RuntimeError, match="disk went away"):
-        runner.run_shard(task)
+        shard_task.run_shard(task, Progress())
     assert list((tmp_path / "shards").iterdir()) == [] and list((tmp_path / "parts").iterdir()) == []
 
 
@@ -192,48 +194,48 @@ def test_merge_across_the_real_flush_threshold(tmp_path):
 
 # --------------------------------------------------------------------------------------------- resume
 
-def _finished_shard(tmp_path: Path) -> tuple[Path, Path, runner.ShardResult]:
+def _finished_shard(tmp_path: Path) -> tuple[Path, Path, shard_task.ShardResult]:
     shard_dir, parts_dir = tmp_path / "shards", tmp_path / "parts"
     shard_dir.mkdir(exist_ok=True)
     parts_dir.mkdir(exist_ok=True)
-    w = shards.ShardWriter(shard_dir / runner.shard_name(3))
+    w = shards.ShardWriter(shard_dir / shard_task.shard_name(3))
     w.add("000000000", b"x" * 1000, b"{}")
     size, digest = w.finish()
-    result = runner.ShardResult(3, runner.shard_name(3), 1, size, digest, {}, 0, inputs="abc")
-    schemas.write_table([], schemas.REJECTS, runner.part_path(parts_dir, 3, "rejects"))
-    _catalog_part(runner.part_path(parts_dir, 3), 0, 1)
-    table = pq.read_table(runner.part_path(parts_dir, 3))
-    schemas.write_table(table, schemas.CATALOG, runner.part_path(parts_dir, 3),
+    result = shard_task.ShardResult(3, shard_task.shard_name(3), 1, size, digest, {}, 0, inputs="abc")
+    schemas.write_table([], schemas.REJECTS, shard_task.part_path(parts_dir, 3, "rejects"))
+    _catalog_part(shard_task.part_path(parts_dir, 3), 0, 1)
+    table = pq.read_table(shard_task.part_path(parts_dir, 3))
+    schemas.write_table(table, schemas.CATALOG, shard_task.part_path(parts_dir, 3),
                         metadata={"shard": json.dumps(result.meta())})
     return shard_dir, parts_dir, result
 
 
 def test_resume_trusts_a_shard_only_when_part_rejects_inputs_and_tar_agree(tmp_path):
     shard_dir, parts_dir, result = _finished_shard(tmp_path)
-    name = runner.shard_name(3)
-    done = runner.completed_shard(parts_dir, shard_dir, 3, name, inputs="abc")
+    name = shard_task.shard_name(3)
+    done = shard_task.completed_shard(parts_dir, shard_dir, 3, name, inputs="abc")
     assert done is not None and done.skipped and (done.count, done.bytes, done.sha256) == (1, result.bytes,
                                                                                            result.sha256)
-    assert runner.completed_shard(parts_dir, shard_dir, 3, name, inputs="changed") is None
+    assert shard_task.completed_shard(parts_dir, shard_dir, 3, name, inputs="changed") is None
     tar = shard_dir / name
     with open(tar, "ab") as f:
         f.write(b"\0" * 512)  # wrong size
-    assert runner.completed_shard(parts_dir, shard_dir, 3, name, inputs="abc") is None
+    assert shard_task.completed_shard(parts_dir, shard_dir, 3, name, inputs="abc") is None
     tar.unlink()  # missing tar
-    assert runner.completed_shard(parts_dir, shard_dir, 3, name, inputs="abc") is None
+    assert shard_task.completed_shard(parts_dir, shard_dir, 3, name, inputs="abc") is None
 
 
 def test_resume_redoes_a_shard_with_a_damaged_or_missing_part(tmp_path):
     shard_dir, parts_dir, _ = _finished_shard(tmp_path)
-    name = runner.shard_name(3)
-    runner.part_path(parts_dir, 3, "rejects").unlink()
-    assert runner.completed_shard(parts_dir, shard_dir, 3, name) is None
+    name = shard_task.shard_name(3)
+    shard_task.part_path(parts_dir, 3, "rejects").unlink()
+    assert shard_task.completed_shard(parts_dir, shard_dir, 3, name) is None
     shard_dir, parts_dir, _ = _finished_shard(tmp_path)
-    runner.part_path(parts_dir, 3).write_bytes(b"PAR1 not really parquet")
-    assert runner.completed_shard(parts_dir, shard_dir, 3, name) is None
+    shard_task.part_path(parts_dir, 3).write_bytes(b"PAR1 not really parquet")
+    assert shard_task.completed_shard(parts_dir, shard_dir, 3, name) is None
     shard_dir, parts_dir, _ = _finished_shard(tmp_path)
-    _catalog_part(runner.part_path(parts_dir, 3), 0, 1)  # no shard metadata: an older version's part
-    assert runner.completed_shard(parts_dir, shard_dir, 3, name) is None
+    _catalog_part(shard_task.part_path(parts_dir, 3), 0, 1)  # no shard metadata: an older version's part
+    assert shard_task.completed_shard(parts_dir, shard_dir, 3, name) is None
 
 
 # ------------------------------------------------------------------------------------------ MP4 boxes
