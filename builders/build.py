@@ -105,22 +105,23 @@ def _simulated_only(recipe: Recipe) -> bool:
     """Recipes whose sources generate their data (e.g. metaworld renders) build without a data root."""
     try:
         return all(not get_source(c.source).needs_raw_data for c in recipe.components)
-    except KeyError:
+    except LayoutError:
         return False
 
 
-def open_readers(recipe: Recipe, root: Path, seed: int) -> list:
+def open_readers(recipe: Recipe, root: Path, seed: int, index_out: Path | None = None) -> list:
     """(component, reader, splits) per recipe component, each reader's layout checked (LayoutError
-    propagates: one line, exit 2)."""
+    propagates: one line, exit 2). Readers get what they need when they are made: a copy of the options, the
+    seed (simulated sources draw their episodes from --seed) and, with ``index_out`` (the builds' folder),
+    their index folder (`source_index_dir`)."""
     out = []
     for comp in recipe.components:
+        index_dir = source_index_dir(index_out, comp.source, root) if index_out is not None else None
         try:
-            src = get_source(comp.source, comp.options)  # the reader holds a copy of the options
-        except KeyError as exc:
-            raise BuildError(f"recipe {recipe.name}: {exc.args[0]}") from None
+            src = get_source(comp.source, comp.options, seed=seed, index_dir=index_dir)
+        except LayoutError as exc:
+            raise BuildError(f"recipe {recipe.name}: {exc}") from None
         src.check_options()  # one rule for every reader: an option it does not read is an error
-        if src.seeded_by_build:  # simulated sources draw their episodes from --seed
-            src.options["seed"] = seed
         splits = comp.splits or src.default_splits
         bad = [s for s in splits if s not in src.splits]
         if bad:
@@ -170,9 +171,7 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
     # Plan: enumerate + sample + same-file merge + --size cut.
     rep.phase("listing records")
     try:
-        readers = open_readers(recipe, root, opts.seed)
-        for _, src, _ in readers:  # derived indexes (cc12m: tar members) kept next to the catalogs
-            src.index_dir = source_index_dir(Path(opts.out), src.name, root)
+        readers = open_readers(recipe, root, opts.seed, index_out=Path(opts.out))  # cc12m: tar indexes by the catalogs
         plan = planning.sample(recipe.name, readers, root, opts.seed, opts.size,
                                same_file=dedup_cfg.same_file, on_listed=rep.advance)
     except LayoutError as exc:

@@ -184,7 +184,7 @@ def test_the_checker_sees_relative_and_function_level_imports(tmp_path):
     assert "builders.records" in found and "builders.sampling" in found
     assert "builders.sources.base" not in found and "builders.recipes" not in found  # TYPE_CHECKING only
     ego = imports_of(PACKAGE / "sources" / "ego4d" / "__init__.py", set(graph()))
-    assert {"builders.records", "builders.sources", "builders.sources.ego4d.decode"} <= ego
+    assert {"builders.records", "builders.sources.base", "builders.sources.ego4d.decode"} <= ego
 
 
 def test_readme_layout_table_names_every_builders_module():

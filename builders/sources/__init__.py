@@ -1,50 +1,31 @@
-"""Registry of source readers: every module in this package that defines a `Source` subclass with a
-`name` registers it by decorating it with `@register`. Modules are imported on first lookup, so
-adding a source is adding a file; heavy imports (PyAV, MuJoCo) belong inside the reader's methods."""
+"""The source readers, one :data:`SOURCES` registry (``slotmim_data.registry.Registry``) of them: every module in
+this package defines a ``Source`` subclass and enters it with the ``@register`` class decorator (``base.py``);
+this package imports them all below, so adding a source is adding its file and its name to that import line.
+Heavy imports (PyAV, MuJoCo) belong inside the readers' methods."""
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
+from pathlib import Path
 
 from ..records import LayoutError, Payload, Record, Reject, read_file
-from .base import Source
-
-_REGISTRY: dict[str, type[Source]] = {}
-_DISCOVERED = False
-
-
-def register(cls: type[Source]) -> type[Source]:
-    if cls.name in _REGISTRY and _REGISTRY[cls.name] is not cls:
-        raise RuntimeError(f"two source readers are named {cls.name!r}")
-    _REGISTRY[cls.name] = cls
-    return cls
-
-
-def _discover() -> None:
-    global _DISCOVERED
-    if _DISCOVERED:
-        return
-    for info in pkgutil.iter_modules(__path__):
-        if info.name != "base" and not info.name.startswith("_"):
-            importlib.import_module(f"{__name__}.{info.name}")
-    _DISCOVERED = True
+from . import cc12m, coco, ego4d, imagenet, kitchen, lvis, metaworld, objects365, openimages  # noqa: F401 (register)
+from .base import SOURCES, Source, register
 
 
 def source_names() -> list[str]:
-    _discover()
-    return sorted(_REGISTRY)
+    return sorted(SOURCES.names())
 
 
-def get_source(name: str, options: dict | None = None) -> Source:
-    _discover()
-    if name not in _REGISTRY:
-        known = ", ".join(sorted(_REGISTRY))
-        raise KeyError(f"unknown source {name!r}; known sources: {known}")
-    return _REGISTRY[name](options=dict(options or {}))
+def get_source(name: str, options: dict | None = None, *, seed: int | None = None,
+               index_dir: Path | None = None) -> Source:
+    """A new reader of source ``name`` (LayoutError, one line, for an unknown name) with a copy of ``options``;
+    ``seed`` (the build's) reaches only readers that are ``seeded_by_build``; ``index_dir``: where it may cache
+    what it derives from its raw files."""
+    cls = SOURCES.get(name)
+    return cls(options=dict(options or {}), seed=seed if cls.seeded_by_build else None, index_dir=index_dir)
 
 
 __all__ = [
-    "LayoutError", "Payload", "Record", "Reject", "Source", "get_source", "read_file", "register",
+    "SOURCES", "LayoutError", "Payload", "Record", "Reject", "Source", "get_source", "read_file", "register",
     "source_names",
 ]

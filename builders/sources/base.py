@@ -24,9 +24,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+from slotmim_data.registry import Registry
+
 from ..records import LayoutError, Payload, Record, Reject, read_file
 
-__all__ = ["LayoutError", "Payload", "Record", "Reject", "Source", "read_file"]
+__all__ = ["SOURCES", "LayoutError", "Payload", "Record", "Reject", "Source", "read_file", "register"]
 
 
 @dataclass
@@ -45,18 +47,21 @@ class Source:
     payload_kind: ClassVar[str] = "bytes"
     # False: the reader generates its data (simulated renders), so a build runs without a data root.
     needs_raw_data: ClassVar[bool] = True
-    # True: the build's --seed is handed to the reader as options["seed"] (simulated episodes).
+    # True: the build's --seed is handed to the reader as its `seed` (simulated episodes).
     seeded_by_build: ClassVar[bool] = False
     # Top folders under the data root whose files this reader's records point at (default: its own
     # dirname). Two sources sharing one are checked for records reading the same file (LVIS -> coco).
     reads_dirs: ClassVar[tuple[str, ...]] = ()
-    # Set by the build driver before records(): a folder next to the catalogs where the reader may
-    # cache what it derives from its raw files (cc12m: tar member indexes). None: no cache.
-    index_dir = None
     # The recipe options this reader reads (`options = {...}` of its component). Any other key is a one-line
     # error before a build starts (check_options), for every reader alike: a typo is never silently ignored.
     known_options: ClassVar[tuple[str, ...]] = ()
     options: dict[str, Any] = field(default_factory=dict)  # per-recipe reader options
+    # Given by the build driver when it constructs the reader (`get_source(..., seed=, index_dir=)`), never set
+    # on it afterwards. `seed`: the build's --seed, for seeded readers (None: the recipe option `seed`, else 0).
+    seed: int | None = None
+    # A folder next to the catalogs where the reader may cache what it derives from its raw files (cc12m: tar
+    # member indexes). None: no cache.
+    index_dir: Path | None = None
     # Filled by records(): facts about what was read (e.g. objects365's version), copied into
     # build.json's per-source counts.
     details: dict[str, Any] = field(default_factory=dict)
@@ -69,7 +74,7 @@ class Source:
     def fresh(self) -> "Source":
         """A new reader with the same options and none of the state records() built up (what a
         worker process is handed)."""
-        return type(self)(options=dict(self.options))
+        return type(self)(options=dict(self.options), seed=self.seed, index_dir=self.index_dir)
 
     @property
     def top_dirs(self) -> tuple[str, ...]:
@@ -104,3 +109,12 @@ class Source:
         data_root = root.parent if self.dirname else root
         for rec in records:
             yield rec, read_file(data_root / rec.source_path)
+
+
+SOURCES: Registry[type[Source]] = Registry("source", error=LayoutError)
+
+
+def register(cls: type[Source]) -> type[Source]:
+    """Class decorator: enter a reader in :data:`SOURCES` under its ``name``, described by its ``layout``."""
+    SOURCES.add(cls.name, cls, cls.layout)
+    return cls

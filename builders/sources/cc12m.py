@@ -21,8 +21,7 @@ import logging
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from . import register
-from .base import LayoutError, Payload, Record, Reject, Source
+from .base import LayoutError, Payload, Record, Reject, Source, register
 
 MEMBER_EXTS = (".jpg", ".jpeg", ".png", ".webp")
 INDEX_VERSION = "1"  # bump when what an index file holds changes: older files are then rebuilt

@@ -14,9 +14,8 @@ from pathlib import Path
 from slotmim_data.errors import path_kind
 
 from ..listing import image_names
-from . import register
 from ._cocoformat import read_images_and_counts
-from .base import LayoutError, Record, Source
+from .base import LayoutError, Record, Source, register
 
 ANNOTATION_FILES = {"train2017": "instances_train2017.json", "val2017": "instances_val2017.json"}
 

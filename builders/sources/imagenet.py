@@ -12,8 +12,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from ..listing import class_folders, image_names, listing_path, read_listing
-from . import register
-from .base import LayoutError, Record, Source
+from .base import LayoutError, Record, Source, register
 
 
 @register

@@ -37,8 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from . import register
-from .base import LayoutError, Record, Reject, Source
+from .base import LayoutError, Record, Reject, Source, register
 
 
 @dataclass(frozen=True)
@@ -48,7 +47,8 @@ class KitchenDemoTask:
     horizon: int
 
 
-def _config(options: dict[str, Any]):
+def _config(options: dict[str, Any], seed: int | None = None):
+    """(tasks, demos per task, max attempts, seed, render settings); ``seed``: the build's (None: options')."""
     from slotmim_data.robots.kitchen import TASKS, RenderSettings
 
     raw = options.get("tasks")
@@ -69,7 +69,7 @@ def _config(options: dict[str, Any]):
             raise LayoutError(f"source 'kitchen': task {name} has horizon {horizon}; expected 1..280")
         tasks.append(KitchenDemoTask(name, str(item.get("camera", spec.camera)), horizon))
     return (tasks, int(options.get("demos_per_task", 25)), int(options.get("max_attempts", 100)),
-            int(options.get("seed", 0)), RenderSettings.from_dict(options))
+            int(options.get("seed", 0)) if seed is None else seed, RenderSettings.from_dict(options))
 
 
 def _round(values) -> list[float]:
@@ -90,7 +90,7 @@ class Kitchen(Source):
                      "multisamples", "resize")  # RenderSettings' keys from width on
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
-        _config(self.options)
+        _config(self.options, self.seed)
 
     def records(self, root: Path, splits: Iterable[str]) -> Iterator[Record]:
         from slotmim_data.robots.kitchen import (
@@ -102,7 +102,7 @@ class Kitchen(Source):
             versions,
         )
 
-        tasks, demos_per_task, max_attempts, seed, render = _config(self.options)
+        tasks, demos_per_task, max_attempts, seed, render = _config(self.options, self.seed)
         # Planned episodes (about a second of planning a step) are cached physics-only, keyed by the code that
         # planned them: a rebuild, or a build after the benchmark, plans nothing twice.
         cache = default_episode_cache() if self.options.get("episode_cache", True) else None

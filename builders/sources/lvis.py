@@ -17,9 +17,8 @@ from pathlib import Path
 
 from slotmim_data.errors import path_kind
 
-from . import register
 from ._cocoformat import read_images_and_counts
-from .base import LayoutError, Record, Source
+from .base import LayoutError, Record, Source, register
 
 ANNOTATION_FILES = {"train": "lvis_v1_train.json", "val": "lvis_v1_val.json"}
 COCO_SPLITS = ("train2017", "val2017")

@@ -45,8 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from . import register
-from .base import LayoutError, Record, Reject, Source
+from .base import LayoutError, Record, Reject, Source, register
 
 MAX_HORIZON = 500  # Meta-World truncates episodes at 500 environment steps
 
@@ -60,7 +59,8 @@ class DemoConfig:
     render: Any = None  # RenderSettings
 
     @classmethod
-    def from_options(cls, options: dict[str, Any]) -> "DemoConfig":
+    def from_options(cls, options: dict[str, Any], seed: int | None = None) -> "DemoConfig":
+        """The recipe's options; ``seed``: the build's (None: the options' seed, else 0)."""
         from slotmim_data.robots import TaskSpec
         from slotmim_data.robots.rendering import RenderSettings
 
@@ -78,7 +78,7 @@ class DemoConfig:
                 raise LayoutError(f"source 'metaworld': task entry {item!r} needs name, camera and horizon "
                                   "(and optionally action_repeat, success_steps: integers)") from None
         return cls(tuple(tasks), int(options.get("demos_per_task", 25)), int(options.get("max_attempts", 200)),
-                   int(options.get("seed", 0)), RenderSettings.from_dict(options))
+                   int(options.get("seed", 0)) if seed is None else seed, RenderSettings.from_dict(options))
 
 
 @dataclass
@@ -130,14 +130,14 @@ class MetaWorld(Source):
     layout = "nothing: scripted-expert episodes are simulated and rendered (Meta-World 3.x, MuJoCo 3)"
     kind = "Robot"
     needs_raw_data = False  # the runner accepts a missing data root for recipes made only of such sources
-    seeded_by_build = True  # the runner hands its --seed to options["seed"]
+    seeded_by_build = True  # the build hands its --seed to the reader's seed
     known_options = ("tasks", "demos_per_task", "max_attempts", "width", "height", "shadows", "reflections",
                      "multisamples", "resize")  # RenderSettings' keys from width on
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
         from slotmim_data.robots.metaworld import known_tasks
 
-        config = DemoConfig.from_options(self.options)
+        config = DemoConfig.from_options(self.options, self.seed)
         tasks = set(known_tasks())
         for spec in config.tasks:
             if spec.name not in tasks:
@@ -153,7 +153,7 @@ class MetaWorld(Source):
     def records(self, root: Path, splits: Iterable[str]) -> Iterator[Record]:
         from slotmim_data.robots.metaworld import versions
 
-        config = DemoConfig.from_options(self.options)
+        config = DemoConfig.from_options(self.options, self.seed)
         render = config.render.to_dict()
         sim = versions()
         for task_index, spec in enumerate(config.tasks):

@@ -18,9 +18,8 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from ..listing import IMAGE_EXTS
-from . import register
 from ._cocoformat import read_images_and_counts
-from .base import LayoutError, Record, Source
+from .base import LayoutError, Record, Source, register
 
 ANNOTATIONS = {
     "v2": {"train": "zhiyuan_objv2_train.json", "val": "zhiyuan_objv2_val.json"},

@@ -17,8 +17,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from ..listing import image_names, listing_path, read_listing
-from . import register
-from .base import LayoutError, Record, Source
+from .base import LayoutError, Record, Source, register
 
 
 def box_files(root: Path, split: str) -> list[Path]:

@@ -31,8 +31,7 @@ from slotmim_data.errors import path_kind
 from slotmim_data.extras import require
 
 from ...records import LayoutError, Payload, Record, Reject
-from .. import register
-from ..base import Source
+from ..base import Source, register
 from .decode import ExtractStats, extract_frames, probe
 
 VERSIONS = ("v2", "v1")  # preference order when a video is in both
