@@ -1,7 +1,8 @@
 """Simulated robot suites: environments, scripted experts and the evaluation protocol of each task.
 
-Two suites are known by name; each lives in its own sub-package and is imported only when asked for (MuJoCo,
-Meta-World and gymnasium-robotics are heavy and the ``robot`` extra may be missing):
+Two suites are known by name, in the :data:`SUITES` registry (``slotmim_data.registry.Registry``); each lives
+in its own sub-package, imported here: the suite modules are light (numpy), they import their simulators (MuJoCo,
+Meta-World, gymnasium-robotics: heavy, and the ``robot`` extra may be missing) inside their functions:
 
 * ``metaworld`` -> :mod:`slotmim_data.robots.metaworld` (Meta-World 3.x, 8 tasks of hu2023pre)
 * ``kitchen``   -> :mod:`slotmim_data.robots.kitchen` (gymnasium-robotics ``FrankaKitchen-v1``, 5 tasks)
@@ -9,7 +10,7 @@ Meta-World and gymnasium-robotics are heavy and the ``robot`` extra may be missi
 **The suite interface.** A suite module exposes
 
 ``NAME: str``
-    the suite's name (the key in :data:`SUITES`);
+    the suite's name (its name in :data:`SUITES`);
 ``TASKS: dict[str, TaskSpec]``
     its tasks, in protocol order, each with camera, horizon, action repeat and success rule (:class:`TaskSpec`);
 ``ACTION_DIM: int``
@@ -54,115 +55,63 @@ reproduce the stored frames.
 A suite may also expose ``replay_from_actions(task) -> bool``: True where a demo is replayed from its recorded
 actions instead of by its expert (Kitchen's planned tasks).
 
-**Registering a suite**: add a sub-package exposing the attributes above and its name to :data:`SUITES`.
+What the suites share (:class:`TaskSpec`, :class:`RobotError`, :func:`episode_seed`, :func:`policy_step`,
+:func:`run_policy_episode`) lives in :mod:`slotmim_data.robots.protocol` and is re-exported here.
+
+**Registering a suite**: add a sub-package exposing the attributes above (importing what it shares from
+``protocol``, never from this package) and one ``_add_suite`` line below.
 """
 
 from __future__ import annotations
 
-import hashlib
-import importlib
-import importlib.util
-import math
-from dataclasses import dataclass
 from types import ModuleType
 
-import numpy as np
+from slotmim_data.registry import Registry
 
-from slotmim_data.errors import UserError
-
-# Suite name -> module. A suite is available when its module exists (see available_suites).
-SUITES: dict[str, str] = {
-    "metaworld": "slotmim_data.robots.metaworld",
-    "kitchen": "slotmim_data.robots.kitchen",
-}
-
-
-class RobotError(UserError):
-    """A simulator setup problem (unknown suite, task or camera, no offscreen GL): one line for a person."""
-
-
-class TaskProtocol:
-    """What every suite's task record derives from its protocol fields (``suite``, ``name``, ``camera``,
-    ``horizon``, ``action_repeat``, ``success_steps``): shared by :class:`TaskSpec` and the suites' own
-    richer task records (e.g. Kitchen's)."""
-
-    suite: str
-    name: str
-    camera: str
-    horizon: int
-    action_repeat: int
-    success_steps: int
-
-    @property
-    def policy_steps(self) -> int:
-        return math.ceil(self.horizon / self.action_repeat)
-
-    @property
-    def success_rule(self) -> str:
-        return f"more_than_{self.success_steps}"
-
-    def to_dict(self) -> dict:
-        return {"suite": self.suite, "name": self.name, "camera": self.camera, "horizon": self.horizon,
-                "action_repeat": self.action_repeat, "success_steps": self.success_steps}
-
-
-@dataclass(frozen=True)
-class TaskSpec(TaskProtocol):
-    """One task of a suite's protocol.
-
-    ``horizon`` counts environment steps (hu2023pre's ``max_path_length``); a policy decides every
-    ``action_repeat`` of them, so an episode has :attr:`policy_steps` decisions, and as many frames.
-    ``success_steps``: an episode succeeds when the task's success flag is set on more than this many policy
-    steps (hu2023pre: 10 on Meta-World, 5 on Kitchen)."""
-
-    suite: str
-    name: str
-    camera: str
-    horizon: int
-    action_repeat: int = 1
-    success_steps: int = 0
-
+from . import kitchen, metaworld
+from .protocol import (
+    RobotError,
+    TaskProtocol,
+    TaskSpec,
+    as_spec,
+    episode_seed,
+    policy_step,
+    run_policy_episode,
+    variant_flags,
+)
 
 INTERFACE = ("NAME", "TASKS", "ACTION_DIM", "make_env", "make_expert")
 
+SUITES: Registry[ModuleType] = Registry("robot suite", error=RobotError)
 
-def _load(name: str) -> tuple[ModuleType | None, str]:
-    """(module, "") when suite ``name`` is installed and implements the interface, else (None, why not)."""
-    module_name = SUITES[name]
-    try:
-        if importlib.util.find_spec(module_name) is None:
-            return None, f"no module {module_name}"
-    except ModuleNotFoundError:
-        return None, f"no module {module_name}"
-    module = importlib.import_module(module_name)  # suite modules import their simulators lazily
+
+def _add_suite(module: ModuleType, description: str) -> None:
+    SUITES.add(module.NAME, module, description)
+
+
+_add_suite(metaworld, "Meta-World 3.x, the 8 tasks of hu2023pre")
+_add_suite(kitchen, "gymnasium-robotics FrankaKitchen-v1, 5 tasks")
+
+
+def why_unavailable(name: str) -> str:
+    """"" when suite ``name`` implements the interface, else why not (one line)."""
+    module = SUITES.get(name)
     missing = [attr for attr in INTERFACE if not hasattr(module, attr)]
-    if missing:
-        return None, f"{module_name} lacks {', '.join(missing)} of the suite interface"
-    return module, ""
+    return f"{module.__name__} lacks {', '.join(missing)} of the suite interface" if missing else ""
 
 
 def available_suites() -> list[str]:
-    """Suites installed here that implement the interface, in :data:`SUITES` order."""
-    return [name for name in SUITES if _load(name)[0] is not None]
+    """Suites that implement the interface, in :data:`SUITES` order."""
+    return [name for name in SUITES if not why_unavailable(name)]
 
 
 def get_suite(name: str) -> ModuleType:
     """The suite module of ``name`` (see the module docstring for what it exposes)."""
-    if name not in SUITES:
-        raise RobotError(f"unknown robot suite {name!r}; known: {', '.join(SUITES)}")
-    module, why = _load(name)
-    if module is None:
+    module = SUITES.get(name)  # RobotError for an unknown name
+    why = why_unavailable(name)
+    if why:
         raise RobotError(f"robot suite {name!r} is not available here ({why})")
     return module
-
-
-def why_unavailable(name: str) -> str:
-    return _load(name)[1]
-
-
-def as_spec(task) -> TaskSpec:
-    """A suite's task entry (anything with ``to_dict()`` of TaskSpec's fields) as a TaskSpec."""
-    return task if isinstance(task, TaskSpec) else TaskSpec(**task.to_dict())
 
 
 def find_task(task: str, suites: list[str] | None = None) -> TaskSpec:
@@ -178,54 +127,6 @@ def suite_of(task: str) -> str:
     return find_task(task).suite
 
 
-def episode_seed(seed: int, stream: str, task: str, index: int) -> int:
-    """Seed of one episode: a function of (seed, stream, task, index) only ("demo" and "eval" streams)."""
-    digest = hashlib.blake2b(f"{stream}/{task}/{index}".encode(), digest_size=4, key=str(seed).encode()).digest()
-    return int.from_bytes(digest, "big") & 0x7FFFFFFF
-
-
-def policy_step(env, action: np.ndarray, action_repeat: int = 1, env_steps_left: int | None = None):
-    """Apply one policy action for ``action_repeat`` environment steps (at most ``env_steps_left``).
-
-    Returns (obs, success after the last environment step, environment steps taken)."""
-    repeat = action_repeat if env_steps_left is None else max(1, min(action_repeat, env_steps_left))
-    for _ in range(repeat):
-        obs, success = env.step(action)
-    return obs, success, repeat
-
-
-def variant_flags(env) -> dict[str, bool]:
-    """The flags of a task's other success rules after the last step (an env's optional ``variant_flags()``,
-    e.g. Kitchen's "gymnasium" rule beside Hu's); {} for suites with one rule."""
-    get = getattr(env, "variant_flags", None)
-    return dict(get()) if get is not None else {}
-
-
-def run_policy_episode(env, act, seed: int, spec: TaskSpec, render: bool = False,
-                       variants: dict | None = None):
-    """One episode under ``spec``'s clock: ``act(obs, frame)`` is asked once per policy step.
-
-    Returns (actions: policy_steps x A float32, success: policy_steps bool, frames: list or None). Frame t (when
-    ``render``) is the observation before action t. ``variants``, when given, is filled with the other success
-    rules' flags per policy step (name -> policy_steps bool; see :func:`variant_flags`)."""
-    obs = env.reset(seed)
-    steps = spec.policy_steps
-    actions, success, frames = [], np.zeros(steps, dtype=bool), [] if render else None
-    left = spec.horizon
-    for t in range(steps):
-        frame = env.render() if render else None
-        if render:
-            frames.append(frame)
-        action = np.asarray(act(obs, frame), dtype=np.float32)
-        actions.append(action)
-        obs, success[t], taken = policy_step(env, action, spec.action_repeat, left)
-        if variants is not None:
-            for name, flag in variant_flags(env).items():
-                variants.setdefault(name, np.zeros(steps, dtype=bool))[t] = flag
-        left -= taken
-    return np.stack(actions), success, frames
-
-
-__all__ = ["INTERFACE", "SUITES", "RobotError", "TaskSpec", "as_spec", "available_suites", "episode_seed",
-           "find_task", "get_suite", "policy_step", "run_policy_episode", "suite_of", "variant_flags",
+__all__ = ["INTERFACE", "SUITES", "RobotError", "TaskProtocol", "TaskSpec", "as_spec", "available_suites",
+           "episode_seed", "find_task", "get_suite", "policy_step", "run_policy_episode", "suite_of", "variant_flags",
            "why_unavailable"]

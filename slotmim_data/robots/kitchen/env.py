@@ -59,7 +59,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slotmim_data.robots import RobotError, TaskProtocol, episode_seed  # noqa: F401 - episode_seed: the suites' one stream rule
+from slotmim_data.robots.protocol import RobotError, TaskProtocol, episode_seed  # noqa: F401 - episode_seed: the suites' one stream rule
 from slotmim_data.robots.rendering import Camera, RenderSettings, ensure_offscreen_gl, subtree_geoms
 
 

@@ -11,7 +11,6 @@ tasks of the same names stand in (docs/manipulation.md, protocol table).
 
 from __future__ import annotations
 
-from slotmim_data.robots import TaskSpec
 from slotmim_data.robots.metaworld.env import (
     ROLE_BODIES,
     MetaWorldEnv,
@@ -21,6 +20,7 @@ from slotmim_data.robots.metaworld.env import (
     versions,
 )
 from slotmim_data.robots.metaworld.experts import ExpertEpisode, expert_policy, make_expert, run_expert
+from slotmim_data.robots.protocol import TaskSpec
 from slotmim_data.robots.rendering import RenderSettings
 
 NAME = "metaworld"

@@ -8,7 +8,7 @@ from importlib.metadata import version
 import numpy as np
 
 from slotmim_data.extras import require
-from slotmim_data.robots import RobotError
+from slotmim_data.robots.protocol import RobotError
 from slotmim_data.robots.rendering import Camera, RenderSettings, ensure_offscreen_gl, subtree_geoms
 
 # Bodies whose subtree is the manipulated object / the visible target of each task (from the task XMLs:
