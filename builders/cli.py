@@ -31,6 +31,8 @@ from slotmim_data.catalogs import catalogs_root, data_root, inside
 from slotmim_data.cli import App
 from slotmim_data.log import ProgressLines
 
+from .recipes import all_recipes
+
 app = App(no_args_is_help=True,
           help="Build, query and check pre-training datasets (Parquet catalogs + webdataset shards).")
 console = Console(stderr=True, soft_wrap=True)  # messages stay whole lines in a log file or a pipe
@@ -137,8 +139,7 @@ def build_dir_for(name: str, out: Path) -> Path:
 @app.command("list")
 def list_cmd(data_root: Path = typer.Option(None, help="Raw-data root [env SLOTMIM_DATA, default ./datasets]")):
     """The recipes and sources that exist, their sizes and where each expects its raw data."""
-    from .recipes import all_recipes
-    from .sources import get_source, source_names
+    from .sources import get_source, source_names  # start-up: the readers pull numpy and pyarrow
 
     data_root = data_root or default_data_root()
     t = Table(title="recipes", title_justify="left")
@@ -164,7 +165,7 @@ def list_cmd(data_root: Path = typer.Option(None, help="Raw-data root [env SLOTM
 @app.command("sample-data")
 def sample_data_cmd(directory: Path = typer.Argument(..., help="Folder to create (must be new or empty)")):
     """Write the embedded sample raw tree (ImageNet, COCO and VOC layouts), generated procedurally."""
-    from .sample_data import SAMPLE_IMAGES, write_sample_tree
+    from .sample_data import SAMPLE_IMAGES, write_sample_tree  # start-up: numpy and PIL
     try:
         with reporter() as rep:
             rep.phase(f"writing the sample tree to {directory}", total=SAMPLE_IMAGES)
@@ -205,8 +206,8 @@ def build(
                                                          "ray://head:10001) [env RAY_ADDRESS, else a local Ray]"),
 ):
     """Build a recipe into OUT/NAME/{catalog.parquet, shards/, build.json, rejects.parquet}."""
-    from .build import BuildError, BuildOptions
-    from .build import build as run_build
+    from .build import BuildError, BuildOptions  # start-up: the build pulls pyarrow and numpy
+    from .build import build as run_build  # start-up: as above
 
     if name is not None:
         inside(out or default_out(), name)  # a safe folder name that stays inside --out, before anything is written
@@ -250,7 +251,7 @@ def query(
                                        "(the viewer's SQL box stops at 60 s too)"),
 ):
     """Run a read-only DuckDB query over the built catalogs (Ctrl-C stops it)."""
-    from .query import QueryError, python_rows, run
+    from .query import QueryError, python_rows, run  # start-up: duckdb and pyarrow
 
     if format not in ("table", "csv", "json", "parquet"):
         fail(f"--format {format!r}: expected table, csv, json or parquet")
@@ -333,7 +334,7 @@ def stats(
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables"),
 ):
     """The paper's Table 1 columns (#Image, #Obj/Img, #Class, Type, Video) and size summaries."""
-    from .stats import catalog_stats
+    from .stats import catalog_stats  # start-up: duckdb and pyarrow
 
     d = build_dir_for(name, out or default_out())
     st = catalog_stats(d)
@@ -409,7 +410,7 @@ def verify(
     out: Optional[Path] = typer.Option(None, help="Output root [env SLOTMIM_CATALOGS]"),
 ):
     """Re-read every shard: each row's member at its offset, sha256 of its bytes, counts vs build.json."""
-    from .verify import verify as run_verify
+    from .verify import verify as run_verify  # start-up: pyarrow
 
     d = build_dir_for(name, out or default_out())
     try:

@@ -41,7 +41,7 @@ def serve(
     import uvicorn
 
     # viewer.app needs starlette and jinja2 (the serve extra): imported once missing_extra() found them
-    from viewer.app import create_app
+    from viewer.app import create_app  # the serve extra (starlette, jinja2), checked by missing_extra()
 
     for spec in encoder or []:
         if not isinstance(spec, str) or ":" not in spec or spec.startswith(":") or spec.endswith(":"):

@@ -76,7 +76,7 @@ class Similarity:
 
     def _encoder(self, spec: str):
         # evals (torch, timm) is needed only when similarity is asked for: imported here, not at start-up
-        from evals.encoders import load_encoder
+        from evals.encoders import load_encoder  # start-up: torch and timm, only when similarity is asked for
         if spec not in self._encoders:
             self._encoders[spec] = load_encoder(spec, "cpu")
         return self._encoders[spec]
@@ -85,8 +85,8 @@ class Similarity:
         # see _encoder: the evaluations' catalog reader and feature extraction, imported on first use
         import torch
 
-        from evals.catalogs import CatalogImages, read_catalog
-        from evals.knn import extract_features
+        from evals.catalogs import CatalogImages, read_catalog  # start-up: torch (see _encoder)
+        from evals.knn import extract_features  # start-up: torch (see _encoder)
         _, _, spec = key
         try:
             if self.threads:

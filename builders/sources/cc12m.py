@@ -21,6 +21,8 @@ import logging
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from slotmim_data.atomic import atomic_path
+
 from .base import LayoutError, Payload, Record, Reject, Source, register
 
 MEMBER_EXTS = (".jpg", ".jpeg", ".png", ".webp")
@@ -71,7 +73,6 @@ def cached_image_members(tar: Path, index_dir: Path | None, stats: dict | None =
                       "offset": pa.array([m[1] for m in rows], pa.int64()),
                       "size": pa.array([m[2] for m in rows], pa.int64())}).replace_schema_metadata(stamp)
     try:
-        from slotmim_data.atomic import atomic_path
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path, fsync=False) as tmp:
             pq.write_table(table, tmp)

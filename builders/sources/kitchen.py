@@ -37,6 +37,9 @@ from typing import Any
 
 import numpy as np
 
+from slotmim_data.robots import episode_seed, get_suite
+from slotmim_data.robots.rendering import RenderSettings
+
 from .base import LayoutError, Record, Reject, Source, register
 
 
@@ -47,23 +50,26 @@ class KitchenDemoTask:
     horizon: int
 
 
+def _suite():
+    """The Kitchen suite module, from the suite registry (imported on first use: ~0.2 s)."""
+    return get_suite("kitchen")
+
+
 def _config(options: dict[str, Any], seed: int | None = None):
     """(tasks, demos per task, max attempts, seed, render settings); ``seed``: the build's (None: options')."""
-    from slotmim_data.robots.kitchen import TASKS, RenderSettings
-
     raw = options.get("tasks")
     if not raw:
         raise LayoutError("source 'kitchen': the recipe lists no tasks; expected options.tasks = "
-                          f"[{{name = \"micro_open\"}}, ...] with names from {', '.join(TASKS)}")
+                          f"[{{name = \"micro_open\"}}, ...] with names from {', '.join(_suite().TASKS)}")
     tasks = []
     for item in raw:
         if not isinstance(item, dict) or "name" not in item:
             raise LayoutError(f"source 'kitchen': task entry {item!r} needs a name, e.g. {{name = \"micro_open\"}}")
         name = str(item["name"])
-        if name not in TASKS:
+        if name not in _suite().TASKS:
             raise LayoutError(f"source 'kitchen': unknown task {name!r} in the recipe; expected one of "
-                              f"{', '.join(TASKS)}")
-        spec = TASKS[name]
+                              f"{', '.join(_suite().TASKS)}")
+        spec = _suite().TASKS[name]
         horizon = int(item.get("horizon", spec.horizon))
         if not 0 < horizon <= 280:
             raise LayoutError(f"source 'kitchen': task {name} has horizon {horizon}; expected 1..280")
@@ -93,27 +99,18 @@ class Kitchen(Source):
         _config(self.options, self.seed)
 
     def records(self, root: Path, splits: Iterable[str]) -> Iterator[Record]:
-        from slotmim_data.robots.kitchen import (
-            KitchenEnv,
-            default_episode_cache,
-            demonstrate,
-            demonstrator_name,
-            episode_seed,
-            versions,
-        )
-
         tasks, demos_per_task, max_attempts, seed, render = _config(self.options, self.seed)
         # Planned episodes (about a second of planning a step) are cached physics-only, keyed by the code that
         # planned them: a rebuild, or a build after the benchmark, plans nothing twice.
-        cache = default_episode_cache() if self.options.get("episode_cache", True) else None
-        sim = versions()
+        cache = _suite().default_episode_cache() if self.options.get("episode_cache", True) else None
+        sim = _suite().versions()
         for task_index, spec in enumerate(tasks):
             kept = 0
-            with KitchenEnv(spec.name) as env:
+            with _suite().KitchenEnv(spec.name) as env:
                 min_steps = env.spec.success_steps
                 for attempt in range(max_attempts):
                     ep_seed = episode_seed(seed, "demo", spec.name, attempt)
-                    episode = demonstrate(env, ep_seed, spec.horizon, cache)
+                    episode = _suite().demonstrate(env, ep_seed, spec.horizon, cache)
                     steps = list(zip(episode.states, episode.objects, episode.actions, episode.success,
                                      episode.gymnasium, episode.elements))
                     flags = np.asarray(episode.success)
@@ -130,7 +127,7 @@ class Kitchen(Source):
                             meta={"task": spec.name, "episode": kept, "step": step, "action": _round(action),
                                   "state": _round(state), "objects": _round(objects), "element": _round(element),
                                   "success": bool(solved), "gymnasium_success": bool(gym),
-                                  "demonstrator": demonstrator_name(spec.name), "camera": spec.camera,
+                                  "demonstrator": _suite().demonstrator_name(spec.name), "camera": spec.camera,
                                   "horizon": spec.horizon, "episode_seed": ep_seed, "attempt": attempt,
                                   "first_success_step": first, "success_steps": int(flags.sum()),
                                   "gymnasium_success_steps": gym_steps, "width": render.width,
@@ -146,12 +143,10 @@ class Kitchen(Source):
     def load(self, root: Path, records: list[Record]) -> Iterator[tuple[Record, Any]]:
         from PIL import Image
 
-        from slotmim_data.robots.kitchen import KitchenEnv, KitchenExpert, RenderSettings, make_demonstrator
-
         episodes: dict[str, list[Record]] = {}
         for rec in records:
             episodes.setdefault(rec.video_uid, []).append(rec)
-        envs: dict[tuple, KitchenEnv] = {}
+        envs: dict[tuple, Any] = {}
         try:
             for uid in sorted(episodes):
                 recs = sorted(episodes[uid], key=lambda r: r.frame_index)
@@ -159,7 +154,7 @@ class Kitchen(Source):
                 settings = RenderSettings.from_dict(meta["render"])
                 key = (meta["task"], meta["camera"], settings)
                 if key not in envs:
-                    envs[key] = KitchenEnv(meta["task"], meta["camera"], settings)
+                    envs[key] = _suite().KitchenEnv(meta["task"], meta["camera"], settings)
                 env = envs[key]
                 # A scripted episode is replayed by its script (checked against the recorded actions); a
                 # planned one by its recorded actions (the planner rounds its actions as the catalog does), and
@@ -167,7 +162,9 @@ class Kitchen(Source):
                 # (the planner is deterministic given the episode seed).
                 scripted = meta.get("demonstrator", "script") == "script"
                 env.reset(meta["episode_seed"])
-                expert = KitchenExpert(env.task) if scripted else make_demonstrator(env, meta["episode_seed"])
+                suite = _suite()
+                seed = meta["episode_seed"]
+                expert = suite.KitchenExpert(env.task) if scripted else suite.make_demonstrator(env, seed)
                 wanted = {r.frame_index: r for r in recs}
                 for step in range(max(wanted) + 1):
                     rec = wanted.get(step)

@@ -45,6 +45,9 @@ from typing import Any
 
 import numpy as np
 
+from slotmim_data.robots import TaskSpec, episode_seed, get_suite, policy_step, run_policy_episode
+from slotmim_data.robots.rendering import RenderSettings
+
 from .base import LayoutError, Record, Reject, Source, register
 
 MAX_HORIZON = 500  # Meta-World truncates episodes at 500 environment steps
@@ -61,8 +64,6 @@ class DemoConfig:
     @classmethod
     def from_options(cls, options: dict[str, Any], seed: int | None = None) -> "DemoConfig":
         """The recipe's options; ``seed``: the build's (None: the options' seed, else 0)."""
-        from slotmim_data.robots import TaskSpec
-        from slotmim_data.robots.rendering import RenderSettings
 
         raw = options.get("tasks")
         if not raw:
@@ -79,6 +80,11 @@ class DemoConfig:
                                   "(and optionally action_repeat, success_steps: integers)") from None
         return cls(tuple(tasks), int(options.get("demos_per_task", 25)), int(options.get("max_attempts", 200)),
                    int(options.get("seed", 0)) if seed is None else seed, RenderSettings.from_dict(options))
+
+
+def _suite():
+    """The Meta-World suite module, from the suite registry (imported on first use: ~0.2 s)."""
+    return get_suite("metaworld")
 
 
 @dataclass
@@ -98,12 +104,10 @@ def collect_demos(spec, config: DemoConfig) -> tuple[list[Demo], float]:
     """The first `demos_per_task` successful expert episodes of a task (success flag on more than
     `spec.success_steps` policy steps; 0: at some step), physics only, and the control period (seconds of
     simulated time per environment step)."""
-    from slotmim_data.robots import episode_seed, run_policy_episode
-    from slotmim_data.robots.metaworld import make_env, make_expert
 
     kept = []
-    with make_env(spec.name) as env:
-        expert = make_expert(env)
+    with _suite().make_env(spec.name) as env:
+        expert = _suite().make_expert(env)
         for attempt in range(config.max_attempts):
             seed = episode_seed(config.seed, "demo", spec.name, attempt)
             actions, success, _ = run_policy_episode(env, lambda obs, _frame: expert(obs), seed, spec)
@@ -135,10 +139,9 @@ class MetaWorld(Source):
                      "multisamples", "resize")  # RenderSettings' keys from width on
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
-        from slotmim_data.robots.metaworld import known_tasks
 
         config = DemoConfig.from_options(self.options, self.seed)
-        tasks = set(known_tasks())
+        tasks = set(_suite().known_tasks())
         for spec in config.tasks:
             if spec.name not in tasks:
                 raise LayoutError(f"source 'metaworld': unknown task {spec.name!r} in the recipe; expected a v3 "
@@ -151,11 +154,10 @@ class MetaWorld(Source):
                                   "expected 1 or more")
 
     def records(self, root: Path, splits: Iterable[str]) -> Iterator[Record]:
-        from slotmim_data.robots.metaworld import versions
 
         config = DemoConfig.from_options(self.options, self.seed)
         render = config.render.to_dict()
-        sim = versions()
+        sim = _suite().versions()
         for task_index, spec in enumerate(config.tasks):
             demos, dt = collect_demos(spec, config)
             for episode, demo in enumerate(demos):
@@ -178,8 +180,6 @@ class MetaWorld(Source):
     def load(self, root: Path, records: list[Record]) -> Iterator[tuple[Record, Any]]:
         from PIL import Image
 
-        from slotmim_data.robots.metaworld import make_env
-        from slotmim_data.robots.rendering import RenderSettings
 
         episodes: dict[str, list[Record]] = {}
         for rec in records:
@@ -192,7 +192,7 @@ class MetaWorld(Source):
                 settings = RenderSettings.from_dict(meta["render"])
                 key = (meta["task"], meta["camera"], settings)
                 if key not in envs:
-                    envs[key] = make_env(meta["task"], meta["camera"], settings)
+                    envs[key] = _suite().make_env(meta["task"], meta["camera"], settings)
                 yield from _replay(envs[key], recs, Image)
         finally:
             for env in envs.values():
@@ -200,10 +200,8 @@ class MetaWorld(Source):
 
 
 def _replay(env, recs: list[Record], Image) -> Iterator[tuple[Record, Any]]:
-    from slotmim_data.robots import policy_step
-    from slotmim_data.robots.metaworld import make_expert
 
-    expert = make_expert(env)
+    expert = _suite().make_expert(env)
     meta = recs[0].meta
     repeat, left = int(meta.get("action_repeat", 1)), int(meta["horizon"])
     obs = env.reset(meta["episode_seed"])

@@ -1,7 +1,7 @@
 """``slotmim-eval manipulation`` (a typer sub-app of :mod:`evals.cli`) and ``slotmim-eval robot-objectness``.
 
-Imports only :mod:`evals.cli_common`; :mod:`evals.cli` adds this app with ``app.add_typer`` and registers
-``robot_objectness_command``. Nothing heavy is imported before a command runs.
+:mod:`evals.cli` adds this app with ``app.add_typer`` and registers ``robot_objectness_command``. Nothing heavy
+(torch) is imported before a command runs: the modules that need it are imported by the commands.
 """
 
 from __future__ import annotations
@@ -33,7 +33,11 @@ from evals.cli_common import (
     split_list,
 )
 from evals.errors import EvalInputError
+from evals.manipulation.experts import expert_success
+from evals.manipulation.rollout import RolloutError
+from evals.results import make_record, write_result
 from slotmim_data.cli import App
+from slotmim_data.robots import as_spec, get_suite
 
 log = logging.getLogger(__name__)
 
@@ -89,9 +93,9 @@ def manipulation_command(
         return
     import json
 
-    from evals.manipulation.demos import load_suite_demos, selected_suites, tasks_by_suite
-    from evals.manipulation.presets import load_preset
-    from evals.manipulation.train import evaluate_manipulation
+    from evals.manipulation.demos import load_suite_demos, selected_suites, tasks_by_suite  # start-up: torch
+    from evals.manipulation.presets import load_preset  # start-up: torch (the config lives with the trainer)
+    from evals.manipulation.train import evaluate_manipulation  # start-up: torch
 
     config = load_preset(preset)
     overrides = dict(suite=suite, demos_per_task=demos_per_task, steps=steps, batch_size=batch_size, lr=lr,
@@ -100,10 +104,7 @@ def manipulation_command(
     for key, value in overrides.items():
         if value is not None:
             setattr(config, key, value)
-    try:
-        config.validate()
-    except ValueError as exc:
-        raise EvalInputError(str(exc)) from None
+    config.validate()  # EvalInputError: one line, exit 2
     encoder = encoder or config.encoder
     if not encoder and config.input == "frames":
         raise EvalInputError(f"preset {config.preset!r} names no encoder; pass --encoder SPEC")
@@ -111,8 +112,6 @@ def manipulation_command(
     if tasks is not None:
         config.tasks = tasks_by_suite(split_list(tasks), suites)
     elif config.tasks_per_suite:
-        from slotmim_data.robots import get_suite
-
         for name in suites:
             config.tasks.setdefault(name, list(get_suite(name).TASKS)[:config.tasks_per_suite])
     demo_sets = load_suite_demos(suites, config.tasks, config.demos_per_task, catalogs=catalog,
@@ -120,7 +119,7 @@ def manipulation_command(
                                  seed=demo_seed, workers=workers, strict=tasks is not None)
     out = out or default_results_dir() / "manipulation"
     if config.input == "state":
-        from evals.manipulation.state import ENCODER, evaluate_state_oracle, summary_lines
+        from evals.manipulation.state import ENCODER, evaluate_state_oracle, summary_lines  # start-up: torch
 
         summary = evaluate_state_oracle(demo_sets, config, out, workers=workers, envs_per_worker=envs_per_worker,
                                         device=device)
@@ -134,8 +133,6 @@ def manipulation_command(
     enc = load_encoder(encoder, config.img_size, device, threads or config.threads or None)
     method, pretrain_dataset = labels(enc, method, pretrain_dataset)
     encoder_slug = slug(encoder)
-    from evals.manipulation.rollout import RolloutError
-
     try:
         with Progress() as progress:
             summary = evaluate_manipulation(enc, demo_sets, config, out, encoder_slug, method=method,
@@ -178,8 +175,7 @@ def robot_objectness_command(
     threads: ThreadsOpt = None,
 ) -> None:
     """Jaccard of attention / prototype maps vs MuJoCo masks of the manipulated object and target, on demo frames."""
-    from evals.manipulation.robot_objectness import KIND, evaluate_robot_objectness
-    from evals.results import make_record, write_result
+    from evals.manipulation.robot_objectness import KIND, evaluate_robot_objectness  # start-up: torch
 
     enc = load_encoder(encoder, img_size, device, threads)
     method, pretrain_dataset = labels(enc, method, pretrain_dataset)
@@ -220,9 +216,7 @@ def experts_command(
     """The scripted experts' success per task on the evaluation episodes (physics only), under every rule."""
     import os
 
-    from evals.manipulation.demos import selected_suites, tasks_by_suite
-    from evals.manipulation.experts import expert_success
-    from slotmim_data.robots import as_spec, get_suite
+    from evals.manipulation.demos import selected_suites, tasks_by_suite  # start-up: torch
 
     suites = selected_suites(suite)
     wanted = tasks_by_suite(split_list(tasks), suites) if tasks else {}

@@ -12,14 +12,12 @@ import time
 import numpy as np
 
 from evals.manipulation.rollout import SuccessRule, evaluation_seeds, reported_rules, success_rates
-from slotmim_data.robots import TaskSpec
+from slotmim_data.robots import TaskSpec, get_suite, run_policy_episode
 
 
 def expert_flags(spec: TaskSpec, seeds: list[int], variants: dict | None = None) -> np.ndarray:
     """Episodes x policy steps success flags of the scripted expert of ``spec``; ``variants``, when given, gets
     the other success rules' flags (name -> episodes x policy steps)."""
-    from slotmim_data.robots import get_suite, run_policy_episode
-
     suite = get_suite(spec.suite)
     flags, per_episode = [], []
     with suite.make_env(spec.name) as env:

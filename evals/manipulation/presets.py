@@ -10,7 +10,7 @@ from pathlib import Path
 
 from evals.errors import EvalInputError
 from evals.manipulation.train import ManipulationConfig
-from slotmim_data.tomlcfg import ConfigError, check_dataclass, load_chain, load_toml
+from slotmim_data.tomlcfg import check_dataclass, load_chain, load_toml
 
 PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
 PREFIX = "manipulation-"
@@ -39,15 +39,12 @@ def _path(name: str) -> Path:
 def load_preset(name: str) -> ManipulationConfig:
     """The preset's values (strictly typed, ``base`` chain applied) as a validated config."""
     values: dict = {}
-    try:
-        for path, table in load_chain(name, _path):
-            values.update(check_dataclass(table, ManipulationConfig, f"manipulation preset {path}:"))
-    except ConfigError as exc:
-        raise EvalInputError(str(exc)) from None
+    for path, table in load_chain(name, _path):  # ConfigError (a UserError): one line, exit 2
+        values.update(check_dataclass(table, ManipulationConfig, f"manipulation preset {path}:"))
     values["preset"] = Path(name).stem if name.endswith(".toml") else name
     config = ManipulationConfig(**values)
     try:
         config.validate()
-    except ValueError as exc:
+    except EvalInputError as exc:  # the preset named in front
         raise EvalInputError(f"manipulation preset {name!r}: {exc}") from None
     return config

@@ -41,9 +41,10 @@ from typing import Optional
 
 import numpy as np
 
+from evals.errors import EvalInputError
 from evals.manipulation.frames import FrameCodec
-from slotmim_data.robots import TaskSpec, episode_seed
-from slotmim_data.robots.rendering import RenderSettings
+from slotmim_data.robots import TaskSpec, episode_seed, get_suite, policy_step, run_policy_episode, variant_flags
+from slotmim_data.robots.rendering import RenderSettings, ensure_offscreen_gl
 
 ActFn = Callable[[np.ndarray], np.ndarray]  # frames B x S x S x 3 uint8 (or states B x D) -> actions B x A
 
@@ -63,7 +64,8 @@ class SuccessRule:
             return cls("more_than", spec.success_steps if spec is not None else 10)
         if text.startswith("more_than_") and text[len("more_than_"):].isdigit():
             return cls("more_than", int(text[len("more_than_"):]))
-        raise ValueError(f"unknown success rule {text!r}; expected hu, any, final or more_than_N (e.g. more_than_10)")
+        raise EvalInputError(f"unknown success rule {text!r}; expected hu, any, final or more_than_N "
+                             "(e.g. more_than_10)")
 
     @property
     def name(self) -> str:
@@ -119,8 +121,6 @@ def _worker(conn, spec: dict, render: dict, codec: tuple[int, int], img_size: in
             inputs: str = "frames") -> None:
     # One llvmpipe thread per worker: the parallelism comes from the processes.
     os.environ.setdefault("LP_NUM_THREADS", "1")
-    from slotmim_data.robots import TaskSpec, get_suite, policy_step, run_policy_episode, variant_flags
-    from slotmim_data.robots.rendering import ensure_offscreen_gl
 
     ensure_offscreen_gl()
     envs = []

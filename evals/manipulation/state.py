@@ -45,6 +45,8 @@ from evals.manipulation.train import (
     result_path,
     result_records,
 )
+from evals.results import write_result
+from slotmim_data.robots import get_suite, policy_step
 
 log = logging.getLogger(__name__)
 ENCODER = "state"  # the encoder spec of the oracle's results (its own row in the report)
@@ -53,8 +55,6 @@ METHOD = "state-oracle"
 
 def demo_states(demos: DemoSet) -> tuple[np.ndarray, int]:
     """(N x D float32 states of the demo rows, episodes whose replayed success flags differ from the catalog)."""
-    from slotmim_data.robots import get_suite, policy_step
-
     suite = get_suite(demos.suite)
     states = []
     diverged = 0
@@ -127,8 +127,6 @@ def run_state_task(demos: DemoSet, states: np.ndarray, config: ManipulationConfi
 def evaluate_state_oracle(demo_sets: dict[str, DemoSet], config: ManipulationConfig, out_dir: Path, *,
                           workers: int = 0, envs_per_worker: int = 0, device: str = "cpu") -> dict:
     """Every (task, seed) of ``config`` with the state oracle; one result JSON each. Returns the summary."""
-    from evals.results import write_result
-
     config.validate()
     torch_device = torch.device(device)
     per_seed: dict[int, dict[str, float]] = {s: {} for s in config.seeds}

@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from evals.encoders import Encoder, torch_threads
+from evals.errors import EvalInputError
 from evals.manipulation.demos import DemoSet
 from evals.manipulation.features import demo_tokens, encode_frames
 from evals.manipulation.policy import MLPS, POOL_HEADS, AttentivePolicy, default_num_heads
@@ -40,6 +41,8 @@ from evals.manipulation.rollout import (
     reported_rules,
     success_rates,
 )
+from evals.results import make_record, write_result
+from slotmim_data.robots import SUITES
 
 KIND = "manipulation"
 log = logging.getLogger(__name__)
@@ -77,28 +80,27 @@ class ManipulationConfig:
     input: str = "frames"  # frames (an encoder's tokens) or state (the state-based oracle, evals.manipulation.state)
 
     def validate(self) -> None:
-        from slotmim_data.robots import SUITES
-
+        """EvalInputError (one line, exit 2; a ValueError too) for a value outside its rule."""
         SuccessRule.parse(self.success_rule)
         if self.suite != "all" and self.suite not in SUITES:
-            raise ValueError(f"suite {self.suite!r}: expected {', '.join(SUITES)} or all")
+            raise EvalInputError(f"suite {self.suite!r}: expected {', '.join(SUITES)} or all")
         if self.pool_head not in POOL_HEADS:
-            raise ValueError(f"pool_head {self.pool_head!r}: expected one of {', '.join(POOL_HEADS)}")
+            raise EvalInputError(f"pool_head {self.pool_head!r}: expected one of {', '.join(POOL_HEADS)}")
         if self.mlp not in MLPS:
-            raise ValueError(f"mlp {self.mlp!r}: expected one of {', '.join(MLPS)}")
+            raise EvalInputError(f"mlp {self.mlp!r}: expected one of {', '.join(MLPS)}")
         for name in ("tasks", "demos_catalogs", "demos_recipes"):
             unknown = sorted(set(getattr(self, name)) - set(SUITES))
             if unknown:
-                raise ValueError(f"{name}: unknown suite {unknown[0]!r}; expected keys among {', '.join(SUITES)}")
+                raise EvalInputError(f"{name}: unknown suite {unknown[0]!r}; expected keys among {', '.join(SUITES)}")
         if self.input not in ("frames", "state"):
-            raise ValueError(f"input {self.input!r}: expected frames (an encoder's tokens) or state (the oracle)")
+            raise EvalInputError(f"input {self.input!r}: expected frames (an encoder's tokens) or state (the oracle)")
         if self.threads < 0:
-            raise ValueError(f"threads must be 0 (torch's default) or positive, got {self.threads}")
+            raise EvalInputError(f"threads must be 0 (torch's default) or positive, got {self.threads}")
         for name in ("demos_per_task", "steps", "batch_size", "eval_every", "eval_episodes", "img_size"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+                raise EvalInputError(f"{name} must be positive, got {getattr(self, name)}")
         if not self.seeds:
-            raise ValueError("seeds: at least one seed is needed")
+            raise EvalInputError("seeds: at least one seed is needed")
 
 
 @dataclass
@@ -221,8 +223,6 @@ def protocol_fields(demos: DemoSet, config: ManipulationConfig) -> dict:
 
 def result_records(run: RunResult, encoder_spec: str, method: str, pretrain_dataset: str,
                    config: ManipulationConfig, demos: Optional[DemoSet] = None) -> list[dict]:
-    from evals.results import make_record
-
     rule = SuccessRule.parse(run.success_rule)
     common = dict(method=method, pretrain_dataset=pretrain_dataset, task=run.task, seed=run.seed,
                   success_rule=rule.name, success_rule_text=rule.describe(),
@@ -248,8 +248,6 @@ def evaluate_manipulation(encoder: Encoder, demo_sets: dict[str, DemoSet], confi
 
     ``progress(name, unit)`` gives an ``update(done, total)`` per phase: each task's tokens, and the
     (task, seed) runs, whose ETA is the command's."""
-    from evals.results import write_result
-
     config.validate()
     device = encoder.device
     per_seed: dict[int, dict[str, float]] = {s: {} for s in config.seeds}

@@ -1,8 +1,10 @@
 """Simulated robot suites: environments, scripted experts and the evaluation protocol of each task.
 
 Two suites are known by name, in the :data:`SUITES` registry (``slotmim_data.registry.Registry``); each lives
-in its own sub-package, imported here: the suite modules are light (numpy), they import their simulators (MuJoCo,
-Meta-World, gymnasium-robotics: heavy, and the ``robot`` extra may be missing) inside their functions:
+in its own sub-package, registered as a lazy entry: imported on first use (``get_suite``), since a suite module
+costs ~0.2 s to import and every importer of this package would pay it. The suite modules import their
+simulators (MuJoCo, Meta-World, gymnasium-robotics: heavier still, and the ``robot`` extra may be missing) inside
+their functions:
 
 * ``metaworld`` -> :mod:`slotmim_data.robots.metaworld` (Meta-World 3.x, 8 tasks of hu2023pre)
 * ``kitchen``   -> :mod:`slotmim_data.robots.kitchen` (gymnasium-robotics ``FrankaKitchen-v1``, 5 tasks)
@@ -59,7 +61,7 @@ What the suites share (:class:`TaskSpec`, :class:`RobotError`, :func:`episode_se
 :func:`run_policy_episode`) lives in :mod:`slotmim_data.robots.protocol` and is re-exported here.
 
 **Registering a suite**: add a sub-package exposing the attributes above (importing what it shares from
-``protocol``, never from this package) and one ``_add_suite`` line below.
+``protocol``, never from this package) and its lazy entry in :data:`SUITES` below.
 """
 
 from __future__ import annotations
@@ -68,7 +70,6 @@ from types import ModuleType
 
 from slotmim_data.registry import Registry
 
-from . import kitchen, metaworld
 from .protocol import (
     RobotError,
     TaskProtocol,
@@ -85,12 +86,20 @@ INTERFACE = ("NAME", "TASKS", "ACTION_DIM", "make_env", "make_expert")
 SUITES: Registry[ModuleType] = Registry("robot suite", error=RobotError)
 
 
-def _add_suite(module: ModuleType, description: str) -> None:
-    SUITES.add(module.NAME, module, description)
+def _metaworld() -> ModuleType:
+    from slotmim_data.robots import metaworld  # start-up: each suite module costs ~0.2 s, loaded on first use
+
+    return metaworld
 
 
-_add_suite(metaworld, "Meta-World 3.x, the 8 tasks of hu2023pre")
-_add_suite(kitchen, "gymnasium-robotics FrankaKitchen-v1, 5 tasks")
+def _kitchen() -> ModuleType:
+    from slotmim_data.robots import kitchen  # start-up: as _metaworld
+
+    return kitchen
+
+
+SUITES.add("metaworld", _metaworld, "Meta-World 3.x, the 8 tasks of hu2023pre", lazy=True)
+SUITES.add("kitchen", _kitchen, "gymnasium-robotics FrankaKitchen-v1, 5 tasks", lazy=True)
 
 
 def why_unavailable(name: str) -> str:
