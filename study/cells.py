@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import builders
-from builders.recipes import RecipeError, get_recipe
+from builders.recipes import get_recipe
 from evals.manipulation.demos import selected_suites, tasks_by_suite
 from evals.manipulation.presets import load_preset as load_manipulation_preset
 from evals.manipulation.train import evaluation_points
@@ -111,9 +111,7 @@ class Graph:
 
 def _recipe(text: str):
     try:
-        return get_recipe(text)
-    except RecipeError as exc:
-        raise StudyError(str(exc)) from None
+        return get_recipe(text)  # RecipeError (a UserError) passes through: one line, exit 2
     except KeyError as exc:
         raise StudyError(f"{exc.args[0] if exc.args else exc}") from None
 

@@ -26,7 +26,7 @@ from typing import Any
 
 from slotmim_data.catalogs import check_name
 from slotmim_data.errors import UserError
-from slotmim_data.tomlcfg import ConfigError, check_table, load_toml, suggestion
+from slotmim_data.tomlcfg import check_table, load_toml, suggestion
 
 STUDY_DIR = Path(__file__).parent / "studies"
 RECIPE_DIR = Path(__file__).parent / "recipes"
@@ -43,7 +43,7 @@ class StudyError(UserError):
 def _name(value: Any) -> str:
     try:
         return check_name(value, "name")
-    except UserError as exc:
+    except UserError as exc:  # tomlcfg's converter protocol: a ValueError, which it prefixes with the field
         raise ValueError(str(exc)) from None
 
 
@@ -218,11 +218,7 @@ def _where(path: Path, table: str, i: int | None = None) -> str:
 
 
 def load_study(arg: str) -> Study:
-    path = study_path(arg)
-    try:
-        return _load(path)
-    except ConfigError as exc:
-        raise StudyError(str(exc)) from None
+    return _load(study_path(arg))  # ConfigError (a UserError) passes through: one line, exit 2
 
 
 def _load(path: Path) -> Study:

@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from builders.build import BuildError, BuildOptions, build
+from builders.build import BuildOptions, build
 from builders.recipes import get_recipe
 from builders.sample_data import write_sample_tree
 from evals.catalogs import read_catalog
@@ -115,11 +115,9 @@ def do_build(study_dir: Path, cell: Cell, *, data_root: str, build_workers: int,
         tree = root / recipe.data_subdir
         if not tree.exists():
             write_sample_tree(tree)
-    try:
-        info = build(BuildOptions(recipe=p["recipe"], data_root=root, out=study_dir / "catalogs", name=p["name"],
-                                  size=p["size"], seed=p["seed"], max_side=p["max_side"], workers=build_workers))
-    except BuildError as exc:
-        raise UserError(str(exc)) from None
+    # BuildError (a UserError) passes through: one line, exit 2
+    info = build(BuildOptions(recipe=p["recipe"], data_root=root, out=study_dir / "catalogs", name=p["name"],
+                              size=p["size"], seed=p["seed"], max_side=p["max_side"], workers=build_workers))
     print(f"built {p['name']}: {info['images']} images in {len(info['shards'])} shards", flush=True)
     return {"images": info["images"], "shards": len(info["shards"])}
 

@@ -118,8 +118,8 @@ def test_success_rules():
 
 
 def test_presets_load_and_reject_unknown_keys(tmp_path):
-    from evals.errors import EvalInputError
     from evals.manipulation.presets import list_presets, load_preset
+    from slotmim_data.tomlcfg import ConfigError
 
     assert {"paper", "cpu-smoke"} <= set(list_presets())
     paper = load_preset("paper")
@@ -134,7 +134,7 @@ def test_presets_load_and_reject_unknown_keys(tmp_path):
     assert smoke.encoder == ENCODER and smoke.lr == paper.lr
     bad = tmp_path / "bad.toml"
     bad.write_text('stepz = 3\n')
-    with pytest.raises(EvalInputError, match="unknown key 'stepz'"):
+    with pytest.raises(ConfigError, match="unknown key 'stepz'"):  # the core's error passes through
         load_preset(str(bad))
 
 
