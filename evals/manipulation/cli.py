@@ -33,8 +33,6 @@ from evals.cli_common import (
     split_list,
 )
 from evals.errors import EvalInputError
-from evals.manipulation.experts import expert_success
-from evals.manipulation.rollout import RolloutError
 from evals.results import make_record, write_result
 from slotmim_data.cli import App
 from slotmim_data.robots import as_spec, get_suite
@@ -130,6 +128,8 @@ def manipulation_command(
         for line in summary_lines(summary, out / ENCODER):
             typer.echo(line)
         return
+    from evals.manipulation.rollout import RolloutError  # start-up: PIL (the frame codec) and multiprocessing
+
     enc = load_encoder(encoder, config.img_size, device, threads or config.threads or None)
     method, pretrain_dataset = labels(enc, method, pretrain_dataset)
     encoder_slug = slug(encoder)
@@ -217,6 +217,7 @@ def experts_command(
     import os
 
     from evals.manipulation.demos import selected_suites, tasks_by_suite  # start-up: torch
+    from evals.manipulation.experts import expert_success  # start-up: PIL and multiprocessing (the rollouts)
 
     suites = selected_suites(suite)
     wanted = tasks_by_suite(split_list(tasks), suites) if tasks else {}
