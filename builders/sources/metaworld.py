@@ -64,7 +64,6 @@ class DemoConfig:
     @classmethod
     def from_options(cls, options: dict[str, Any], seed: int | None = None) -> "DemoConfig":
         """The recipe's options; ``seed``: the build's (None: the options' seed, else 0)."""
-
         raw = options.get("tasks")
         if not raw:
             raise LayoutError("source 'metaworld': the recipe lists no tasks; expected options.tasks = "
@@ -139,7 +138,6 @@ class MetaWorld(Source):
                      "multisamples", "resize")  # RenderSettings' keys from width on
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
-
         config = DemoConfig.from_options(self.options, self.seed)
         tasks = set(_suite().known_tasks())
         for spec in config.tasks:
@@ -154,7 +152,6 @@ class MetaWorld(Source):
                                   "expected 1 or more")
 
     def records(self, root: Path, splits: Iterable[str]) -> Iterator[Record]:
-
         config = DemoConfig.from_options(self.options, self.seed)
         render = config.render.to_dict()
         sim = _suite().versions()
@@ -180,7 +177,6 @@ class MetaWorld(Source):
     def load(self, root: Path, records: list[Record]) -> Iterator[tuple[Record, Any]]:
         from PIL import Image
 
-
         episodes: dict[str, list[Record]] = {}
         for rec in records:
             episodes.setdefault(rec.video_uid, []).append(rec)
@@ -200,7 +196,6 @@ class MetaWorld(Source):
 
 
 def _replay(env, recs: list[Record], Image) -> Iterator[tuple[Record, Any]]:
-
     expert = _suite().make_expert(env)
     meta = recs[0].meta
     repeat, left = int(meta.get("action_repeat", 1)), int(meta["horizon"])
