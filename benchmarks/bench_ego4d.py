@@ -276,8 +276,8 @@ def synthetic_candidates(videos: int, seed: int = 0):
 def write_layout(folder: Path, shards: list, order: str) -> list[str]:
     """Shards as the shard task writes them: members in plan order ("plan"; what the reader yields for
     a rank-order shard) or grouped by video ("video": reader order of a grouped shard written as it
-    comes) or in runner.write_order ("shuffled": what the shard task does for a grouped plan)."""
-    from builders.runner import write_order
+    comes) or in shard_task.write_order ("shuffled": what the shard task does for a grouped plan)."""
+    from builders.shard_task import write_order
     from builders.shards import ShardWriter
 
     shutil.rmtree(folder, ignore_errors=True)

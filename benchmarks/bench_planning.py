@@ -73,6 +73,7 @@ print(json.dumps({"seconds": time.perf_counter() - t, "count": len(names),
 
 PLAN = """
 import resource, sys, time, json
+from dataclasses import replace
 from pathlib import Path
 from builders.build import open_readers
 from builders.plan import sample
@@ -163,9 +164,7 @@ root, index_dir = Path(sys.argv[1]), (Path(sys.argv[2]) if sys.argv[2] != "-" el
 size = int(sys.argv[3]) or None
 recipe = get_recipe("cc-1.28m")
 t = time.perf_counter()
-readers = open_readers(recipe, root, 0)
-for _, src, _ in readers:
-    src.index_dir = index_dir
+readers = [(comp, replace(src, index_dir=index_dir), splits) for comp, src, splits in open_readers(recipe, root, 0)]
 plan = sample(recipe.name, readers, root, 0, size)
 seconds = time.perf_counter() - t
 print(json.dumps({"seconds": seconds, "count": len(plan.records), "first": plan.records[0].id,

@@ -62,7 +62,7 @@ class Plan:
     params: dict[str, Any] = field(default_factory=dict)
     digest: str = ""
     # lay_out grouped records by locality: the shard tasks write each shard in a shuffled order
-    # (runner.write_order), so a shard read front to back is not one video after another.
+    # (shard_task.write_order), so a shard read front to back is not one video after another.
     grouped: bool = False
 
     def __len__(self) -> int:
@@ -123,7 +123,7 @@ class Plan:
         video's chosen frames are consecutive: each video is opened about once per build instead of
         once per shard (at ego-241k ~25 shards, ~9,600 videos: ~240K opens), and a video cut by a shard
         boundary continues in the next shard where the previous one stopped. The layout fixes which
-        shard a record goes to; the order inside a shard's tar is `runner.write_order`."""
+        shard a record goes to; the order inside a shard's tar is `shard_task.write_order`."""
         keyed: list[tuple[tuple, Record]] = []
         rest: list[Record] = []
         for rec in self.records:

@@ -22,8 +22,7 @@ def cc_root(tmp_path):
 
 
 def _records(root: Path, index_dir: Path | None):
-    src = get_source("cc12m")
-    src.index_dir = index_dir
+    src = get_source("cc12m", index_dir=index_dir)
     src.check(root / "cc12m", ["train"])
     return src, [(r.id, r.meta["member"], r.meta["member_offset"], r.meta["member_size"])
                  for r in src.records(root / "cc12m", ["train"])]
