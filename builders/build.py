@@ -27,12 +27,12 @@ from pathlib import Path
 from slotmim_data.atomic import fsync_dir, write_atomic, write_error
 from slotmim_data.catalogs import BUILD_FILE, BuildInfo, ShardInfo, inside, is_finished
 
-from . import __version__, content, runner, schemas
+from . import __version__, content, runner, schemas, shard_task
 from . import plan as planning
 from .recipes import UNION_VIEW, Recipe, get_recipe, view_name
-from .records import BuildError
-from .runner import ShardTask, shard_name
+from .records import BuildError, LayoutError
 from .sample_data import SAMPLE_IMAGES, write_sample_tree
+from .shard_task import ShardTask, shard_name
 from .sources import get_source
 
 __all__ = ["BuildError", "BuildOptions", "Reporter", "build", "open_readers", "resolve_data_root"]
@@ -105,22 +105,23 @@ def _simulated_only(recipe: Recipe) -> bool:
     """Recipes whose sources generate their data (e.g. metaworld renders) build without a data root."""
     try:
         return all(not get_source(c.source).needs_raw_data for c in recipe.components)
-    except KeyError:
+    except LayoutError:
         return False
 
 
-def open_readers(recipe: Recipe, root: Path, seed: int) -> list:
+def open_readers(recipe: Recipe, root: Path, seed: int, index_out: Path | None = None) -> list:
     """(component, reader, splits) per recipe component, each reader's layout checked (LayoutError
-    propagates: one line, exit 2)."""
+    propagates: one line, exit 2). Readers get what they need when they are made: a copy of the options, the
+    seed (simulated sources draw their episodes from --seed) and, with ``index_out`` (the builds' folder),
+    their index folder (`source_index_dir`)."""
     out = []
     for comp in recipe.components:
+        index_dir = source_index_dir(index_out, comp.source, root) if index_out is not None else None
         try:
-            src = get_source(comp.source, comp.options)  # the reader holds a copy of the options
-        except KeyError as exc:
-            raise BuildError(f"recipe {recipe.name}: {exc.args[0]}") from None
+            src = get_source(comp.source, comp.options, seed=seed, index_dir=index_dir)
+        except LayoutError as exc:
+            raise BuildError(f"recipe {recipe.name}: {exc}") from None
         src.check_options()  # one rule for every reader: an option it does not read is an error
-        if src.seeded_by_build:  # simulated sources draw their episodes from --seed
-            src.options["seed"] = seed
         splits = comp.splits or src.default_splits
         bad = [s for s in splits if s not in src.splits]
         if bad:
@@ -166,9 +167,8 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
 
     # Plan: enumerate + sample + same-file merge + --size cut.
     rep.phase("listing records")
-    readers = open_readers(recipe, root, opts.seed)  # a LayoutError (a BuildError) passes through
-    for _, src, _ in readers:  # derived indexes (cc12m: tar members) kept next to the catalogs
-        src.index_dir = source_index_dir(Path(opts.out), src.name, root)
+    # cc12m: derived tar indexes kept next to the catalogs; a LayoutError (a BuildError) passes through
+    readers = open_readers(recipe, root, opts.seed, index_out=Path(opts.out))
     plan = planning.sample(recipe.name, readers, root, opts.seed, opts.size,
                            same_file=dedup_cfg.same_file, on_listed=rep.advance)
     rep.done()
@@ -218,7 +218,7 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
                "sidecar": "all-keys"})
 
     stats: dict = {}
-    inputs = [runner.inputs_digest(root, shard, stats) for shard in plan.shards]
+    inputs = [shard_task.inputs_digest(root, shard, stats) for shard in plan.shards]
     # The finished build is this very plan: a rerun whose every shard is still complete (same input files)
     # changes no shard and refreshes its catalog and build.json in place, one atomic rename each. Any shard to
     # redo (an input file changed) is written in the staging folder, the unchanged shards linked into it,
@@ -237,10 +237,10 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
     readers = {name: src.fresh() for name, src in plan.readers.items()}
     for index, (shard, first_key) in enumerate(zip(plan.shards, plan.first_keys())):
         name = shard_name(index)
-        done = runner.completed_shard(parts_dir, shard_dir, index, name, inputs=inputs[index])
+        done = shard_task.completed_shard(parts_dir, shard_dir, index, name, inputs=inputs[index])
         if not done and adopt_from is not None and _completed(adopt_from, index, inputs[index]):
             _link_shard(adopt_from, out_dir, index)
-            done = runner.completed_shard(parts_dir, shard_dir, index, name, inputs=inputs[index])
+            done = shard_task.completed_shard(parts_dir, shard_dir, index, name, inputs=inputs[index])
         if done:
             results.append(done)
         else:
@@ -255,8 +255,8 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
     rep.advance(skipped_images)
     t1 = time.perf_counter()
     engine_options = {"address": opts.ray_address} if opts.engine == "ray" else {}
-    # runner.run_shard looked up at call time (a test wraps it to kill a Ray worker once).
-    results += runner.run(runner.run_shard, tasks, workers=workers, engine=opts.engine, on_progress=rep.advance,
+    # shard_task.run_shard looked up at call time (a test wraps it to kill a Ray worker once).
+    results += runner.run(shard_task.run_shard, tasks, workers=workers, engine=opts.engine, on_progress=rep.advance,
                           **engine_options)
     rep.done()
     timings["write_s"] = time.perf_counter() - t1
@@ -264,9 +264,9 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
     # Catalog: merge the parts in shard order; completeness markers last.
     results.sort(key=lambda r: r.index)
     t2 = time.perf_counter()
-    nrows = schemas.merge([runner.part_path(parts_dir, r.index) for r in results], schemas.CATALOG,
+    nrows = schemas.merge([shard_task.part_path(parts_dir, r.index) for r in results], schemas.CATALOG,
                           out_dir / "catalog.parquet.new")
-    schemas.merge([runner.part_path(parts_dir, r.index, "rejects") for r in results], schemas.REJECTS,
+    schemas.merge([shard_task.part_path(parts_dir, r.index, "rejects") for r in results], schemas.REJECTS,
                   out_dir / "rejects.parquet")
     timings["merge_s"] = time.perf_counter() - t2
     timings["total_s"] = time.perf_counter() - t0
@@ -308,8 +308,8 @@ def _build_locked(opts: BuildOptions, recipe: Recipe, plan: planning.Plan, root:
 
 # ----------------------------------------------------------------------------- the build folder
 
-def _completed(build_dir: Path, index: int, inputs: str) -> runner.ShardResult | None:
-    return runner.completed_shard(build_dir / STATE_DIR / "parts", build_dir / "shards", index, shard_name(index),
+def _completed(build_dir: Path, index: int, inputs: str) -> shard_task.ShardResult | None:
+    return shard_task.completed_shard(build_dir / STATE_DIR / "parts", build_dir / "shards", index, shard_name(index),
                                   inputs=inputs)
 
 
@@ -317,8 +317,8 @@ def _link_shard(src_dir: Path, dst_dir: Path, index: int) -> None:
     """Shard `index` of the finished build `src_dir` (its tar and catalog parts) into the staging folder `dst_dir`
     as hard links: finished shard files are only ever replaced by a rename, never written in place, so sharing
     them is safe. A copy where links are not possible. The tar goes last: it is what makes the shard count."""
-    files = [(runner.part_path(src_dir / STATE_DIR / "parts", index, kind),
-              runner.part_path(dst_dir / STATE_DIR / "parts", index, kind)) for kind in ("rejects", "")]
+    files = [(shard_task.part_path(src_dir / STATE_DIR / "parts", index, kind),
+              shard_task.part_path(dst_dir / STATE_DIR / "parts", index, kind)) for kind in ("rejects", "")]
     files.append((src_dir / "shards" / shard_name(index), dst_dir / "shards" / shard_name(index)))
     for src, dst in files:
         tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")

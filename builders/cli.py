@@ -32,6 +32,8 @@ from slotmim_data.cli import App
 from slotmim_data.errors import UserError
 from slotmim_data.log import ProgressLines
 
+from .recipes import all_recipes
+
 app = App(no_args_is_help=True,
           help="Build, query and check pre-training datasets (Parquet catalogs + webdataset shards).")
 console = Console(stderr=True, soft_wrap=True)  # messages stay whole lines in a log file or a pipe
@@ -133,8 +135,7 @@ def build_dir_for(name: str, out: Path) -> Path:
 @app.command("list")
 def list_cmd(data_root: Path = typer.Option(None, help="Raw-data root [env SLOTMIM_DATA, default ./datasets]")):
     """The recipes and sources that exist, their sizes and where each expects its raw data."""
-    from .recipes import all_recipes  # the stages load per command: kept off `builders --help`'s start-up
-    from .sources import get_source, source_names  # (as above)
+    from .sources import get_source, source_names  # start-up: the readers pull numpy and pyarrow
 
     data_root = data_root or default_data_root()
     t = Table(title="recipes", title_justify="left")
