@@ -1,23 +1,23 @@
-"""Shared fixtures: the generated sample raw tree (once per session) and a CLI runner."""
+"""Shared fixtures for every test folder: the generated sample raw tree and the demo build (once per
+session), and the slotmim catalog fixtures (tiny_catalog, demo_catalog; registered from
+tests/helpers/slotmim_catalogs.py). Test modules import helpers from `tests.helpers`, never from here.
+Folder-specific fixtures sit in each folder's conftest.py."""
 
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from tests.helpers import run_cli
+
 # The slotmim catalog fixtures (tiny_catalog, demo_catalog), shared by every test module and built once per
-# session; their helpers (write_catalog, BIN, TINY, SUBPROCESS_ENV) are imported from the module directly.
-pytest_plugins = ["test_slotmim_fixtures"]
+# session; their helpers (write_catalog, TINY, SUBPROCESS_ENV) are imported from the module directly.
+pytest_plugins = ["tests.helpers.slotmim_catalogs"]
 
 # Offscreen MuJoCo rendering on CPU (Mesa EGL; scripts/bootstrap installs it) unless the user chose.
 os.environ.setdefault("MUJOCO_GL", "egl")
-
-REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
 
 
 @pytest.fixture(scope="session")
@@ -28,16 +28,6 @@ def sample_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("data")
     write_sample_tree(root / "sample")
     return root
-
-
-def run_cli(*args: str, cwd: Path | None = None, env: dict | None = None, check: bool = True,
-            tool: str = "builders") -> subprocess.CompletedProcess:
-    full_env = {**os.environ, "COLUMNS": "200", **(env or {})}
-    full_env = {k: v for k, v in full_env.items() if v is not None}  # None unsets a variable
-    proc = subprocess.run([str(BIN / tool), *args], cwd=cwd, env=full_env, capture_output=True, text=True)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{tool} {' '.join(args)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
-    return proc
 
 
 @pytest.fixture(scope="session")

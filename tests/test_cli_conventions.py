@@ -12,7 +12,8 @@ import subprocess
 import tarfile
 
 import pytest
-from conftest import BIN, run_cli
+
+from tests.helpers import BIN, run_cli
 
 TOOLS = ("builders", "slotmim-train", "slotmim-eval")
 

@@ -16,7 +16,6 @@ import pytest
 import torch
 import typer
 from PIL import Image
-from test_evals_fixtures import ORACLE_SCENES, separable_images, write_toy_catalog, write_voc_tree
 from typer.testing import CliRunner
 
 from evals.catalogs import CatalogImages, CatalogRows, read_catalog, resize_center_crop
@@ -37,6 +36,7 @@ from evals.objectness import (
 from evals.report import _mean_std, protocol_of
 from evals.results import collect_result_files, infer_method, write_result
 from evals.voc import VOCSegmentation, load_label_png, read_split_ids
+from tests.helpers.voc_trees import ORACLE_SCENES, separable_images, write_toy_catalog, write_voc_tree
 
 torch.set_num_threads(2)
 

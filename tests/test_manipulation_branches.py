@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from test_metaworld import TASK, tiny_demo_catalog
 from typer.testing import CliRunner
 
 from evals.errors import EvalInputError
@@ -22,6 +21,7 @@ from evals.manipulation.policy import (
 )
 from evals.manipulation.presets import load_preset
 from evals.manipulation.train import ManipulationConfig, evaluation_points, rollout_threads
+from tests.helpers.metaworld_demos import TASK, tiny_demo_catalog
 
 
 @pytest.fixture(autouse=True)

@@ -5,9 +5,8 @@ from __future__ import annotations
 import re
 import tomllib
 
-from conftest import REPO
-
 from slotmim_data.extras import EXTRA_OF
+from tests.helpers import REPO
 
 PROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
 

@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_metaworld import TASK, tiny_demo_catalog
 
 from evals.errors import EvalInputError
 from evals.manipulation.robot_objectness import _resize_mask, render_role_masks
 from slotmim_data.robots.metaworld import env as mw_env
 from slotmim_data.robots.metaworld import expert_policy
 from slotmim_data.robots.metaworld.env import MetaWorldEnv, MetaWorldError
+from tests.helpers.metaworld_demos import TASK, tiny_demo_catalog
 
 
 def _message(exc_type, fn, *args, **kwargs) -> str:

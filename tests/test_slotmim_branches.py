@@ -10,7 +10,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
-from test_slotmim_fixtures import write_catalog
 
 from slotmim.config import ViewConfig, load_preset
 from slotmim.data import StreamPlan, _arch_patch_size, check_shard_name, make_loader, open_catalog
@@ -22,6 +21,7 @@ from slotmim.schedules import Schedules
 from slotmim.views import overlapping_crops, random_resized_crop
 from slotmim_data.atomic import pid_alive
 from slotmim_data.catalogs import BadName, catalogs_root, inside
+from tests.helpers.slotmim_catalogs import write_catalog
 
 torch.set_num_threads(1)
 

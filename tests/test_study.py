@@ -18,7 +18,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from slurm_cluster import Cluster, missing_binaries
+
+from tests.helpers.slurm_cluster import Cluster, missing_binaries
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "COLUMNS": "200", "MUJOCO_GL": "egl",

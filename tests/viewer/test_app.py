@@ -1,0 +1,219 @@
+"""`builders serve` (issue 16): the pages and their guarantees over HTTP (Starlette's test client, no browser),
+the CLI's one-line errors, and the bounded thumbnail cache. The real-browser tests are in test_serve_browser.py."""
+
+from __future__ import annotations
+
+import hashlib
+import html
+import io
+import json
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from PIL import Image
+from starlette.testclient import TestClient
+
+from tests.helpers import BIN, REPO, run_cli
+from tests.helpers.serve_data import HOSTILE, make_results, make_serve_root, write_catalog
+from viewer.app import create_app
+from viewer.store import LRUBytes
+
+
+@pytest.fixture(scope="module")
+def serve_root(demo_build, tmp_path_factory):
+    return make_serve_root(demo_build, tmp_path_factory.mktemp("serve"))
+
+
+@pytest.fixture(scope="module")
+def client(serve_root):
+    return TestClient(create_app(serve_root, allowed_hosts=["testserver", "127.0.0.1", "localhost"]))
+
+
+def _rows(build: Path) -> dict:
+    return {r["id"]: r for r in pq.read_table(build / "catalog.parquet").to_pylist()}
+
+
+def test_index_and_catalog_pages(client, serve_root):
+    r = client.get("/")
+    assert r.status_code == 200
+    assert "script-src 'none'" in r.headers["content-security-policy"]
+    for name in ("demo", "hostile"):
+        assert f'href="/catalog/{name}"' in r.text
+    page = client.get("/catalog/demo").text
+    for part in ("#Obj/Img", "Per source", "Rejects by reason", "removed as duplicate of", "evaluation set",
+                 "imagenet", "train2017"):
+        assert part in page, part
+    assert len(re.findall(r'<img src="/thumb/demo\?id=', page)) == 24
+
+
+def test_sql_grid_thumbnails_and_full_image(client, serve_root):
+    rows = _rows(serve_root / "demo")
+    r = client.get("/sql", params={"q": "SELECT id, label FROM demo ORDER BY id", "per": "50"})
+    assert r.status_code == 200
+    thumbs = re.findall(r'<img src="(/thumb/demo\?id=[^"]+)"', r.text)
+    assert len(thumbs) == 50 and 'id="next"' in r.text
+    for url in thumbs[:10]:
+        t = client.get(html.unescape(url))
+        assert t.status_code == 200 and t.headers["content-type"] == "image/jpeg"
+        im = Image.open(io.BytesIO(t.content))
+        im.load()
+        assert max(im.size) <= 160
+    page2 = client.get("/sql", params={"q": "SELECT id, label FROM demo ORDER BY id", "per": "50", "page": "7"})
+    assert len(re.findall(r'<img src="/thumb/demo\?id=', page2.text)) == 10 and 'id="next"' not in page2.text
+    id_ = min(rows)
+    full = client.get(f"/img/demo/{id_}")
+    assert hashlib.sha256(full.content).hexdigest() == rows[id_]["sha256"]
+    page = client.get(f"/image/demo/{id_}").text
+    assert rows[id_]["sha256"] in page and rows[id_]["source_path"] in page
+
+
+def test_catalog_values_are_escaped(client, serve_root):
+    rows = _rows(serve_root / "hostile")
+    id_ = min(rows)
+    assert rows[id_]["label"] == HOSTILE
+    page = client.get(f"/image/hostile/{id_}").text
+    assert "<script>window" not in page and "onerror=" not in page.replace("onerror=&#34;", "")
+    assert "&lt;script&gt;window.__pwned = 1&lt;/script&gt;" in page
+    sql = client.get("/sql", params={"q": "SELECT id, label FROM hostile ORDER BY id LIMIT 5"}).text
+    assert "<script>" not in sql and "&lt;script&gt;" in sql
+
+
+def test_video_frames_on_a_time_line(client, serve_root):
+    rows = sorted(_rows(serve_root / "hostile").values(), key=lambda r: r["id"])
+    frame = rows[3]
+    page = client.get(f"/image/hostile/{frame['id']}").text
+    assert 'id="timeline"' in page
+    assert page.count('<circle cx=') == 8 and page.count('class="current"') >= 1
+    assert "vid-&lt;b&gt;1&lt;/b&gt;" in page and "15.000 s" in page
+
+
+def test_pairs_side_by_side(client, serve_root):
+    page = client.get("/catalog/hostile/pairs", params={"kind": "near_duplicates"}).text
+    assert page.count('class="pair"') == 4
+    assert len(re.findall(r'<img src="/thumb/hostile\?id=', page)) == 8
+    assert client.get("/catalog/hostile/pairs", params={"kind": "../catalog"}).status_code == 404
+    dup = client.get("/catalog/demo/pairs", params={"kind": "duplicates"})
+    assert dup.status_code == 200 and "No rows" in dup.text
+
+
+def test_sql_box_is_the_sandboxed_connection(client, serve_root, tmp_path):
+    target = serve_root / "demo" / "catalog.parquet"
+    before = hashlib.sha256(target.read_bytes()).hexdigest()
+    for q, words in ((f"EXPLAIN ANALYZE COPY (SELECT 1 AS x) TO '{target}' (FORMAT parquet)", "EXPLAIN ANALYZE"),
+                     (f"COPY (SELECT 1 AS x) TO '{tmp_path}/x.csv'", "only read"),
+                     ("SELECT * FROM read_text('/etc/hostname')", "disabled by configuration"),
+                     ("SELECT * FROM glob('/root/*')", "disabled by configuration"),
+                     ("SELECT 1; SELECT 2", "one statement")):
+        r = client.get("/sql", params={"q": q})
+        assert r.status_code == 400 and words in r.text, q
+    assert hashlib.sha256(target.read_bytes()).hexdigest() == before and not (tmp_path / "x.csv").exists()
+
+
+def test_paths_come_from_the_catalog_only(client, serve_root, tmp_path):
+    for url in ("/img/demo/../../../etc/hostname", "/img/demo/%2e%2e/%2e%2e/etc/hostname", "/img/nope/x",
+                "/thumb/demo/etc/hostname", "/image/demo/no-such-id", "/results/file/0"):
+        r = client.get(url)
+        assert r.status_code == 404, url
+    assert client.get("/", headers={"Host": "evil.example"}).status_code == 400  # DNS rebinding
+
+
+def test_shard_paths_are_confined(demo_build, tmp_path):
+    """A catalog row whose shard points outside its build's shards/ folder is refused, whatever the trick."""
+    out = tmp_path / "cats"
+    build = out / "evil"
+    shutil.copytree(demo_build, build)
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(b"SECRET" * 1000)
+    (build / "shards" / "link.tar").symlink_to(secret)
+    tbl = pq.read_table(build / "catalog.parquet").sort_by("id")
+    ids = tbl.column("id").to_pylist()
+    shards = tbl.column("shard").to_pylist()
+    tricks = [str(secret), "../../secret.bin", "link.tar", "", "../" + shards[4]]
+    shards[:len(tricks)] = tricks
+    offsets = tbl.column("offset").to_pylist()
+    offsets[5] = 10 ** 12  # past the end of a real shard
+    tbl = tbl.set_column(tbl.schema.get_field_index("shard"), "shard", pa.array(shards, pa.string()))
+    tbl = tbl.set_column(tbl.schema.get_field_index("offset"), "offset", pa.array(offsets, pa.int64()))
+    write_catalog(build, tbl)
+    c = TestClient(create_app(out))
+    for i in range(6):
+        for kind in ("img", "thumb"):
+            r = c.get(f"/{kind}/evil/{ids[i]}")
+            assert r.status_code == 422 and b"SECRET" not in r.content, (i, kind, r.text)
+    assert c.get(f"/img/evil/{ids[6]}").status_code == 200
+
+
+def test_results_page(tmp_path, demo_build):
+    res = make_results(tmp_path / "results")
+    out = tmp_path / "cats"
+    shutil.copytree(demo_build, out / "demo")
+    c = TestClient(create_app(out, res))
+    page = c.get("/results").text
+    assert "objectness: voc2012-val — jaccard" in page and "41.0" in page
+    assert "Pearson r = 1.000" in page and page.count('class="dot"') == 3
+    assert "&lt;i&gt;x&lt;/i&gt;" in page and "<i>x</i>" not in page
+    assert 'src="/results/file/0"' in page and "pictures/maps.png" in page
+    png = c.get("/results/file/0")
+    assert png.status_code == 200 and Image.open(io.BytesIO(png.content)).size == (40, 30)
+    assert c.get("/results/file/1").status_code == 404
+
+
+def test_thumbnail_cache_is_bounded():
+    cache = LRUBytes(1000)
+    for i in range(50):
+        cache.put(i, bytes(100))
+    assert cache.bytes <= 1000 and len(cache) == 10 and cache.get(49) is not None and cache.get(0) is None
+    cache.put("big", bytes(5000))  # larger than the whole cache: not kept
+    assert cache.get("big") is None and cache.bytes <= 1000
+
+
+def test_cli_errors_are_one_line(tmp_path, demo_build):
+    proc = run_cli("serve", "--out", str(tmp_path / "nope"), check=False)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "not a folder" in proc.stderr
+    proc = run_cli("serve", "--out", str(tmp_path), "--encoder", "vit_small", check=False)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "expected KIND:REST" in proc.stderr
+    out = tmp_path / "cats"
+    shutil.copytree(demo_build, out / "demo")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        proc = run_cli("serve", "--out", str(out), "--port", str(port), check=False)
+    assert proc.returncode == 2 and "cannot listen" in proc.stderr and proc.stderr.count("\n") == 1
+    # Without the serve extra: one line naming it (uvicorn hidden from this interpreter).
+    code = "import sys; sys.modules['uvicorn'] = None; from viewer.cli import app; app()"
+    proc = subprocess.run([sys.executable, "-c", code, "serve", "--out", str(out)], capture_output=True, text=True,
+                          check=False, env={**os.environ, "COLUMNS": "200", "PYTHONPATH": str(REPO)}, cwd=tmp_path)
+    assert proc.returncode == 2 and "serve extra" in proc.stderr and "slotmim-data[serve]" in proc.stderr
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+    assert (BIN / "builders").exists()
+
+
+def test_bad_catalog_folder_is_skipped(tmp_path, demo_build):
+    out = tmp_path / "cats"
+    shutil.copytree(demo_build, out / "demo")
+    shutil.copytree(demo_build, out / "catalogs")
+    (out / "broken").mkdir()
+    (out / "broken" / "build.json").write_text(json.dumps({"recipe": "x"}))
+    (out / "broken" / "catalog.parquet").write_bytes(b"not parquet")
+    c = TestClient(create_app(out))
+    page = c.get("/").text
+    assert 'href="/catalog/demo"' in page and page.count('class="warning"') == 2
+    assert c.get("/catalog/broken").status_code == 404
+
+
+def test_a_runaway_query_is_stopped(serve_root):
+    app = create_app(serve_root)
+    app.state.app.store.sql_timeout_s = 0.5
+    c = TestClient(app)
+    r = c.get("/sql", params={"q": "SELECT count(*) FROM range(1000000000000) a, range(1000) b"})
+    assert r.status_code == 400 and "longer than 0.5 s" in r.text
+    assert "360" in c.get("/sql", params={"q": "SELECT count(*) AS n FROM demo"}).text  # the server goes on
