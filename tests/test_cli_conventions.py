@@ -295,9 +295,8 @@ def test_exact_within_source_needs_an_exact_hash(sample_root, tmp_path):
 def test_training_log_first_line_states_the_threads(tiny_catalog, tmp_path):
     """A real 2-step run without OMP_NUM_THREADS: the auto choice (cores less one per loader worker) is in
     the log's first line and is what torch ran with; the user's OMP_NUM_THREADS is kept and named."""
-    from test_slotmim_fixtures import TINY
-
     from slotmim.train import available_cores
+    from tests.helpers.slotmim_catalogs import TINY
 
     env = {"OMP_NUM_THREADS": None, "MKL_NUM_THREADS": "1"}
     args = ["--catalog", str(tiny_catalog), *TINY, "--max-steps", "2", "--batch-size", "8",

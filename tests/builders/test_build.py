@@ -11,8 +11,10 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from PIL import Image
 
 from tests.helpers import BIN, run_cli
 
@@ -202,3 +204,77 @@ def test_disk_full_without_a_file_name_names_the_build_folder_and_its_mount(samp
         build(BuildOptions(recipe="demo", data_root=sample_root, out=out, workers=1, check_leakage=False,
                            engine="serial"))
     assert f"no space left on {mount_point(out)} writing {out / 'demo'}" in str(info.value)
+
+
+def _recipe(tmp_path: Path, text: str, name: str = "r.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_recover_swap_finishes_or_undoes_an_interrupted_swap(tmp_path):
+    from builders.build import recover_swap, staging_dir
+
+    final = tmp_path / "demo"
+    old = tmp_path / ".demo.old-123"
+    # Crash after the old build was moved aside, the new one complete in staging: the swap is finished.
+    old.mkdir()
+    (old / "build.json").write_text("old")
+    staging_dir(final).mkdir()
+    (staging_dir(final) / "build.json").write_text("new")
+    recover_swap(final)
+    assert (final / "build.json").read_text() == "new" and not old.exists() and not staging_dir(final).exists()
+    # Crash with staging incomplete: the previous build is put back.
+    os.rename(final, old)
+    staging_dir(final).mkdir()
+    recover_swap(final)
+    assert (final / "build.json").read_text() == "new" and not old.exists() and staging_dir(final).exists()
+    # An old build left beside a finished one is deleted.
+    (tmp_path / ".demo.old-7").mkdir()
+    recover_swap(final)
+    assert not (tmp_path / ".demo.old-7").exists() and (final / "build.json").is_file()
+
+
+def test_writing_errors_keep_other_os_errors():
+    import errno
+
+    from builders.build import BuildError, _writing_errors
+
+    with pytest.raises(BuildError, match=r"cannot write /x/y \(Read-only file system\)"):
+        with _writing_errors(Path("/x")):
+            raise OSError(errno.EROFS, "Read-only file system", "/x/y")
+    with pytest.raises(FileNotFoundError):
+        with _writing_errors(Path("/x")):
+            raise FileNotFoundError(errno.ENOENT, "No such file or directory", "/x/y")
+
+
+def test_build_refuses_bad_shard_size_unknown_split_and_an_empty_tree(tmp_path):
+    from builders.build import BuildError, BuildOptions, build
+
+    with pytest.raises(BuildError, match=r"--shard-size-mb must be positive and at most 1,000,000 \(1 TB\), got 0"):
+        build(BuildOptions("demo", tmp_path, tmp_path / "out", shard_size_mb=0))
+    recipe = _recipe(tmp_path, 'name = "tiny"\n[[components]]\nsource = "imagenet"\nsplits = ["test"]\n', "tiny.toml")
+    with pytest.raises(BuildError, match=r"source imagenet has no split 'test' \(splits: train, val\)"):
+        build(BuildOptions(str(recipe), tmp_path, tmp_path / "out"))
+    (tmp_path / "imagenet" / "train" / "n01440764").mkdir(parents=True)  # a class folder with no images
+    recipe.write_text('name = "tiny"\n[[components]]\nsource = "imagenet"\nsplits = ["train"]\n')
+    with pytest.raises(BuildError, match=f"recipe tiny: no images found under {tmp_path}"):
+        build(BuildOptions(str(recipe), tmp_path, tmp_path / "out", workers=1))
+    assert not (tmp_path / "out" / "tiny").exists()
+
+
+def test_build_refuses_when_decontamination_removes_every_image(tmp_path):
+    from builders.build import BuildError, BuildOptions, build
+    from builders.sample_data import render_scene
+
+    rng = np.random.default_rng(0)
+    for split, n in (("train", 1), ("val", 3)):
+        (tmp_path / "imagenet" / split / "n01440764").mkdir(parents=True)
+        for i in range(n):
+            Image.fromarray(render_scene(rng, 48, 40, 1)[0]).save(
+                tmp_path / "imagenet" / split / "n01440764" / f"{split}_{i}.JPEG", quality=85)
+    recipe = _recipe(tmp_path, 'name = "valonly"\n[[components]]\nsource = "imagenet"\nsplits = ["val"]\n')
+    # Every image of imagenet/val is an image of the imagenet-val evaluation set: decontaminating drops all.
+    with pytest.raises(BuildError, match="recipe valonly: every image was removed as a duplicate or evaluation"):
+        build(BuildOptions(str(recipe), tmp_path, tmp_path / "out", workers=1, decontaminate=True))
+    assert not (tmp_path / "out" / "valonly" / "build.json").exists()

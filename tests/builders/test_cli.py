@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import io
+
 from tests.helpers import run_cli
 
 
@@ -141,7 +143,7 @@ def test_recipe_files_that_are_not_files_or_too_deep(tmp_path):
     import os
     import subprocess
 
-    from conftest import BIN
+    from tests.helpers import BIN
 
     deep = tmp_path / "deep.toml"
     deep.write_text('name = "deep"\nv = ' + "[" * 5000 + "]" * 5000 + "\n")
@@ -159,7 +161,7 @@ def test_two_first_demo_builds_on_one_fresh_data_root(tmp_path):
     """The sample tree is generated under a lock beside it: the second build waits, then finds it."""
     import subprocess
 
-    from conftest import BIN
+    from tests.helpers import BIN
 
     data = tmp_path / "data"
     procs = [subprocess.Popen([str(BIN / "builders"), "build", "demo", "--data-root", str(data), "--out",
@@ -177,7 +179,7 @@ def test_a_file_size_limit_is_one_line(sample_root, tmp_path):
     import resource
     import subprocess
 
-    from conftest import BIN
+    from tests.helpers import BIN
 
     def limit():
         resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
@@ -211,3 +213,36 @@ def test_an_unknown_reader_option_is_refused_by_every_reader(sample_root, tmp_pa
     proc = run_cli("build", str(recipe), "--data-root", str(sample_root), "--out", str(out), check=False)
     assert_clean_error(proc, "source 'imagenet': unknown option 'lisitng'", "known: listing")
     assert nothing_written(out)
+
+
+def test_stats_printer_without_dedup_table_with_near_and_absent_eval_sets(monkeypatch):
+    from rich.console import Console
+
+    from builders import cli
+
+    buf = io.StringIO()
+    monkeypatch.setattr(cli, "out_console", Console(file=buf, width=200))
+    cli._print_dedup_and_leakage({"sources": {"coco": {"offered": 3}},
+                                  "dedup": {"near": {"mode": "report", "hash": "phash64", "max_distance": 3,
+                                                     "pairs": 4, "cross_source_pairs": 1}},
+                                  "leakage": {"checked": True, "hash": "sha256",
+                                              "eval_sets": {"voc2012-val": {"present": False}}}})
+    text = buf.getvalue()
+    assert "removed as duplicates" not in text
+    assert "near duplicates (phash64, <= 3 bits): 4 pairs, 1 across sources, 0 removed" in text
+    assert "voc2012-val" in text and "not under the data root" in text
+    buf.truncate(0)
+    cli._print_dedup_and_leakage({"leakage": {}})
+    assert "evaluation overlap: not checked" in buf.getvalue() and "near duplicates" not in buf.getvalue()
+
+
+def test_rich_reporter_done_without_a_phase():
+    from builders.cli import RichReporter
+
+    rep = RichReporter()
+    rep.done()  # no phase started: nothing to close
+    rep.phase("listing", total=None)
+    rep.advance(3)
+    rep.done()
+    t = rep.progress.tasks[rep.task]
+    assert (t.completed, t.total) == (3, 3)

@@ -3,12 +3,14 @@ removed, near duplicates reported, the evaluation-leakage report and --decontami
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from PIL import Image
 from typer.testing import CliRunner
 
 from builders import content, hashing, plan
@@ -322,3 +324,98 @@ def test_image_page_shows_open_images_boxes_with_class_names(world, soup):
         assert all(abs(a - b) < 0.06 for a, b in zip((x, y, w, h), want)), ((x, y, w, h), want)
         assert re.findall(r'class="boxlabel">([^<]+)<', page) == ["Person"] * row["num_objects"]
         assert "oidv6-train-annotations-bbox.csv" in page
+
+
+def test_dedup_config_rejects_each_bad_option():
+    from builders.content import DedupConfig, DedupError
+
+    with pytest.raises(DedupError, match=r"unknown key 'exactly'"):
+        DedupConfig.from_recipe({"exactly": "bytes"})
+    with pytest.raises(DedupError, match=r"exact = 'sha1'"):
+        DedupConfig.from_recipe({"exact": "sha1"})
+    with pytest.raises(DedupError, match=r"near duplicates 'drop'"):
+        DedupConfig.from_recipe({}, near="drop")
+    with pytest.raises(DedupError, match=r"distance 17"):
+        DedupConfig.from_recipe({"near_duplicates": "report"}, near_max_distance=17)
+    cfg = DedupConfig.from_recipe({"exact": "pixels", "near_max_distance": 5}, near="remove")
+    assert (cfg.exact, cfg.near_duplicates, cfg.near_max_distance, cfg.same_file) == ("pixels", "remove", 5, True)
+
+
+def _rec(i: int, source: str) -> Record:
+    return Record(id=f"{source}/{i}", source=source, source_split="train", source_path=f"{source}/{i}.jpg")
+
+
+def test_exact_duplicates_counts_same_source_pairs_and_removes_cross_source_ones():
+    from builders.content import exact_duplicates
+
+    recs = [_rec(0, "a"), _rec(1, "a"), _rec(2, "b"), _rec(3, "b")]
+    keys = {"a/0": b"k", "a/1": b"k", "b/2": b"k", "b/3": b"other"}
+    removed, within = exact_duplicates(recs, keys)
+    assert within == 1  # a/1 is a copy of a/0, same source: kept, counted
+    assert [(r["id"], r["duplicate_of"]) for r in removed] == [("b/2", "a/0")]
+
+
+def test_near_pairs_and_near_duplicates_edge_cases():
+    from builders.content import near_duplicates, near_pairs
+
+    assert near_pairs(np.array([5], np.uint64), 3) == []
+    assert near_duplicates([_rec(0, "a"), _rec(1, "b")], {"a/0": 7}, 3, True) == ([], [])
+    # b/1 is within reach of a/0 (1 bit) and of a/2; c/3 of b/1 only, but b/1 is already gone, and of a/2.
+    recs = [_rec(0, "a"), _rec(1, "b"), _rec(2, "a"), _rec(3, "c")]
+    ph = {"a/0": 0b0000, "b/1": 0b0001, "a/2": 0b0011, "c/3": 0b0111}
+    rows, removed = near_duplicates(recs, ph, 1, True)
+    pairs = {(r["id"], r["other_id"], r["distance"], r["cross_source"]) for r in rows}
+    assert pairs == {("a/0", "b/1", 1, True), ("b/1", "a/2", 1, True), ("a/2", "c/3", 1, True)}
+    assert [(r["id"], r["duplicate_of"]) for r in removed] == [("b/1", "a/0"), ("c/3", "a/2")]
+    # Same source within reach: a row, never a removal.
+    rows, removed = near_duplicates([_rec(0, "a"), _rec(1, "a")], {"a/0": 0, "a/1": 1}, 2, True)
+    assert [(r["cross_source"], r["distance"]) for r in rows] == [(False, 1)] and removed == []
+
+
+def test_near_duplicates_chain_where_the_first_partner_is_gone(tmp_path):
+    from builders.content import near_duplicates
+
+    # c/2's partners are a/0 (kept: 2 bits) ... and b/1 (removed first, 1 bit); partners are walked in rank
+    # order, so c/2 goes as a duplicate of a/0 even though b/1 is nearer.
+    recs = [_rec(0, "a"), _rec(1, "b"), _rec(2, "c")]
+    ph = {"a/0": 0b00, "b/1": 0b01, "c/2": 0b11}
+    _, removed = near_duplicates(recs, ph, 2, True)
+    assert [(r["id"], r["duplicate_of"]) for r in removed] == [("b/1", "a/0"), ("c/2", "a/0")]
+    # With b first in rank order: a/1 (partner b/0) goes; c/2's partners b/0 (kept) -> goes with b/0.
+    recs = [_rec(0, "b"), _rec(1, "a"), _rec(2, "c")]
+    ph = {"b/0": 0b00, "a/1": 0b01, "c/2": 0b11}
+    rows, removed = near_duplicates(recs, ph, 2, False)
+    assert len(rows) == 3 and removed == []
+
+
+def test_eval_hashes_indexes_present_files_and_skips_unreadable_ones(tmp_path):
+    import hashlib
+
+    from builders.content import eval_hashes
+
+    (tmp_path / "voc").mkdir()
+    (tmp_path / "voc" / "a.jpg").write_bytes(b"one")
+    (tmp_path / "voc" / "b.jpg").write_bytes(b"one")
+    index = eval_hashes(tmp_path, {"voc2012-val": ["voc/a.jpg", "voc/b.jpg", "voc/gone.jpg"]}, 1, None)
+    assert index == {hashlib.sha256(b"one").digest(): [("voc2012-val", "voc/a.jpg"), ("voc2012-val", "voc/b.jpg")]}
+    assert eval_hashes(tmp_path, {}, 1, None) == {}
+
+
+def test_content_check_names_the_sources_it_cannot_hash(tmp_path):
+    from builders.content import DedupConfig, check
+    from builders.plan import Plan
+    from builders.sources import get_source
+
+    folder = tmp_path / "imagenet" / "train" / "n01440764"
+    folder.mkdir(parents=True)
+    buf = io.BytesIO()
+    Image.new("RGB", (8, 8), (9, 9, 9)).save(buf, "JPEG")
+    for name in ("a.JPEG", "b.JPEG"):
+        (folder / name).write_bytes(buf.getvalue())
+    recs = [Record(id=f"imagenet/train/{n}", source="imagenet", source_split="train",
+                   source_path=f"imagenet/train/n01440764/{n}.JPEG") for n in "ab"]
+    plan = Plan("r", tmp_path, {"imagenet": get_source("imagenet"), "kitchen": get_source("kitchen")}, recs)
+    info = check(plan, DedupConfig(exact="bytes"), out_dir=tmp_path / "out", eval_cache=None, check_leakage=False,
+                 decontaminate=False, workers=1)
+    assert info["dedup"]["not_hashed"] == ["kitchen"]  # rendered frames have no file bytes to hash
+    assert info["dedup"]["exact"]["same_source_pairs_kept"] == 1 and len(plan.records) == 2

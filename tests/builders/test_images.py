@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from builders import images
-from builders.sources import Reject
+from builders.records import Reject
 from tests.helpers import run_cli
 
 
@@ -167,3 +167,73 @@ def test_corrupt_zoo_build_completes_with_rejects(tmp_path):
     rows = pq.read_table(out / "inet-241k/rejects.parquet").to_pylist()
     assert all(r["source_path"].startswith("imagenet/train/n00000002/") for r in rows)
     run_cli("verify", "inet-241k", "--out", str(out))
+
+
+def test_to_rgb_scales_32_bit_and_float_images():
+    from builders.images import _to_rgb
+
+    wide = Image.fromarray(np.array([[0, 1000], [500, 2000]], np.int32), "I")
+    out = np.asarray(_to_rgb(wide))
+    assert out.shape == (2, 2, 3) and out[1, 1, 0] == 255 and out[0, 1, 0] == 128 and out[0, 0, 0] == 0
+    small = Image.fromarray(np.array([[0.0, 100.4], [200.0, 255.0]], np.float32), "F")
+    out = np.asarray(_to_rgb(small))
+    assert out[:, :, 1].tolist() == [[0, 100], [200, 255]]  # within 0..255: kept as is, not stretched
+    empty = Image.new("F", (0, 0))
+    assert _to_rgb(empty).size == (0, 0)
+
+
+def test_scan_start_walks_standalone_markers_and_refuses_bad_lengths():
+    from builders.images import has_end_marker, scan_start
+
+    buf = io.BytesIO()
+    Image.new("RGB", (8, 8), (10, 20, 30)).save(buf, "JPEG")
+    data = buf.getvalue()
+    start = scan_start(data)
+    assert start > 0
+    # A TEM marker (FF 01) and a restart marker after SOI are standalone (no length): skipped.
+    padded = data[:2] + b"\xff\x01\xff\xd0" + data[2:]
+    assert scan_start(padded) == start + 4 and has_end_marker(padded)
+    # A segment length below 2 cannot be: not a JPEG header stream.
+    assert scan_start(data[:2] + b"\xff\xe0\x00\x01" + data[2:]) == -1
+    assert not has_end_marker(data[:2] + b"\xff\xe0\x00\x01" + data[2:])
+
+
+def test_strict_check_falls_back_to_pillow_without_simplejpeg(monkeypatch):
+    from builders import images
+
+    buf = io.BytesIO()
+    Image.new("RGB", (16, 16), (1, 2, 3)).save(buf, "JPEG")
+    monkeypatch.setattr(images, "simplejpeg", None)
+    assert images.strict_jpeg_check(buf.getvalue(), (16, 16)) is None
+    with pytest.raises(OSError):
+        images.strict_jpeg_check(buf.getvalue()[:200], (16, 16))
+
+
+def test_target_size_rounds_to_nearest_and_never_upscales():
+    from builders.images import target_size
+
+    assert target_size(1003, 600, 512) == (856, 512)  # 855.89 rounds up
+    assert target_size(600, 1003, 512) == (512, 856)
+    assert target_size(1000, 600, 512) == (853, 512)  # 853.33 rounds down
+    assert target_size(400, 300, 512) == (400, 300) and target_size(4000, 3000, 0) == (4000, 3000)
+
+
+def test_mode_conversions_before_encoding_are_exact():
+    """`_to_rgb` (before any JPEG loss): 16-bit / 257, rounded; palette transparency composited on white."""
+    from PIL import Image
+
+    from builders.images import _to_rgb
+
+    values = np.array([[0, 128, 257, 32767], [32896, 40000, 65280, 65535]], dtype=np.uint16)
+    img16 = Image.fromarray(values)
+    assert img16.mode == "I;16"
+    got = np.asarray(_to_rgb(img16))
+    assert got.shape == (2, 4, 3) and (got == got[..., :1]).all()
+    assert got[..., 0].tolist() == np.floor(values / 257.0 + 0.5).astype(int).tolist()
+    palette = Image.new("P", (2, 1))
+    palette.putpalette([10, 20, 30, 200, 100, 50] + [0] * 762)
+    palette.putdata([0, 1])
+    palette.info["transparency"] = 0
+    assert np.asarray(_to_rgb(palette)).tolist() == [[[255, 255, 255], [200, 100, 50]]]
+    palette.info.pop("transparency")
+    assert np.asarray(_to_rgb(palette)).tolist() == [[[10, 20, 30], [200, 100, 50]]]

@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 
+import pyarrow.parquet as pq
 import pytest
 
 from builders.query import QueryError, check_read_only
@@ -176,7 +177,7 @@ def test_ctrl_c_stops_a_running_query(tmp_path, home):
     import subprocess
     import time
 
-    from conftest import BIN
+    from tests.helpers import BIN
 
     def restore_sigint():
         signal.signal(signal.SIGINT, signal.SIG_DFL)
@@ -230,7 +231,7 @@ def test_output_file_errors_are_one_line_and_writes_are_atomic(tmp_path, home):
     import resource
     import subprocess
 
-    from conftest import BIN
+    from tests.helpers import BIN
 
     _refused(_query("SELECT 1", tmp_path, home, tmp_path, "-o", str(tmp_path / "nope" / "r.csv"), "-f", "csv"),
              "does not exist")
@@ -299,3 +300,46 @@ def test_a_too_deep_expression_is_not_told_to_use_set(tmp_path, home):
         line = _query(sql, tmp_path, home, tmp_path).stderr.strip()
         _refused(_query(sql, tmp_path, home, tmp_path), "Max expression depth", "less nesting")
         assert "SET" not in line, line
+
+
+def test_query_literals_missing_out_and_explain_rules(tmp_path):
+    from builders.query import QueryError, _check_explain, built_catalogs, check_read_only, quote_literal
+
+    assert quote_literal("it's") == "'it''s'"
+    with pytest.raises(ValueError, match="NUL byte"):
+        quote_literal("a\x00b")
+    assert built_catalogs(tmp_path / "nowhere") == {}
+    with pytest.raises(QueryError, match="only as EXPLAIN SELECT"):
+        _check_explain("SELECT 1")
+    assert check_read_only("EXPLAIN SELECT 1") == ["EXPLAIN SELECT 1"]
+
+
+def test_query_over_an_empty_out_has_no_union_view_and_refuses_file_access(tmp_path):
+    from builders.query import UNION_VIEW, QueryError, execute, open_catalogs
+
+    (tmp_path / "out").mkdir()
+    cats = open_catalogs(tmp_path / "out")
+    assert cats.views == {}
+    with pytest.raises(QueryError, match="does not exist"):
+        execute(cats, f"SELECT * FROM {UNION_VIEW}", tmp_path / "out")
+    secret = tmp_path / "secret.csv"
+    secret.write_text("a\n1\n")
+    with pytest.raises(QueryError, match="no other files, URLs or extensions"):
+        execute(cats, f"SELECT * FROM read_csv('{secret}')")
+    with pytest.raises(QueryError) as got:  # any other SQL error: its first line, no hint
+        execute(cats, "SELECT 'a' + 1")
+    assert "(" not in str(got.value).split("Error", 1)[0] and "views" not in str(got.value)
+
+
+def test_query_cli_csv_to_a_file_and_a_table_cut_at_max_rows(demo_build, tmp_path):
+    from tests.helpers import run_cli
+
+    out = str(demo_build.parent)
+    target = tmp_path / "ids.csv"
+    run_cli("query", "SELECT id, source FROM demo ORDER BY id LIMIT 3", "--out", out, "-f", "csv", "-o", str(target))
+    lines = target.read_text().splitlines()
+    assert lines[0] == "id,source" and len(lines) == 4 and lines[1].split(",")[1] in ("imagenet", "coco")
+    proc = run_cli("query", "SELECT id FROM demo ORDER BY id", "--out", out, "--max-rows", "2")
+    assert "(360 rows, 2 shown; --max-rows or --format csv for all)" in proc.stderr
+    ids = sorted(pq.read_table(demo_build / "catalog.parquet", columns=["id"]).column("id").to_pylist())
+    assert ids[0] in proc.stdout and ids[1] in proc.stdout and ids[2] not in proc.stdout

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from builders import runner
+from builders.records import Record
 from builders.sources import get_source, source_names
 from builders.sources.base import Source
 
@@ -76,3 +77,41 @@ def test_fresh_reader_keeps_options_not_state():
     clone = src.fresh()
     assert type(clone) is type(src) and clone.options == {"version": "v1"} and clone.options is not src.options
     assert clone.details == {}
+
+
+def test_engines_map_no_tasks_to_nothing_without_starting_workers():
+    from builders.runner import ProcessEngine, RayEngine
+
+    calls = []
+    assert list(ProcessEngine(2).map(calls.append, [], on_progress=calls.append)) == []
+    assert list(RayEngine().map(calls.append, [], on_progress=calls.append)) == []  # ray is not even imported
+    assert calls == []
+
+
+def _rec(i: int | str, source: str = "demo") -> Record:
+    rid = f"{source}/{i}"
+    return Record(id=rid, source=source, source_split="train", source_path=f"{source}/{i}.jpg")
+
+
+class _FailingSource:
+    """A reader whose third payload raises (a decoder bug, a vanished disk)."""
+
+    dirname = "demo"
+
+    def load(self, root, records):
+        from PIL import Image
+        for n, rec in enumerate(records):
+            if n == 2:
+                raise RuntimeError("disk went away")
+            yield rec, Image.new("RGB", (8, 8), (n * 40, 0, 0))
+
+
+def test_a_worker_exception_aborts_its_shard_and_removes_the_temporary(tmp_path):
+    (tmp_path / "shards").mkdir()
+    (tmp_path / "parts").mkdir()
+    task = runner.ShardTask(index=0, name=runner.shard_name(0), first_key=0, records=[_rec(i) for i in range(4)],
+                            readers={"demo": _FailingSource()}, data_root=str(tmp_path), max_side=0, quality=90,
+                            decode_check=False, shard_dir=str(tmp_path / "shards"), parts_dir=str(tmp_path / "parts"))
+    with pytest.raises(RuntimeError, match="disk went away"):
+        runner.run_shard(task)
+    assert list((tmp_path / "shards").iterdir()) == [] and list((tmp_path / "parts").iterdir()) == []

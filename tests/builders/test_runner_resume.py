@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
+from builders import runner, schemas, shards
 from tests.helpers import BIN, run_cli
 
 COLUMNS = ["id", "source", "source_split", "source_path", "label", "width", "height", "sha256", "shard",
@@ -133,3 +134,54 @@ def test_rerunning_a_finished_build_rewrites_no_shard(sample_root, demo_build, t
     assert again["plan_digest"] == info["plan_digest"] and again["images"] == info["images"]
     assert not (out / ".demo.staging").exists() and not list(out.glob(".demo.old-*"))
     run_cli("verify", "demo", "--out", str(out))
+
+
+def _catalog_part(path: Path, first: int, n: int) -> None:
+    rows = [{"id": f"demo/{first + i}", "source": "demo", "source_split": "train",
+             "source_path": f"demo/{first + i}.jpg", "shard": "000000.tar", "key": f"{first + i:09d}",
+             "offset": 512 * (first + i), "size": 100} for i in range(n)]
+    schemas.write_table(schemas.table(rows, schemas.CATALOG), schemas.CATALOG, path)
+
+
+def _finished_shard(tmp_path: Path) -> tuple[Path, Path, runner.ShardResult]:
+    shard_dir, parts_dir = tmp_path / "shards", tmp_path / "parts"
+    shard_dir.mkdir(exist_ok=True)
+    parts_dir.mkdir(exist_ok=True)
+    w = shards.ShardWriter(shard_dir / runner.shard_name(3))
+    w.add("000000000", b"x" * 1000, b"{}")
+    size, digest = w.finish()
+    result = runner.ShardResult(3, runner.shard_name(3), 1, size, digest, {}, 0, inputs="abc")
+    schemas.write_table([], schemas.REJECTS, runner.part_path(parts_dir, 3, "rejects"))
+    _catalog_part(runner.part_path(parts_dir, 3), 0, 1)
+    table = pq.read_table(runner.part_path(parts_dir, 3))
+    schemas.write_table(table, schemas.CATALOG, runner.part_path(parts_dir, 3),
+                        metadata={"shard": json.dumps(result.meta())})
+    return shard_dir, parts_dir, result
+
+
+def test_resume_trusts_a_shard_only_when_part_rejects_inputs_and_tar_agree(tmp_path):
+    shard_dir, parts_dir, result = _finished_shard(tmp_path)
+    name = runner.shard_name(3)
+    done = runner.completed_shard(parts_dir, shard_dir, 3, name, inputs="abc")
+    assert done is not None and done.skipped and (done.count, done.bytes, done.sha256) == (1, result.bytes,
+                                                                                           result.sha256)
+    assert runner.completed_shard(parts_dir, shard_dir, 3, name, inputs="changed") is None
+    tar = shard_dir / name
+    with open(tar, "ab") as f:
+        f.write(b"\0" * 512)  # wrong size
+    assert runner.completed_shard(parts_dir, shard_dir, 3, name, inputs="abc") is None
+    tar.unlink()  # missing tar
+    assert runner.completed_shard(parts_dir, shard_dir, 3, name, inputs="abc") is None
+
+
+def test_resume_redoes_a_shard_with_a_damaged_or_missing_part(tmp_path):
+    shard_dir, parts_dir, _ = _finished_shard(tmp_path)
+    name = runner.shard_name(3)
+    runner.part_path(parts_dir, 3, "rejects").unlink()
+    assert runner.completed_shard(parts_dir, shard_dir, 3, name) is None
+    shard_dir, parts_dir, _ = _finished_shard(tmp_path)
+    runner.part_path(parts_dir, 3).write_bytes(b"PAR1 not really parquet")
+    assert runner.completed_shard(parts_dir, shard_dir, 3, name) is None
+    shard_dir, parts_dir, _ = _finished_shard(tmp_path)
+    _catalog_part(runner.part_path(parts_dir, 3), 0, 1)  # no shard metadata: an older version's part
+    assert runner.completed_shard(parts_dir, shard_dir, 3, name) is None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -85,3 +86,27 @@ def test_shard_bytes_changed(demo_build, tmp_path):
     with open(shard, "ab") as f:
         f.write(b"\0" * 1024)  # tar padding: members unchanged, the checksum is not
     assert any("size/sha256 differ from build.json" in p for p in verify(folder))
+
+
+def test_verify_reports_a_missing_json_member(demo_build, tmp_path):
+    import shutil
+
+    from builders.verify import verify
+
+    build = tmp_path / "demo"
+    shutil.copytree(demo_build, build)
+    row = pq.read_table(build / "catalog.parquet").sort_by("id").slice(0, 1).to_pylist()[0]
+    shard = build / "shards" / row["shard"]
+    raw = bytearray(shard.read_bytes())
+    name = f"{row['key']}.json".encode() if "key" in row else None
+    if name is None:
+        name = f"{Path(row['id']).name}.json".encode()
+    at = raw.find(name + b"\0")
+    assert at >= 0 and at % 512 == 0
+    raw[at:at + len(name)] = name[:-4] + b"jsox"  # the same member renamed: offsets stay as they are
+    raw[at + 148:at + 156] = b" " * 8
+    raw[at + 148:at + 156] = f"{sum(raw[at:at + 512]):06o}\0 ".encode()
+    shard.write_bytes(bytes(raw))
+    problems = verify(build)
+    assert f"{shard}: member {name.decode()[:-5]}.json of {row['id']} is missing" in problems
+    assert problems == [f"{shard}: size/sha256 differ from build.json", problems[1]]  # nothing else found

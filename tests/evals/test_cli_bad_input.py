@@ -71,7 +71,7 @@ def test_out_of_range_values_are_one_line_and_write_nothing(voc, tmp_path, args,
 
 
 def test_limit_zero_on_catalog_commands(tmp_path):
-    from test_evals_fixtures import separable_images, write_toy_catalog
+    from tests.helpers.voc_trees import separable_images, write_toy_catalog
 
     images, labels = separable_images(2, [(200, 30, 30), (30, 200, 30)])
     catalog = write_toy_catalog(tmp_path / "cat", images, labels)

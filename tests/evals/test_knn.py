@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,11 +12,12 @@ import torch
 import torch.nn.functional as F
 from typer.testing import CliRunner
 
-from evals.catalogs import CatalogImages, read_catalog
+from evals.catalogs import CatalogImages, CatalogRows, read_catalog
 from evals.cli import app
 from evals.encoders import load_encoder
 from evals.errors import EvalInputError
 from evals.knn import evaluate_knn, weighted_knn
+from tests.helpers import one_line_error as _message
 from tests.helpers.voc_trees import separable_images, write_toy_catalog
 
 torch.set_num_threads(2)
@@ -145,3 +147,44 @@ def test_resize_center_crop_matches_torchvision():
         ours = np.asarray(resize_center_crop(Image.open(io.BytesIO(buf.getvalue())), 224))
         theirs = np.asarray(reference(Image.open(io.BytesIO(buf.getvalue())).convert("RGB")))
         assert np.array_equal(ours, theirs), (w, h)
+
+
+def test_knn_cli_pool_and_unseen_labels(two_colour_catalog, tmp_path):
+    toy = two_colour_catalog
+    runner = CliRunner()
+    result = runner.invoke(app, ["knn", "-e", "timm:vit_tiny_patch16_224", "--train", str(toy), "--test", str(toy),
+                                 "--pool", "max", "--out", str(tmp_path / "x.json")])
+    assert result.exit_code == 2 and len(result.output.strip().splitlines()) == 1  # CliRunner's program is "root"
+    assert result.output.startswith("error: Invalid value for '--pool': 'max' is not one of 'mean', 'cls' (see `")
+    for flag, value, message in (
+            ("--k", "0", "error: --k must be a positive integer, got 0"),
+            ("--temperature", "0", "error: --temperature must be a finite number above 0, got 0.0")):
+        result = runner.invoke(app, ["knn", "-e", "timm:vit_tiny_patch16_224", "--train", str(toy), "--test", str(toy),
+                                     flag, value, "--out", str(tmp_path / "x.json")])
+        assert result.exit_code == 2 and result.output.strip() == message
+    assert not (tmp_path / "x.json").exists()
+    images, labels = separable_images(1, [(30, 30, 200), (200, 30, 30)], seed=1, size=40)
+    other = write_toy_catalog(tmp_path / "cats", images, labels, name="other")  # label n00000000 is blue here
+    out = tmp_path / "knn.json"
+    result = runner.invoke(app, ["knn", "-e", "timm:vit_tiny_patch16_224", "--img-size", "32", "--train", str(toy),
+                                 "--test", str(other), "--k", "2", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    details = json.loads(out.read_text())["details"]
+    assert details["num_test"] == 2 and details["test_unseen_labels"] == 0
+    images, labels = separable_images(1, [(30, 30, 200)], seed=2, size=40)
+    unseen = write_toy_catalog(tmp_path / "cats", images, ["n99999999"], name="unseen")
+    result = runner.invoke(app, ["knn", "-e", "timm:vit_tiny_patch16_224", "--img-size", "32", "--train", str(toy),
+                                 "--test", str(unseen), "--k", "2", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "note: 1 test images carry labels absent from the train catalog (counted wrong)" in \
+        " ".join(result.output.split())
+    assert json.loads(out.read_text())["details"]["test_unseen_labels"] == 1
+
+
+def test_knn_inputs():
+    empty = torch.zeros(0, 4)
+    assert _message(EvalInputError, weighted_knn, empty, torch.zeros(0, dtype=torch.long), torch.ones(1, 4),
+                    torch.zeros(1, dtype=torch.long), 2) == "k-NN needs at least one train and one test image"
+    rows = CatalogRows(Path("c.parquet"), ["a"], ["s.tar"], np.zeros(1), np.ones(1), labels=None)
+    assert _message(EvalInputError, evaluate_knn, None, rows, rows) == \
+        "k-NN needs labelled catalogs (read them with require_labels=True)"

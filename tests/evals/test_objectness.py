@@ -8,18 +8,29 @@ import numpy as np
 import pytest
 import torch
 
+from evals.catalogs import read_catalog
 from evals.errors import EvalInputError
 from evals.objectness import (
     ObjectIoU,
     ObjectnessAccumulator,
     best_object_ious,
+    compute_maps,
     evaluate_objectness,
+    kbar_over_catalog,
     mass_threshold,
     patch_label_counts,
     pixel_jaccard_reference,
+    resolve_map_kind,
 )
 from evals.voc import VOCSegmentation
-from tests.helpers.voc_trees import ORACLE_SCENES, random_scenes, save_palette_png, write_voc_tree
+from tests.helpers import one_line_error as _message
+from tests.helpers.voc_trees import (
+    ORACLE_SCENES,
+    random_scenes,
+    save_palette_png,
+    write_toy_catalog,
+    write_voc_tree,
+)
 
 torch.set_num_threads(2)
 GRID, PATCH = (14, 14), 16
@@ -237,3 +248,93 @@ def test_on_the_projects_sample_voc_tree(tmp_path):
 
     result = evaluate_objectness(load_encoder("timm:vit_tiny_patch16_224"), dataset, batch_size=6)
     assert 0 < result.jaccard_void_bug < result.jaccard < 100 and result.num_images_scored == 6
+
+
+class ColourEncoder:
+    """Duck-typed encoder (the OracleEncoder idea of test_evals_objectness): prototype k scores 1 on patches of
+    colour k, attention heads are the same detectors; 32 px images, 8 px patches."""
+
+    spec = "colours"
+    img_size, patch_size, grid_size = 32, 8, (4, 4)
+    colors = torch.tensor([[128, 128, 128], [230, 20, 20], [20, 230, 20]], dtype=torch.float32) / 255
+    num_prototypes = 3
+
+    def __init__(self, prototypes: bool = True) -> None:
+        self.has_prototypes = prototypes
+        self.attention_checked = 0
+
+    def require_attention(self) -> None:
+        self.attention_checked += 1
+
+    def _match(self, images):
+        means = torch.nn.functional.avg_pool2d(images.float(), 8)
+        return (((means[:, None] - self.colors[None, :, :, None, None]) ** 2).sum(2) < 0.05).float()
+
+    def last_attention(self, images):
+        return self._match(images)[:, 1:].flatten(2)
+
+    def prototype_scores(self, images):
+        return self._match(images)
+
+
+def _two_colour_images() -> torch.Tensor:
+    images = torch.full((2, 3, 32, 32), 128 / 255)
+    images[:, :, :16, :16] = torch.tensor([230, 20, 20]).view(1, 3, 1, 1) / 255
+    images[1, :, 16:, 16:] = torch.tensor([20, 230, 20]).view(3, 1, 1) / 255
+    return images
+
+
+def test_map_kinds_and_maps():
+    enc = ColourEncoder()
+    assert _message(EvalInputError, resolve_map_kind, enc, "heads") == \
+        "unknown map kind 'heads'; expected auto, attention or prototypes"
+    assert resolve_map_kind(enc, "prototypes") == "prototypes" and enc.attention_checked == 0
+    assert resolve_map_kind(enc, "attention") == "attention" and enc.attention_checked == 1
+    images = _two_colour_images()
+    attention = compute_maps(enc, images, "attention")  # float images: used as they are
+    assert attention.maps.shape == (2, 2, 16) and attention.candidates.all()
+    assert attention.maps[0, 0].sum() == 4 and attention.maps[1, 1].sum() == 4 and attention.maps[0, 1].sum() == 0
+    # no prototype carries more than 100 patches of mass: each image keeps its heaviest one
+    fallback = compute_maps(enc, (images * 255).to(torch.uint8), "prototypes", score_threshold=100.0)
+    assert fallback.fallbacks == 2 and fallback.candidates.sum(dim=1).tolist() == [1, 1]
+    assert fallback.candidates[:, 0].all()  # grey background: the most patches
+    assert fallback.active.tolist() == [2, 3]
+    with pytest.raises(ValueError) as info:
+        mass_threshold(attention.maps, 0.0)
+    assert str(info.value) == "mass fraction must be in (0, 1], got 0.0"
+
+
+def test_object_ious_without_objects():
+    labels = np.zeros((32, 32), dtype=np.uint8)
+    labels[:2] = 255
+    result = best_object_ious(np.ones((1, 16), dtype=bool), labels, (4, 4), 8)
+    assert result.labels.size == 0 and result.best.size == 0 and result.best_void_bug.size == 0
+    fixed, bug = pixel_jaccard_reference(torch.ones(1, 16), torch.from_numpy(labels).long(), (4, 4), 8, 1.0)
+    assert math.isnan(fixed) and math.isnan(bug)
+    with pytest.raises(ValueError) as info:
+        patch_label_counts(labels[:20], (4, 4), 8)
+    assert str(info.value) == "label map (20, 32) is smaller than the 4×4 grid of 8px patches"
+
+
+def test_evaluate_objectness_argument_checks(tmp_path):
+    root = write_voc_tree(tmp_path / "d", {"a": ORACLE_SCENES["2007_000001"]}, size=(64, 64), void_width=1)
+    enc = ColourEncoder()
+    at_32 = VOCSegmentation(root, size=32)
+    assert _message(EvalInputError, evaluate_objectness, enc, at_32, fraction=1.5) == \
+        "fraction is the share of map mass kept: a number in (0, 1], got 1.5"
+    assert _message(EvalInputError, evaluate_objectness, enc, at_32, batch_size=0) == \
+        "batch_size must be >= 1 and workers >= 0, got 0 and 0"
+    assert _message(EvalInputError, evaluate_objectness, enc, VOCSegmentation(root, size=64)) == \
+        "VOC images are read at 64px but the encoder expects 32px; use the same size"
+
+
+def test_kbar_over_a_catalog(tmp_path):
+    assert _message(EvalInputError, kbar_over_catalog, ColourEncoder(prototypes=False), None) == \
+        "K̄ needs prototypes; encoder colours has none (use a slotmim:<checkpoint> encoder)"
+    grey = np.full((32, 32, 3), 128, dtype=np.uint8)
+    half = grey.copy()
+    half[:, :16] = (230, 20, 20)
+    catalog = write_toy_catalog(tmp_path, [grey, half, half], [None] * 3)
+    result = kbar_over_catalog(ColourEncoder(), read_catalog(catalog), batch_size=2)
+    assert (result["kbar"], result["kbar_min"], result["kbar_max"], result["num_images"]) == \
+        (pytest.approx(5 / 3), 1, 2, 3)

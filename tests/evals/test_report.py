@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import re
 
 import numpy as np
@@ -13,7 +14,7 @@ from typer.testing import CliRunner
 
 from evals.cli import app
 from evals.errors import EvalInputError
-from evals.report import build_report, pearson_r
+from evals.report import _mean_std, build_report, pearson_r, protocol_of
 from evals.results import SCHEMA, make_record, read_records, write_result
 
 # (method, dataset) -> (Jaccard %, per-task success % for seeds 0..2)
@@ -165,3 +166,10 @@ def test_report_never_mixes_protocols(tmp_path):
     assert point["success"] == 60.0 and point["num_tasks"] == 3
     assert point["objectness"] == 40.0  # the default mass fraction (0.9) of attention maps, not 0.5
     assert "protocol: map_kind=attention, fraction=0.9" in (tmp_path / "out" / "report.md").read_text()
+
+
+def test_report_helpers():
+    assert all(math.isnan(v) for v in _mean_std([None, math.nan])[:2]) and _mean_std([])[2] == 0
+    assert _mean_std([1.0, 3.0]) == (2.0, pytest.approx(math.sqrt(2)), 2)
+    old = {"kind": "manipulation", "suite": "metaworld", "success_rule": "any", "steps": 10}
+    assert protocol_of(old) == "suite=metaworld, success_rule_setting=any, success_rule=any, steps=10"

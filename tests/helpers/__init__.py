@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
 
@@ -24,3 +26,11 @@ def run_cli(*args: str, cwd: Path | None = None, env: dict | None = None, check:
     if check and proc.returncode != 0:
         raise AssertionError(f"{tool} {' '.join(args)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+def one_line_error(exc_type, fn, *args, **kwargs) -> str:
+    """The message of the `exc_type` that fn(*args, **kwargs) raises, checked to be one line."""
+    with pytest.raises(exc_type) as info:
+        fn(*args, **kwargs)
+    assert "\n" not in str(info.value)
+    return str(info.value)

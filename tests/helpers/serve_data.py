@@ -80,7 +80,7 @@ SYNSETS = {
 def make_named_build(sample_root: Path, root: Path) -> Path:
     """`builders build demo` from a copy of the sample tree that also carries ImageNet's synset mapping file
     (`imagenet/LOC_synset_mapping.txt`), as the Kaggle ILSVRC release does; returns the build folder."""
-    from conftest import run_cli
+    from tests.helpers import run_cli
 
     data = root / "data"
     shutil.copytree(sample_root, data)

@@ -348,10 +348,10 @@ def test_map_pictures_and_prototype_segments(files, tmp_path):
 
 
 def test_segments_command_with_chosen_prototypes(files, tmp_path):
-    from test_evals_fixtures import ORACLE_SCENES, write_voc_tree
     from typer.testing import CliRunner
 
     from evals.cli import app
+    from tests.helpers.voc_trees import ORACLE_SCENES, write_voc_tree
 
     voc = write_voc_tree(tmp_path / "data", ORACLE_SCENES, size=(64, 64), void_width=1)
     common = ["segments", "-e", f"slotmim:{files['slotmim']}", "--voc-root", str(voc), "--img-size", str(SIZE),

@@ -1,12 +1,25 @@
 """The catalog-driven loader: resolution and errors, equal steps per rank, corrupt samples, exact resume."""
 
+
+import random
+
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
 
 from slotmim.config import load_preset
-from slotmim.data import StreamPlan, make_loader, open_catalog, resolve_catalog, steps_per_epoch
+from slotmim.data import (
+    StreamPlan,
+    _arch_patch_size,
+    check_shard_name,
+    make_loader,
+    open_catalog,
+    resolve_catalog,
+    steps_per_epoch,
+)
 from slotmim.errors import SlotMIMError
+from tests.helpers.slotmim_catalogs import write_catalog
 
 torch.set_num_threads(1)
 
@@ -144,3 +157,112 @@ def test_open_shards_interleave_and_resume_exactly(tiny_catalog):
     cfg.train.open_shards = -1
     with pytest.raises(SlotMIMError, match=r"open_shards must be a finite number in \[0, 4096\], got -1"):
         cfg.validate("test")
+
+
+def _own_shards(monkeypatch, shards_list, rank, world, role, workers, epoch):
+    """The shards stream (rank, role) reads before it starts resampling."""
+    import webdataset as wds
+
+    from slotmim.config import load_preset
+    from slotmim.data import StreamPlan, TwoViewStream
+
+    monkeypatch.setattr(wds, "tarfile_to_samples", lambda handler: (lambda urls: iter([{"url": next(urls)["url"]}])))
+    cfg = load_preset("cpu-smoke")
+    stream = TwoViewStream(shards_list, cfg, 10, 2, rank, world, StreamPlan(epoch=epoch))
+    per_stream = len(shards_list) // (world * workers)
+    samples = stream._raw_samples(role, workers)
+    return [next(samples)["url"] for _ in range(per_stream)]
+
+
+def test_every_rank_and_worker_reads_its_own_shards(monkeypatch):
+    names = [f"/c/shards/{i:06d}.tar" for i in range(12)]
+    world, workers = 2, 3
+    deals = {}
+    for epoch in (0, 1):
+        deal = {(r, w): _own_shards(monkeypatch, names, r, world, w, workers, epoch)
+                for r in range(world) for w in range(workers)}
+        flat = [s for own in deal.values() for s in own]
+        assert len(flat) == len(set(flat)) == 12 and set(flat) == set(names), deal  # disjoint, complete
+        deals[epoch] = deal
+    assert deals[0] != deals[1]  # reshuffled per epoch
+    assert _own_shards(monkeypatch, names, 1, world, 2, workers, 0) == deals[0][(1, 2)]  # deterministic
+
+
+def test_loader_without_masks(tiny_catalog):
+    cfg = load_preset("cpu-smoke")
+    cfg.update({"mask": {"enabled": False}, "loss": {"use_within": False}, "train": {"batch_size": 8,
+                                                                                   "shuffle_buffer": 16}}, "cfg")
+    batches = list(make_loader(open_catalog(tiny_catalog), cfg, 0, 1, StreamPlan(epoch=0), num_workers=0))
+    assert len(batches) == 5
+    assert all("mask1" not in b and "mask2" not in b and b["view1"].shape == (8, 3, 64, 64) for b in batches)
+
+
+def test_loader_stops_when_nothing_decodes(tmp_path):
+    catalog = write_catalog(tmp_path / "broken", num_images=1004, per_shard=1004, corrupt=tuple(range(1004)),
+                            size=(8, 8))
+    cfg = load_preset("cpu-smoke")
+    cfg.train.batch_size, cfg.train.shuffle_buffer = 4, 1
+    loader = make_loader(open_catalog(catalog), cfg, 0, 1, StreamPlan(epoch=0), num_workers=0)
+    with pytest.raises(SlotMIMError) as info:
+        next(iter(loader))
+    text = str(info.value)
+    assert text.startswith("1000 samples in a row failed to decode (last: ")
+    assert text.endswith("); are the shards JPEG webdataset tars?") and "000000.tar" in text
+
+
+@pytest.mark.parametrize("name", [3, "", "a\x00b", "a\\b"])
+def test_shard_names_that_are_not_file_names(name, tmp_path):
+    with pytest.raises(SlotMIMError) as info:
+        check_shard_name(name, tmp_path / "catalog.parquet")
+    assert str(info.value) == (f"catalog {tmp_path / 'catalog.parquet'}: shard {name!r} is not a file name under "
+                               "shards/; rebuild it with `builders build`")
+
+
+def test_catalog_rows_without_a_shard(tmp_path):
+    path = tmp_path / "catalog.parquet"
+    pq.write_table(pa.table({"shard": pa.array(["000000.tar", None], pa.string())}), path)
+    with pytest.raises(SlotMIMError) as info:
+        open_catalog(path)
+    assert str(info.value) == f"catalog {path} has rows without a shard; rebuild it with `builders build`"
+
+
+def test_patch_size_from_the_arch_name():
+    assert _arch_patch_size("vit_small_patch14_dinov2") == 14
+    with pytest.raises(SlotMIMError) as info:
+        _arch_patch_size("deit_tiny")
+    assert str(info.value) == "cannot tell the patch size of 'deit_tiny'; set model.patch_size in the preset"
+
+
+def test_samples_without_an_image_are_skipped_and_counted(tmp_path):
+    import io
+    import tarfile
+
+    catalog = write_catalog(tmp_path / "c", num_images=8, per_shard=8, size=(40, 40))
+    shard = catalog.parent / "shards" / "000000.tar"
+    with tarfile.open(shard) as tar:
+        members = [(m, tar.extractfile(m).read()) for m in tar.getmembers()]
+    with tarfile.open(shard, "w") as tar:  # a sample holding only a caption comes first
+        info = tarfile.TarInfo("caption-only.txt")
+        info.size = 5
+        tar.addfile(info, io.BytesIO(b"hello"))
+        for member, data in members:
+            tar.addfile(member, io.BytesIO(data))
+    cfg = load_preset("cpu-smoke")
+    cfg.train.batch_size, cfg.train.shuffle_buffer = 4, 1
+    batches = list(make_loader(open_catalog(catalog), cfg, 0, 1, StreamPlan(epoch=0), num_workers=0))
+    assert len(batches) == 2 and [int(b["corrupt"]) for b in batches] == [1, 1]
+    assert [int(b["cursor"]) for b in batches] == [5, 9]  # the caption sample was read, then passed over
+
+
+@pytest.mark.parametrize("buffer_size", [1, 3, 8])
+def test_shuffle_buffer_yields_each_sample_once(buffer_size, tiny_catalog):
+    from slotmim.data import TwoViewStream
+
+    cfg = load_preset("cpu-smoke")
+    cfg.train.shuffle_buffer = buffer_size
+    stream = TwoViewStream([], cfg, steps_per_epoch=1, batch_size=1, rank=0, world_size=1, plan=StreamPlan(0))
+    out = list(stream._shuffled(iter(range(20)), random.Random(0)))
+    # the buffer's last `buffer_size` samples stay in it when a finite stream ends (the real one is infinite)
+    assert len(out) == 20 - buffer_size and len(set(out)) == len(out)
+    if buffer_size == 1:
+        assert out == list(range(19))  # a one-sample buffer keeps the order

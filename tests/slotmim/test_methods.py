@@ -13,8 +13,9 @@ import torch.nn.functional as F
 from PIL import Image
 
 from slotmim.config import load_preset
+from slotmim.errors import SlotMIMError
 from slotmim.method_config import IBOTConfig, MultiCropConfig
-from slotmim.methods import build_method, method_names
+from slotmim.methods import build_method, method_class, method_names
 from slotmim.methods.heads import DINOHead, IBOTHead, WeightNormLinear
 from slotmim.methods.loss_dino import DINOClsLoss, cross_crop_loss
 from slotmim.methods.loss_ibot import IBOTPatchLoss, masked_patch_loss
@@ -383,3 +384,57 @@ def test_dino_pos_embed_is_the_table_on_its_own_grid_and_refuses_nothing_else():
     x = torch.randn(2, 4, 4, vit.embed_dim)
     assert torch.equal(add_pos_embed(vit, x, "timm"), vit._pos_embed(x))
     assert not torch.allclose(add_pos_embed(vit, x, "dino"), vit._pos_embed(x))
+
+
+def _method_cfg(method: str, **sections):
+    cfg = load_preset(f"{method}-cpu-smoke")
+    cfg.model.img_size, cfg.model.depth = 32, 1
+    if method != "mae":
+        cfg.multicrop.local_crops, cfg.multicrop.local_size = 2, 16
+        cfg.head.out_dim, cfg.head.hidden_dim, cfg.head.bottleneck_dim = 32, 32, 16
+    else:
+        cfg.mae.decoder_dim, cfg.mae.decoder_depth, cfg.mae.decoder_heads = 32, 1, 2
+    cfg.update(sections, "cfg")
+    return cfg
+
+
+def test_unknown_method_class():
+    with pytest.raises(SlotMIMError) as info:
+        method_class("simclr")
+    assert str(info.value) == "unknown method 'simclr'; expected one of dino, ibot, mae, slotmim"
+
+
+def test_dino_and_ibot_without_local_crops():
+    for method in ("dino", "ibot"):
+        cfg = _method_cfg(method, multicrop={"local_crops": 0})
+        torch.manual_seed(0)
+        model = build_method(cfg).eval()
+        images = torch.rand(2, 3, 32, 32)
+        if method == "dino":
+            logits = model.student(images)
+            assert logits.shape == (2, 32)
+        else:
+            masks = torch.zeros(2, 4, 4, dtype=torch.bool)
+            masks[:, :2] = True
+            cls_logits, patch_logits = model.student(images, masks)
+            assert cls_logits.shape == (2, 32) and patch_logits.shape[:2] == (2, 16)
+            # masked patches are the mask token, not their pixels: changing those pixels changes nothing
+            altered = images.clone()
+            altered[:, :, :16] = 0.0
+            same_cls, same_patches = model.student(altered, masks)
+            torch.testing.assert_close(same_cls, cls_logits)
+            torch.testing.assert_close(same_patches, patch_logits)
+            assert not torch.allclose(model.student(altered, ~masks)[0], model.student(images, ~masks)[0])
+
+
+def test_compile_wraps_student_and_teacher_forwards():
+    for method, has_teacher in (("mae", False), ("dino", True)):
+        model = build_method(_method_cfg(method))
+        student_forward = model.student.forward
+        teacher_forward = model.teacher.forward if has_teacher else None
+        model.compile_()  # lazy: nothing compiles until a call
+        assert model.student.forward._torchdynamo_orig_callable == student_forward
+        if has_teacher:
+            assert model.teacher.forward._torchdynamo_orig_callable == teacher_forward
+        else:
+            assert model.teacher is None

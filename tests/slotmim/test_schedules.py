@@ -1,5 +1,6 @@
 """Schedules (lr, wd, momentum, teacher temperature, prototype freezing), EMA, clipping, presets."""
 
+
 import pytest
 import torch
 
@@ -117,3 +118,11 @@ def test_config_errors_name_the_problem():
     cfg = Config()
     cfg.update(parse_override("views.blur_p=[0.5, 0.5]"), "--set")
     assert cfg.views.blur_p == (0.5, 0.5)
+
+
+def test_teacher_temperature_with_one_warmup_epoch():
+    cfg = load_preset("cpu-smoke")
+    cfg.loss.warmup_teacher_temp_epochs = 1
+    schedules = Schedules.from_config(cfg, steps_per_epoch=10, total_steps=100)
+    assert schedules.teacher_temp_at(0) == schedules.teacher_temp_at(9) == cfg.loss.warmup_teacher_temp
+    assert schedules.teacher_temp_at(10) == cfg.loss.teacher_temp

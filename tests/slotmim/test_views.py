@@ -11,7 +11,7 @@ from PIL import Image
 from slotmim.alignment import align_to_overlap
 from slotmim.config import MaskConfig, ViewConfig
 from slotmim.masking import BlockMasking
-from slotmim.views import TwoViewTransform, overlap_fraction
+from slotmim.views import TwoViewTransform, overlap_fraction, overlapping_crops, random_resized_crop
 
 torch.set_num_threads(1)
 
@@ -122,3 +122,18 @@ def test_masks_are_blocks_of_about_min_patches_or_more():
         assert 12 <= added <= 40  # min block 16 patches, up to rounding of its sides
         aspects.append(h / w)
     assert min(aspects) < 0.6 and max(aspects) > 1.6  # log-uniform aspect in (0.3, 1/0.3)
+
+
+@pytest.mark.parametrize("width, height, scale, ratio, box", [
+    (100, 100, (1.0, 1.0), (2.0, 3.0), (0, 25, 100, 75)),  # image narrower than every ratio: full width
+    (300, 100, (1.0, 1.0), (0.5, 1.0), (100, 0, 200, 100)),  # wider than every ratio: full height, centred
+    (100, 100, (1.2, 1.3), (0.9, 1.1), (0, 0, 100, 100)),  # no crop of that area fits: the whole image
+])
+def test_random_resized_crop_falls_back_to_the_centre(width, height, scale, ratio, box):
+    assert random_resized_crop(width, height, scale, ratio, random.Random(0)) == box
+
+
+def test_overlapping_crops_give_up_on_one_crop_twice():
+    cfg = ViewConfig(crop_scale=(0.0001, 0.0001), crop_ratio=(1.0, 1.0), min_overlap=0.5)
+    first, second = overlapping_crops(10_000, 10_000, cfg, random.Random(0), attempts=3)
+    assert first == second and first[2] - first[0] == 100

@@ -14,6 +14,7 @@ import socket
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -217,3 +218,24 @@ def test_a_runaway_query_is_stopped(serve_root):
     r = c.get("/sql", params={"q": "SELECT count(*) FROM range(1000000000000) a, range(1000) b"})
     assert r.status_code == 400 and "longer than 0.5 s" in r.text
     assert "360" in c.get("/sql", params={"q": "SELECT count(*) AS n FROM demo"}).text  # the server goes on
+
+
+def test_app_page_size_results_without_folder_and_hosts(tmp_path, demo_build):
+    from starlette.testclient import TestClient
+
+    from viewer.app import HostCheck, _cache_headers, create_app
+
+    c = TestClient(create_app(demo_build.parent))
+    page = c.get("/sql", params={"q": "SELECT * FROM range(150) t(id)", "per": "7"})
+    assert page.status_code == 200 and "per=100" in page.text and "page=1" in page.text  # 7 is no page size
+    got = c.get("/results")
+    assert got.status_code == 404 and "--results DIR" in got.text
+    Image.new("RGB", (4, 3), (0, 200, 0)).save(tmp_path / "fig.png")
+    c = TestClient(create_app(demo_build.parent, tmp_path))
+    png = c.get("/results/file/0")  # before the results page listed the pictures
+    assert png.status_code == 200 and Image.open(io.BytesIO(png.content)).size == (4, 3)
+    assert _cache_headers(SimpleNamespace(sha256=None, ident="x")) == {"Cache-Control": "private, no-cache"}
+    assert _cache_headers(SimpleNamespace(sha256="ab", ident="x")) == {"Cache-Control": "private, no-cache"}
+    assert _cache_headers(SimpleNamespace(sha256="ab" * 32, ident="x"))["ETag"] == f'"{"ab" * 32}"'
+    assert HostCheck.host_of("[::1]:8000") == "[::1]" and HostCheck.host_of("[::1") == "[::1"
+    assert HostCheck.host_of("Example.org:80") == "example.org"

@@ -67,7 +67,7 @@ def test_well_formed_coco_still_counts_objects(tmp_path):
 # ------------------------------------------------------------------ one file must not stop a build (15.10, 15.11)
 
 def _imagenet_zoo(root: Path) -> Path:
-    from test_builders_image_fuzz import _dds_unsupported
+    from tests.builders.test_images_fuzz import _dds_unsupported
 
     cls = root / "imagenet" / "train" / "n01440764"
     cls.mkdir(parents=True)
@@ -211,3 +211,18 @@ def test_a_class_folder_whose_name_is_not_utf8_is_skipped_with_a_warning(tmp_pat
     assert sorted({r["label"] for r in kept}) == ["n01440764", "n01443537"] and len(kept) == 6
     assert sorted({r["label_index"] for r in kept}) == [0, 1]
     assert run_cli("verify", "zoo", "--out", str(out)).returncode == 0
+
+
+def test_coco_json_stream_empty_object_not_an_object_and_bad_annotations(tmp_path):
+    from builders.records import LayoutError
+    from builders.sources._cocoformat import iter_top_level, read_images_and_counts
+
+    (tmp_path / "empty.json").write_text("  {  }\n")
+    assert list(iter_top_level(tmp_path / "empty.json", {"images"})) == []
+    (tmp_path / "list.json").write_text("[1, 2]")
+    with pytest.raises(LayoutError, match=r"not a valid COCO-format JSON file \(expected '\{' at character 0\)"):
+        list(iter_top_level(tmp_path / "list.json", {"images"}))
+    (tmp_path / "ann.json").write_text(json.dumps({"images": [{"id": 1, "file_name": "a.jpg"}],
+                                                   "annotations": [{"image_id": 1}, 7]}))
+    with pytest.raises(LayoutError, match=r"annotations\[1\].*an object"):
+        read_images_and_counts(tmp_path / "ann.json", ("file_name",))

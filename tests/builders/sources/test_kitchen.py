@@ -182,3 +182,36 @@ def test_state_oracle_on_kitchen(catalog_dir, tmp_path):
     assert 0.0 <= best["value"] <= 100.0
     curve = json.loads(files[0].read_text())["details"]["curve"]
     assert [e["step"] for e in curve] == [150, 300] and "gymnasium:more_than_5" in curve[0]["by_rule"]
+
+
+def test_kitchen_task_options_are_checked():
+    from builders.records import LayoutError
+    from builders.sources.kitchen import _config
+
+    with pytest.raises(LayoutError, match="lists no tasks"):
+        _config({})
+    with pytest.raises(LayoutError, match=r"task entry 'micro_open' needs a name"):
+        _config({"tasks": ["micro_open"]})
+    with pytest.raises(LayoutError, match="has horizon 281; expected 1..280"):
+        _config({"tasks": [{"name": "micro_open", "horizon": 281}]})
+    tasks, demos, attempts, seed, _ = _config({"tasks": [{"name": "micro_open", "horizon": 50}], "seed": 3})
+    assert [(t.name, t.horizon) for t in tasks] == [("micro_open", 50)] and (demos, attempts, seed) == (25, 100, 3)
+
+
+def test_kitchen_expert_failure_and_a_replay_that_diverges(tmp_path):
+    from builders.records import LayoutError
+    from builders.sources import get_source
+
+    with pytest.raises(LayoutError, match="the light_on demonstrator succeeded in only 0 of 1 episodes, 1 are needed"):
+        list(get_source("kitchen", {"tasks": [{"name": "light_on", "horizon": 1}], "demos_per_task": 1,
+                                    "max_attempts": 1}).records(tmp_path, ["train"]))
+    opts = {"tasks": [{"name": "light_on", "horizon": 50}], "demos_per_task": 1, "max_attempts": 3,
+            "width": 32, "height": 32, "resize": 32, "shadows": False, "reflections": False, "multisamples": 0}
+    src = get_source("kitchen", opts)
+    recs = list(src.records(tmp_path, ["train"]))
+    picked = [recs[0], recs[2], recs[3]]
+    picked[1].meta["action"] = [0.0] * len(picked[1].meta["action"])
+    got = list(src.load(tmp_path, picked))
+    assert [(r.frame_index, getattr(p, "reason", "image")) for r, p in got] == [
+        (0, "image"), (2, "replay diverged"), (3, "replay diverged")]
+    assert "!= recorded [0.0" in got[1][1].detail

@@ -17,7 +17,10 @@ from PIL import Image
 
 from slotmim_data.robots import episode_seed
 from slotmim_data.robots.metaworld import MetaWorldEnv, RenderSettings, expert_policy, run_expert
+from slotmim_data.robots.metaworld import env as mw_env
+from slotmim_data.robots.metaworld.env import MetaWorldError
 from slotmim_data.robots.rendering import needs_flip
+from tests.helpers import one_line_error as _message
 from tests.helpers.metaworld_demos import (
     ACTION_REPEAT,
     DEMOS,
@@ -205,3 +208,26 @@ def test_unknown_task_is_one_line_error(tmp_path):
 
     with pytest.raises(BuildError, match="unknown task 'no-such-task-v3'"):
         build(BuildOptions(recipe=str(tmp_path / "bad.toml"), data_root=tmp_path / "none", out=tmp_path))
+
+
+def test_unknown_task_and_expert():
+    text = _message(MetaWorldError, MetaWorldEnv, "reach-v9")
+    assert text.startswith("unknown Meta-World task 'reach-v9'; expected a v3 task name such as hammer-v3 or "
+                           "door-open-v3 (") and text.endswith(" exist)")
+    assert _message(MetaWorldError, expert_policy, "reach-v9") == (
+        "Meta-World has no scripted expert for task 'reach-v9'; tasks end in -v3, e.g. hammer-v3 "
+        "(see metaworld.policies.ENV_POLICY_MAP)")
+
+
+def test_physics_only_env_and_role_bodies(monkeypatch):
+    with MetaWorldEnv("reach-v3") as env:  # camera=None: physics only
+        assert env.flip is False
+        assert _message(MetaWorldError, env.render) == \
+            "MetaWorldEnv(reach-v3) was made without a camera; pass camera= to render"
+        assert "reach-v3" not in mw_env.ROLE_BODIES
+        text = _message(MetaWorldError, env.role_geoms)
+        assert text.startswith("no object/target bodies are defined for task reach-v3; known: ")
+        assert text.endswith(" (slotmim_data/robots/metaworld/env.py)")
+        monkeypatch.setitem(mw_env.ROLE_BODIES, "reach-v3", {"object": "no_such_body"})
+        assert _message(MetaWorldError, env.role_geoms) == \
+            "task reach-v3 has no body 'no_such_body' (role object)"

@@ -241,9 +241,8 @@ def test_missing_tasks_are_one_line_errors(catalog_dir, tmp_path):
 
 def test_demo_catalog_is_built_on_first_use(tmp_path):
     """The preset's catalog is built from its recipe restricted to the preset's tasks x demos."""
-    from test_metaworld import TINY_RECIPE
-
     from evals.manipulation.demos import ensure_demo_catalog, read_demos
+    from tests.helpers.metaworld_demos import TINY_RECIPE
 
     recipe = tmp_path / "mw-tiny.toml"
     recipe.write_text(TINY_RECIPE.replace(f"horizon = {HORIZON}", "horizon = 71"))

@@ -538,7 +538,8 @@ def test_a_frame_table_that_disagrees_with_the_demuxer_falls_back_to_demuxing(eg
     offsets (of the last): the first packets disagree with the table, so it is refused and the demuxed
     table gives the exact frames."""
     import av
-    from test_contracts import _parse, _write
+
+    from tests.builders.sources.ego4d.test_mp4 import _parse, _write
 
     src_path, edited = video_path(ego_root, "gop12-25fps"), tmp_path / "two-ctts.mp4"
     boxes = _parse(src_path.read_bytes())
@@ -592,3 +593,27 @@ def test_a_video_without_a_decodable_codec_and_absurd_durations_are_bounded_reje
     assert len(bad) == 3 and all(r["reason"] == "unreadable video" and "no codec" in r["detail"]
                                  for r in bad.values()), bad
     assert not set(rejects) - set(bad)  # every frame of the good and the huge video is stored
+
+
+def test_ego4d_durations_options_and_folders(tmp_path):
+    from builders.records import LayoutError
+    from builders.sources import get_source
+    from builders.sources.ego4d import _duration_of
+
+    assert _duration_of({"duration_sec": 0, "video_metadata": {"mp4_duration_sec": float("nan"),
+                                                               "video_duration_sec": 12.5}}) == 12.5
+    assert _duration_of({"duration_sec": True, "video_metadata": {"num_frames": 300, "fps": 30}}) == 10.0
+    assert _duration_of({"video_metadata": {"num_frames": 300, "fps": 0}}) is None
+    with pytest.raises(LayoutError, match="unknown option 'interval'"):
+        get_source("ego4d", {"interval": 5}).interval_ms
+    src = get_source("ego4d")
+    with pytest.raises(LayoutError, match="ego4d.json is missing"):
+        src.durations(tmp_path)
+    (tmp_path / "ego4d.json").write_text(json.dumps({"videos": [
+        {"video_uid": "a", "duration_sec": 7.0}, {"video_uid": "a", "duration_sec": 9.0}, "junk", {"video_uid": 3}]}))
+    assert get_source("ego4d").durations(tmp_path) == {"a": 7.0}
+    folder = tmp_path / "v1" / "full_scale"
+    (folder / "d.mp4").mkdir(parents=True)  # a folder named like a video is not one
+    (folder / "b.txt").write_text("x")
+    (folder / "c.MP4").write_bytes(b"x")
+    assert get_source("ego4d").video_files(tmp_path) == {"c": ("v1", "c.MP4")}

@@ -1,0 +1,153 @@
+"""builders.sources.ego4d.mp4: the MP4 box reader (composition offsets, 64-bit and size-0 boxes, cut files)."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+def _box(kind: bytes, payload: bytes = b"") -> bytes:
+    return (8 + len(payload)).to_bytes(4, "big") + kind + payload
+
+
+def _tkhd(track_id: int) -> bytes:
+    return _box(b"tkhd", b"\0\0\0\0" + b"\0" * 8 + track_id.to_bytes(4, "big") + b"\0" * 64)
+
+
+def _ctts(runs: list[tuple[int, int]], claimed: int | None = None) -> bytes:
+    body = b"\0\0\0\0" + (claimed if claimed is not None else len(runs)).to_bytes(4, "big")
+    body += b"".join(c.to_bytes(4, "big") + o.to_bytes(4, "big", signed=True) for c, o in runs)
+    return _box(b"ctts", body)
+
+
+def _mp4(path: Path, *tracks: bytes, before: bytes = b"") -> Path:
+    path.write_bytes(_box(b"ftyp", b"isom\0\0\0\0") + before + _box(b"moov", b"".join(tracks)))
+    return path
+
+
+def _trak(track_id: int, stbl_children: bytes | None) -> bytes:
+    mdia = _box(b"mdia", b"" if stbl_children is None else _box(b"minf", _box(b"stbl", stbl_children)))
+    return _box(b"trak", _tkhd(track_id) + mdia)
+
+
+def test_composition_offsets_from_hand_written_boxes(tmp_path):
+    from builders.sources.ego4d.mp4 import NotPlainMP4, composition_offsets
+
+    good = _mp4(tmp_path / "good.mp4", _box(b"trak", _box(b"mdia")),  # a trak without tkhd is skipped
+                _trak(2, _ctts([(2, 512), (1, -256)])), before=_box(b"free", b"\0" * 4))
+    assert composition_offsets(good, 2).tolist() == [512, 512, -256]
+    with pytest.raises(NotPlainMP4, match="no track 3"):
+        composition_offsets(good, 3)
+    assert composition_offsets(_mp4(tmp_path / "noctts.mp4", _trak(1, _box(b"stsz"))), 1).tolist() == []
+    with pytest.raises(NotPlainMP4, match="has no sample table"):
+        composition_offsets(_mp4(tmp_path / "nostbl.mp4", _trak(1, None)), 1)
+    with pytest.raises(NotPlainMP4, match="ctts box too short"):
+        composition_offsets(_mp4(tmp_path / "short.mp4", _trak(1, _ctts([(1, 0)], claimed=5))), 1)
+
+
+@pytest.mark.parametrize("raw", [
+    _box(b"ftyp", b"isom") + _box(b"mdat", b"\0" * 32),  # no moov at all
+    _box(b"ftyp", b"isom") + (4).to_bytes(4, "big") + b"junk" + b"\0" * 8,  # a box size below its header
+    _box(b"ftyp", b"isom") + (10_000).to_bytes(4, "big") + b"moov" + b"\0" * 16,  # moov past the end
+])
+def test_composition_offsets_refuse_files_without_a_readable_moov(tmp_path, raw):
+    from builders.sources.ego4d.mp4 import NotPlainMP4, composition_offsets
+
+    (tmp_path / "v.mp4").write_bytes(raw)
+    with pytest.raises(NotPlainMP4, match="no readable moov box"):
+        composition_offsets(tmp_path / "v.mp4", 1)
+
+
+def test_mp4_boxes_stop_at_a_cut_or_undersized_child_box():
+    from builders.sources.ego4d.mp4 import _boxes
+
+    ok = _box(b"free", b"ab")
+    assert [(k, s, e) for k, s, e in _boxes(memoryview(ok + (1).to_bytes(4, "big") + b"big!"))] == [(b"free", 8, 10)]
+    assert list(_boxes(memoryview(ok + (3).to_bytes(4, "big") + b"tiny"))) == [(b"free", 8, 10)]
+    assert list(_boxes(memoryview((0).to_bytes(4, "big") + b"rest" + b"xy"))) == [(b"rest", 8, 10)]
+
+
+CONTAINERS = {b"moov", b"trak", b"mdia", b"minf", b"stbl", b"edts", b"dinf", b"udta"}
+
+
+def _parse(buf: bytes, start: int = 0, end: int | None = None) -> list:
+    end = len(buf) if end is None else end
+    out, pos = [], start
+    while pos + 8 <= end:
+        size, kind = struct.unpack_from(">I4s", buf, pos)
+        assert size >= 8, "the encoder's file uses plain 32-bit sizes"
+        payload = (pos + 8, pos + size)
+        out.append((kind, _parse(buf, *payload) if kind in CONTAINERS else bytes(buf[payload[0]:payload[1]])))
+        pos += size
+    return out
+
+
+def _write(boxes: list, large: bool, zero_last: bool) -> bytes:
+    """Boxes with 64-bit sizes (size 1 + largesize) or, for each container's last child, size 0."""
+    out = b""
+    for n, (kind, body) in enumerate(boxes):
+        payload = _write(body, large, zero_last) if isinstance(body, list) else body
+        if zero_last and n == len(boxes) - 1:
+            out += struct.pack(">I4s", 0, kind) + payload
+        elif large:
+            out += struct.pack(">I4sQ", 1, kind, 16 + len(payload)) + payload
+        else:
+            out += struct.pack(">I4s", 8 + len(payload), kind) + payload
+    return out
+
+
+def _shift_ctts(boxes: list, by: int) -> list:
+    """Version-1 ctts with every offset lowered by `by` (negative offsets, as FFmpeg reads them signed)."""
+    out = []
+    for kind, body in boxes:
+        if isinstance(body, list):
+            out.append((kind, _shift_ctts(body, by)))
+        elif kind == b"ctts":
+            (entries,) = struct.unpack_from(">I", body, 4)
+            runs = np.frombuffer(body, ">i4", entries * 2, 8).reshape(-1, 2).copy()
+            runs[:, 1] -= by
+            out.append((kind, b"\x01\0\0\0" + struct.pack(">I", entries) + runs.astype(">i4").tobytes()))
+        else:
+            out.append((kind, body))
+    return out
+
+
+@pytest.fixture(scope="module")
+def bframe_video(tmp_path_factory) -> Path:
+    pytest.importorskip("av")
+    from tests.helpers.synthetic_video import VideoSpec, write_video
+
+    path = tmp_path_factory.mktemp("mp4") / "b.mp4"
+    write_video(path, VideoSpec("b", num_frames=40, gop=10, bframes=2, width=64, height=48))
+    return path
+
+
+def test_mp4_64bit_and_size0_boxes_and_signed_offsets(bframe_video, tmp_path):
+    import av
+
+    from builders.sources.ego4d.mp4 import NotPlainMP4, composition_offsets
+    with av.open(str(bframe_video)) as c:
+        track = c.streams.video[0].id
+    reference = composition_offsets(bframe_video, track)
+    assert len(reference) == 40 and len(set(reference.tolist())) > 1  # B-frames: offsets vary
+    boxes = _parse(bframe_video.read_bytes())
+    moov = [b for b in boxes if b[0] == b"moov"]
+    others = [b for b in boxes if b[0] not in (b"moov", b"mdat")]
+    variants = {
+        "64-bit sizes everywhere": _write(others + moov, large=True, zero_last=False),
+        "size 0: moov last in the file, and every container's last child": _write(others + moov, False, True),
+    }
+    for what, data in variants.items():
+        (tmp_path / "v.mp4").write_bytes(data)
+        assert composition_offsets(tmp_path / "v.mp4", track).tolist() == reference.tolist(), what
+    (tmp_path / "neg.mp4").write_bytes(_write(others + _shift_ctts(moov, 5000), large=False, zero_last=False))
+    shifted = composition_offsets(tmp_path / "neg.mp4", track)
+    assert shifted.tolist() == (reference - 5000).tolist() and shifted.min() < 0
+    (tmp_path / "frag.mp4").write_bytes(_write(others + [(b"moof", b"\0" * 8)] + moov, large=False, zero_last=False))
+    with pytest.raises(NotPlainMP4, match="no readable moov"):
+        composition_offsets(tmp_path / "frag.mp4", track)
+    with pytest.raises(NotPlainMP4, match="no track 99"):
+        composition_offsets(bframe_video, 99)

@@ -1,0 +1,40 @@
+"""evals.manipulation.train: the protocol config's checks, rollout threads and evaluation points."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from evals.manipulation.train import ManipulationConfig, evaluation_points, rollout_threads
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    from evals.encoders import torch_threads
+
+    with torch_threads(1):
+        yield
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"pool_head": "cls"}, "pool_head 'cls': expected one of map, mha"),
+    ({"mlp": "deep"}, "mlp 'deep': expected one of hu, plain"),
+    ({"tasks": {"lab": ["x"]}}, "tasks: unknown suite 'lab'; expected keys among metaworld, kitchen"),
+    ({"demos_catalogs": {"robosuite": "x"}},
+     "demos_catalogs: unknown suite 'robosuite'; expected keys among metaworld, kitchen"),
+    ({"threads": -1}, "threads must be 0 (torch's default) or positive, got -1"),
+    ({"eval_episodes": 0}, "eval_episodes must be positive, got 0"),
+    ({"seeds": []}, "seeds: at least one seed is needed"),
+])
+def test_config_checks(changes, message):
+    with pytest.raises(ValueError) as info:
+        ManipulationConfig(**changes).validate()
+    assert str(info.value) == message
+
+
+def test_rollout_threads_and_evaluation_points():
+    assert rollout_threads(torch.device("cuda"), 4) is None
+    assert rollout_threads(torch.device("cpu"), 10_000) == 1
+    assert evaluation_points(10, 3) == [3, 6, 9, 10]
+    assert evaluation_points(10, 5) == [5, 10]
+    assert evaluation_points(2, 5) == [2]
