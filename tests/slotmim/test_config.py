@@ -1,118 +1,17 @@
-"""Strict configuration, checked branch by branch: slotmim_data.tomlcfg's spec language and dataclass specs,
-slotmim.config's section/field/range checks, and slotmim-train's option checks (in-process, no training)."""
+"""Strict configuration, checked branch by branch: slotmim.config's section/field/range checks and
+slotmim-train's option checks (in-process, no training). The core's spec language: tests/core/test_tomlcfg.py."""
 
 from __future__ import annotations
 
 import runpy
 import sys
-import typing
-from dataclasses import dataclass, field
-from typing import Any, Literal
 
 import pytest
 
 from slotmim import cli
 from slotmim.config import Config, load_preset
 from slotmim.errors import SlotMIMError
-from slotmim_data import tomlcfg
 from slotmim_data.errors import UserError
-from slotmim_data.tomlcfg import ConfigError, check_dataclass, check_table, check_value, dataclass_spec, load_chain
-
-W = "test.toml [t] k"
-
-
-def _even(value):
-    if not isinstance(value, int) or value % 2:
-        raise ValueError(f"{value!r} is not even")
-    return value
-
-
-_even.expected = "an even integer"
-
-
-def _positive(value):  # a callable spec without an `expected` description
-    if value <= 0:
-        raise ValueError("not positive")
-    return value
-
-
-# ------------------------------------------------------------------------------------------- tomlcfg
-@pytest.mark.parametrize("value, spec, message", [
-    (5, ({"a": int}, str), f"{W} must be a table or a string, got 5"),
-    ("x", (int, _even), f"{W} must be an integer or an even integer, got 'x'"),
-    ("x", (bool, _positive), f"{W} must be true or false or a valid value, got 'x'"),
-    ("3", float, f"{W} must be a number, got '3'"),
-    (True, float, f"{W} must be a number, got True"),
-    (3, type(None), f"{W} must be empty, got 3"),
-    ("some", "all", f"{W} must be 'all', got 'some'"),
-    ([1], {"a": int}, f"{W} must be a table, got [1]"),
-    (3, _even, f"{W}: 3 is not even"),
-])
-def test_check_value_rejects_with_one_line(value, spec, message):
-    with pytest.raises(ConfigError) as info:
-        check_value(value, spec, W)
-    assert str(info.value) == message
-
-
-def test_check_value_accepts_and_converts():
-    assert check_value(None, type(None), W) is None
-    assert check_value("all", (int, "all"), W) == "all"
-    assert check_value(4, (int, "all"), W) == 4
-    assert check_value(2, float, W) == 2.0 and isinstance(check_value(2, float, W), float)
-    assert check_value({"a": 1}, {"a": int}, W) == {"a": 1}
-    assert check_value(8, _even, W) == 8
-
-
-def test_check_table_required_key():
-    spec = {"name": str, "count": int}
-    table = {"name": "x", "count": 1}
-    assert check_table(table, spec, "recipe r.toml", required=("name",)) == table
-    with pytest.raises(ConfigError) as info:
-        check_table({"count": 1}, spec, "recipe r.toml", required=("name",))
-    assert str(info.value) == "recipe r.toml: missing key 'name'"
-
-
-@dataclass
-class _Hinted:
-    maybe: int | None = None
-    old_union: typing.Optional[str] = None
-    pair: tuple[float, float] = (0.0, 1.0)
-    many: tuple[int, ...] = ()
-    optional_pair: tuple[int, int] | None = None
-    mode: Literal["fast", "slow"] = "fast"
-    anything: Any = None
-    table: dict = field(default_factory=dict)
-    names: list[str] = field(default_factory=list)
-    untyped_list: list = field(default_factory=list)
-
-
-def test_dataclass_spec_from_annotations():
-    spec = dataclass_spec(_Hinted)
-    assert spec["maybe"] == (int, type(None)) and spec["old_union"] == (str, type(None))
-    assert spec["pair"] == [float] and spec["many"] == [int] and spec["optional_pair"] == ([int], type(None))
-    assert spec["mode"] == ("fast", "slow") and spec["anything"] is tomlcfg._any
-    assert spec["table"] is dict and spec["names"] == [str] and spec["untyped_list"] is list
-
-
-def test_check_dataclass_turns_lists_into_tuples_for_tuple_fields():
-    checked = check_dataclass({"pair": [1, 2.5], "optional_pair": [3, 4], "names": ["a"], "mode": "slow",
-                               "anything": {"x": [1]}, "many": [7]}, _Hinted, "preset p:")
-    assert checked == {"pair": (1.0, 2.5), "optional_pair": (3, 4), "names": ["a"], "mode": "slow",
-                       "anything": {"x": [1]}, "many": (7,)}
-    assert isinstance(checked["names"], list) and isinstance(checked["pair"], tuple)
-    with pytest.raises(ConfigError) as info:
-        check_dataclass({"mode": "medium"}, _Hinted, "preset p:")
-    assert str(info.value) == "preset p: mode must be 'fast' or 'slow', got 'medium'"
-    with pytest.raises(ConfigError) as info:
-        check_dataclass({"anything": 1, "pair": [1, "x"]}, _Hinted, "preset p:")
-    assert str(info.value) == "preset p: pair[1] must be a number, got 'x'"
-
-
-def test_load_chain_base_must_be_a_name(tmp_path):
-    (tmp_path / "a.toml").write_text("base = 3\nx = 1\n")
-    with pytest.raises(ConfigError) as info:
-        load_chain("a", lambda name: tmp_path / f"{name}.toml")
-    assert str(info.value) == f"{tmp_path / 'a.toml'}: base must be the name of another preset (a string), got 3"
 
 
 # ------------------------------------------------------------------------------------------- slotmim.config

@@ -539,12 +539,12 @@ def test_a_frame_table_that_disagrees_with_the_demuxer_falls_back_to_demuxing(eg
     table gives the exact frames."""
     import av
 
-    from tests.builders.sources.ego4d.test_mp4 import _parse, _write
+    from tests.helpers.mp4_boxes import parse_boxes, write_boxes
 
     src_path, edited = video_path(ego_root, "gop12-25fps"), tmp_path / "two-ctts.mp4"
-    boxes = _parse(src_path.read_bytes())
+    boxes = parse_boxes(src_path.read_bytes())
     assert [k for k, _ in boxes].index(b"moov") < [k for k, _ in boxes].index(b"mdat")
-    edited.write_bytes(_write(_with_a_stale_ctts_first(boxes, 24), large=False, zero_last=False))
+    edited.write_bytes(write_boxes(_with_a_stale_ctts_first(boxes, 24), large=False, zero_last=False))
     assert edited.stat().st_size == src_path.stat().st_size + 24  # one 24-byte box (one track)
     with av.open(str(edited)) as c:
         stream = c.streams.video[0]

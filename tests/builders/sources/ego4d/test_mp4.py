@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.helpers.mp4_boxes import parse_boxes, write_boxes
+
 
 def _box(kind: bytes, payload: bytes = b"") -> bytes:
     return (8 + len(payload)).to_bytes(4, "big") + kind + payload
@@ -70,35 +72,6 @@ def test_mp4_boxes_stop_at_a_cut_or_undersized_child_box():
     assert list(_boxes(memoryview((0).to_bytes(4, "big") + b"rest" + b"xy"))) == [(b"rest", 8, 10)]
 
 
-CONTAINERS = {b"moov", b"trak", b"mdia", b"minf", b"stbl", b"edts", b"dinf", b"udta"}
-
-
-def _parse(buf: bytes, start: int = 0, end: int | None = None) -> list:
-    end = len(buf) if end is None else end
-    out, pos = [], start
-    while pos + 8 <= end:
-        size, kind = struct.unpack_from(">I4s", buf, pos)
-        assert size >= 8, "the encoder's file uses plain 32-bit sizes"
-        payload = (pos + 8, pos + size)
-        out.append((kind, _parse(buf, *payload) if kind in CONTAINERS else bytes(buf[payload[0]:payload[1]])))
-        pos += size
-    return out
-
-
-def _write(boxes: list, large: bool, zero_last: bool) -> bytes:
-    """Boxes with 64-bit sizes (size 1 + largesize) or, for each container's last child, size 0."""
-    out = b""
-    for n, (kind, body) in enumerate(boxes):
-        payload = _write(body, large, zero_last) if isinstance(body, list) else body
-        if zero_last and n == len(boxes) - 1:
-            out += struct.pack(">I4s", 0, kind) + payload
-        elif large:
-            out += struct.pack(">I4sQ", 1, kind, 16 + len(payload)) + payload
-        else:
-            out += struct.pack(">I4s", 8 + len(payload), kind) + payload
-    return out
-
-
 def _shift_ctts(boxes: list, by: int) -> list:
     """Version-1 ctts with every offset lowered by `by` (negative offsets, as FFmpeg reads them signed)."""
     out = []
@@ -133,20 +106,21 @@ def test_mp4_64bit_and_size0_boxes_and_signed_offsets(bframe_video, tmp_path):
         track = c.streams.video[0].id
     reference = composition_offsets(bframe_video, track)
     assert len(reference) == 40 and len(set(reference.tolist())) > 1  # B-frames: offsets vary
-    boxes = _parse(bframe_video.read_bytes())
+    boxes = parse_boxes(bframe_video.read_bytes())
     moov = [b for b in boxes if b[0] == b"moov"]
     others = [b for b in boxes if b[0] not in (b"moov", b"mdat")]
     variants = {
-        "64-bit sizes everywhere": _write(others + moov, large=True, zero_last=False),
-        "size 0: moov last in the file, and every container's last child": _write(others + moov, False, True),
+        "64-bit sizes everywhere": write_boxes(others + moov, large=True, zero_last=False),
+        "size 0: moov last in the file, and every container's last child": write_boxes(others + moov, False, True),
     }
     for what, data in variants.items():
         (tmp_path / "v.mp4").write_bytes(data)
         assert composition_offsets(tmp_path / "v.mp4", track).tolist() == reference.tolist(), what
-    (tmp_path / "neg.mp4").write_bytes(_write(others + _shift_ctts(moov, 5000), large=False, zero_last=False))
+    (tmp_path / "neg.mp4").write_bytes(write_boxes(others + _shift_ctts(moov, 5000), large=False, zero_last=False))
     shifted = composition_offsets(tmp_path / "neg.mp4", track)
     assert shifted.tolist() == (reference - 5000).tolist() and shifted.min() < 0
-    (tmp_path / "frag.mp4").write_bytes(_write(others + [(b"moof", b"\0" * 8)] + moov, large=False, zero_last=False))
+    fragmented = others + [(b"moof", b"\0" * 8)] + moov
+    (tmp_path / "frag.mp4").write_bytes(write_boxes(fragmented, large=False, zero_last=False))
     with pytest.raises(NotPlainMP4, match="no readable moov"):
         composition_offsets(tmp_path / "frag.mp4", track)
     with pytest.raises(NotPlainMP4, match="no track 99"):

@@ -1,0 +1,15 @@
+"""slotmim_data.extras: a missing optional extra is one line."""
+
+from __future__ import annotations
+
+import pytest
+
+from slotmim_data.errors import UserError
+from slotmim_data.extras import MissingExtra, require
+
+
+def test_missing_extra_is_one_line():
+    with pytest.raises(MissingExtra, match=r"Ego4D needs the video extra .*pip install 'slotmim-data\[video\]'"):
+        require("av_not_installed_here", "Ego4D", extra="video")
+    assert issubclass(MissingExtra, UserError) and issubclass(MissingExtra, ImportError)
+    assert require("json").dumps([]) == "[]"
