@@ -4,7 +4,7 @@
 # pool, DataLoader workers, rollout workers) and processes that leave through os._exit are measured too.
 #
 #   bash scripts/coverage.sh                 # the suite without the slow tests (the default: -m "not slow")
-#   bash scripts/coverage.sh tests/test_contracts.py -m "not slow"   # any pytest arguments instead
+#   bash scripts/coverage.sh tests/builders/test_shards.py -m "not slow" # any pytest arguments instead
 #
 # How: coverage's `patch = subprocess, fork, _exit` (coverage >= 7.10) starts measurement in every child
 # Python; each process writes its own data file (parallel), combined at the end. Expensive on a small

@@ -45,62 +45,71 @@ class Mutant:
 def M(name, file, line, new, *tests):
     # the fast in-process contract tests first: with -x a killed mutant stops there
     flat = [t for group in tests for t in ((group,) if isinstance(group, str) else group)]
-    return Mutant(name, file, line, new, tuple(sorted(flat, key=lambda t: t != MUT)))
+    return Mutant(name, file, line, new, tuple(dict.fromkeys(sorted(flat, key=lambda t: t not in FAST))))
 
 
 B = "builders/"
 T = "tests/"
-RESUME = T + "test_builders_resume.py"
-DEMO = T + "test_builders_demo.py"
-CORE = T + "test_core.py"
-IMAGES = T + "test_builders_images.py"
-FUZZ = T + "test_builders_image_fuzz.py"
-VERIFY = T + "test_builders_verify.py"
-EGO = T + "test_ego4d.py"
-LOSSES = T + "test_slotmim_losses.py"
-STEP = T + "test_slotmim_step.py"
-DATA = T + "test_slotmim_data.py"
-TRAIN = T + "test_slotmim_train.py"
-REF = T + "test_slotmim_reference.py"
-KNN = T + "test_evals_knn.py"
-OBJ = T + "test_evals_objectness.py"
-MANIP = (T + "test_evals_manipulation.py::test_success_rules",  # node ids: the file's MuJoCo tests take minutes
-         T + "test_evals_manipulation.py::test_run_task_scores_a_policy_that_succeeds")
-MUT = T + "test_contracts.py"
-SCHED = T + "test_slotmim_schedules.py"
+RESUME = T + "builders/test_runner_resume.py"
+DEMO = T + "test_demo.py"
+# the files the cases of the old tests/test_core.py went to
+CORE = tuple(T + f for f in ("core/test_catalogs.py", "core/test_atomic.py", "core/test_tomlcfg.py",
+                             "core/test_extras.py", "builders/test_recipes.py"))
+IMAGES = T + "builders/test_images.py"
+FUZZ = T + "builders/test_images_fuzz.py"
+VERIFY = T + "builders/test_verify.py"
+EGO = T + "builders/sources/ego4d/test_ego4d.py"
+LOSSES = T + "slotmim/test_losses.py"
+STEP = T + "slotmim/test_train_step.py"
+DATA = T + "slotmim/test_data.py"
+TRAIN = T + "test_train_e2e.py"
+REF = T + "slotmim/test_reference.py"
+KNN = T + "evals/test_knn.py"
+OBJ = T + "evals/test_objectness.py"
+MANIP = (T + "evals/manipulation/test_manipulation.py::test_success_rules",  # node ids: its MuJoCo tests take minutes
+         T + "evals/manipulation/test_manipulation.py::test_run_task_scores_a_policy_that_succeeds")
+SCHED = T + "slotmim/test_schedules.py"
+# the contract cases (once tests/test_contracts.py), now in the files of the modules they test: fast, in-process
+SAMPLING = T + "builders/test_sampling.py"
+SHARDS = T + "builders/test_shards.py"
+SCHEMAS = T + "builders/test_schemas.py"
+RUNNER = T + "builders/test_runner.py"
+MP4 = T + "builders/sources/ego4d/test_mp4.py"
+DIST = T + "slotmim/test_distributed.py"
+FAST = {SAMPLING, SHARDS, SCHEMAS, RUNNER, MP4, DIST, IMAGES, DATA}
 
 CURATED = [
     # sampling: rank = BLAKE2b(seed, id), the N lowest
     M("sampling/seed-ignored", B + "sampling.py", 'key = str(seed).encode()\n    blake2b = hashlib.blake2b',
-      'key = b"0"\n    blake2b = hashlib.blake2b', CORE, MUT),
+      'key = b"0"\n    blake2b = hashlib.blake2b', CORE, SAMPLING),
     M("sampling/highest", B + "sampling.py", "best = heapq.nsmallest(count, stream, key=itemgetter(0))",
-      "best = heapq.nlargest(count, stream, key=itemgetter(0))", CORE, MUT),
+      "best = heapq.nlargest(count, stream, key=itemgetter(0))", CORE, SAMPLING),
     M("sampling/tie-break", B + "sampling.py",
       "pairs = sorted(zip(ranks.tolist(), records), key=lambda t: (t[0], t[1].id))",
-      "pairs = list(zip(ranks.tolist(), records))", CORE, MUT),
+      "pairs = list(zip(ranks.tolist(), records))", CORE, SAMPLING),
     # shards: member offsets
     M("shards/offset", B + "shards.py", "return header_at + tarfile.BLOCKSIZE  # ustar: one header block per member",
-      "return header_at", CORE, MUT),
-    M("shards/abort-keeps-temp", B + "shards.py", "self.tmp.unlink(missing_ok=True)", "pass", RESUME, MUT),
+      "return header_at", CORE, SHARDS),
+    M("shards/abort-keeps-temp", B + "shards.py", "self.tmp.unlink(missing_ok=True)", "pass", RESUME, SHARDS),
     # catalog merge: the flush every 131,072 rows
     M("merge/flush-drops-count", B + "schemas.py",
       "rows += pending_rows\n                    pending, pending_rows = [], 0",
-      "pending, pending_rows = [], 0", MUT),
+      "pending, pending_rows = [], 0", SCHEMAS),
     M("merge/flush-keeps-pending", B + "schemas.py", "pending, pending_rows = [], 0\n            if pending:",
-      "pending_rows = 0\n            if pending:", MUT),
+      "pending_rows = 0\n            if pending:", SCHEMAS),
     # build resume
     M("resume/size-unchecked", B + "runner.py", "if not tar.exists() or tar.stat().st_size != result.bytes:",
-      "if not tar.exists():", RESUME, MUT),
+      "if not tar.exists():", RESUME, RESUME),
     M("resume/inputs-unchecked", B + "runner.py", "if inputs is not None and result.inputs != inputs:",
-      "if False:", RESUME, MUT),
+      "if False:", RESUME, RESUME),
     M("resume/missing-tar", B + "runner.py", "if not tar.exists() or tar.stat().st_size != result.bytes:",
-      "if tar.exists() and tar.stat().st_size != result.bytes:", RESUME, MUT),
+      "if tar.exists() and tar.stat().st_size != result.bytes:", RESUME, RESUME),
     # video: the ctts box reader
-    M("video/largesize", B + "sources/ego4d/mp4.py", "header = 16", "header = 8", MUT, EGO),
-    M("video/size0", B + "sources/ego4d/mp4.py", "size = file_size - pos", "break", MUT, EGO),
+    M("video/largesize", B + "sources/ego4d/mp4.py", "header = 16", "header = 8", MP4, EGO),
+    M("video/size0", B + "sources/ego4d/mp4.py", "size = file_size - pos", "break", MP4, EGO),
     M("video/ctts-signed", B + "sources/ego4d/mp4.py",
       "return np.repeat(runs[:, 1], runs[:, 0].astype(np.uint32).astype(np.int64))",
-      "return np.repeat(np.abs(runs[:, 1]), runs[:, 0].astype(np.uint32).astype(np.int64))", MUT, EGO),
+      "return np.repeat(np.abs(runs[:, 1]), runs[:, 0].astype(np.uint32).astype(np.int64))", MP4, EGO),
     # losses
     M("losses/sk-no-column-norm", "slotmim/losses.py",
       "q /= q.sum(dim=0, keepdim=True).clamp(min=torch.finfo(torch.float32).tiny)",
@@ -119,13 +128,13 @@ CURATED = [
       "x0 = torch.minimum(box_a[:, 0], box_b[:, 0])", LOSSES, REF),
     # data loader: the (rank, role) deal
     M("data/same-shards-every-rank", "slotmim/data.py", "own = order[self.rank * num_workers + role:: streams]",
-      "own = order[role:: streams]", DATA, MUT),
+      "own = order[role:: streams]", DATA, DATA),
     M("data/epoch-not-reshuffled", "slotmim/data.py", 'random.Random(_seed(self.seed, "shards", epoch)).shuffle(order)',
-      'random.Random(_seed(self.seed, "shards", 0)).shuffle(order)', DATA, MUT),
+      'random.Random(_seed(self.seed, "shards", 0)).shuffle(order)', DATA, DATA),
     # distributed
     M("distributed/gather-own-only", "slotmim/distributed.py", "dist.all_gather(gathered, send)",
-      "gathered = [send] * world_size()", TRAIN, MUT),
-    M("distributed/mean-no-divide", "slotmim/distributed.py", "tensor /= world_size()", "pass", TRAIN, MUT),
+      "gathered = [send] * world_size()", TRAIN, DIST),
+    M("distributed/mean-no-divide", "slotmim/distributed.py", "tensor /= world_size()", "pass", TRAIN, DIST),
     # evals: objectness, k-NN, manipulation scoring
     M("objectness/void-in-union", "evals/objectness.py", "union = union_bug - predicted_void[None, :]",
       "union = union_bug", OBJ),
@@ -144,10 +153,10 @@ CURATED = [
       'out[rule.name] = 0.0', MANIP),
     # image stage
     M("images/la-on-black", B + "images.py", "background = Image.new(\"RGB\", rgba.size, (255, 255, 255))",
-      "background = Image.new(\"RGB\", rgba.size, (0, 0, 0))", MUT, IMAGES, FUZZ),
-    M("images/16bit-scale", B + "images.py", "arr = arr / 257.0", "arr = arr / 256.0", MUT, IMAGES, FUZZ),
+      "background = Image.new(\"RGB\", rgba.size, (0, 0, 0))", IMAGES, IMAGES, FUZZ),
+    M("images/16bit-scale", B + "images.py", "arr = arr / 257.0", "arr = arr / 256.0", IMAGES, IMAGES, FUZZ),
     M("images/target-rounding", B + "images.py", "return max(1, round(width * scale)), max_side",
-      "return max(1, int(width * scale)), max_side", MUT, IMAGES, CORE),
+      "return max(1, int(width * scale)), max_side", IMAGES, IMAGES, CORE),
     M("images/no-end-marker-check", B + "images.py",
       'return Reject("truncated image", "JPEG has no end-of-image marker")',
       "pass", IMAGES, FUZZ),
@@ -155,21 +164,21 @@ CURATED = [
 
 INDEPENDENT = [
     M("sampling/rank-little-endian", B + "sampling.py", 'return int.from_bytes(digest, "big")',
-      'return int.from_bytes(digest, "little")', CORE, MUT),
-    M("sampling/offered-count", B + "sampling.py", "offered += 1", "offered += 2", CORE, MUT),
+      'return int.from_bytes(digest, "little")', CORE, SAMPLING),
+    M("sampling/offered-count", B + "sampling.py", "offered += 1", "offered += 2", CORE, SAMPLING),
     M("shards/mtime", B + "shards.py", "info.mtime = MTIME", "info.mtime = MTIME + 1",
-      RESUME, CORE, MUT),
-    M("shards/count", B + "shards.py", "self.count += 1", "pass", CORE, MUT),
-    M("merge/order", B + "schemas.py", "pending.append(tbl)", "pending.insert(0, tbl)", MUT),
+      RESUME, CORE, SHARDS),
+    M("shards/count", B + "shards.py", "self.count += 1", "pass", CORE, SHARDS),
+    M("merge/order", B + "schemas.py", "pending.append(tbl)", "pending.insert(0, tbl)", SCHEMAS),
     M("resume/rejects-part-ignored", B + "runner.py",
       'if not part.exists() or not part_path(parts_dir, index, "rejects").exists():', "if not part.exists():",
-      RESUME, MUT),
-    M("resume/worker-no-abort", B + "runner.py", "writer.abort()", "pass", RESUME, MUT),
+      RESUME, RESUME),
+    M("resume/worker-no-abort", B + "runner.py", "writer.abort()", "pass", RESUME, RUNNER, RESUME),
     M("video/moov-largesize", B + "sources/ego4d/mp4.py", "size, header = struct.unpack_from(\">Q\", head, 8)[0], 16",
-      "size, header = struct.unpack_from(\">Q\", head, 8)[0], 8", MUT, EGO),
-    M("video/inner-size0", B + "sources/ego4d/mp4.py", "size = end - pos", "return", MUT, EGO),
+      "size, header = struct.unpack_from(\">Q\", head, 8)[0], 8", MP4, EGO),
+    M("video/inner-size0", B + "sources/ego4d/mp4.py", "size = end - pos", "return", MP4, EGO),
     M("video/moof", B + "sources/ego4d/mp4.py",
-      "break  # fragmented: FFmpeg's index is built lazily", "pass", MUT, EGO),
+      "break  # fragmented: FFmpeg's index is built lazily", "pass", MP4, EGO),
     M("losses/sk-iterations", "slotmim/losses.py", "for _ in range(n_iters):", "for _ in range(max(1, n_iters - 2)):",
       LOSSES),
     M("losses/attentive-pool-norm", "slotmim/losses.py", "attn = attn / attn.sum(dim=1, keepdim=True)",
@@ -183,7 +192,7 @@ INDEPENDENT = [
     M("data/role-offset", "slotmim/data.py", "return (worker + self.plan.start_step) % num_workers, num_workers",
       "return worker % num_workers, num_workers", DATA, TRAIN),
     M("distributed/max-is-sum", "slotmim/distributed.py", "dist.all_reduce(tensor, op=dist.ReduceOp.MAX)",
-      "dist.all_reduce(tensor)", TRAIN, MUT),
+      "dist.all_reduce(tensor)", TRAIN, DIST),
     M("objectness/object-totals", "evals/objectness.py",
       "predicted = keep_f.sum(axis=1) * float(patch_size * patch_size)  # M",
       "predicted = keep_f.sum(axis=1) * float(patch_size)  # M", OBJ),
@@ -195,7 +204,7 @@ INDEPENDENT = [
       "return bool(success[0])", MANIP),
     M("images/p-transparency", B + "images.py",
       'img = img.convert("RGBA" if "transparency" in img.info else "RGB")', 'img = img.convert("RGB")',
-      MUT, IMAGES, FUZZ),
+      IMAGES, IMAGES, FUZZ),
     M("images/upscale", B + "images.py", "if max_side <= 0 or short <= max_side:", "if max_side <= 0:",
       IMAGES, CORE),
 ]
