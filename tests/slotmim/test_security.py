@@ -266,7 +266,7 @@ def _limited_cli(tool, *args):
                           preexec_fn=limit)
 
 
-@pytest.mark.parametrize("setting, message", [
+SIZE_CASES = [
     ("model.depth=100000", "model.depth must be a finite number in [1, 64], got 100000"),
     ("model.num_prototypes=1000000000", "model.num_prototypes must be a finite number in [1, 262144]"),
     ("train.num_workers=100000", "train.num_workers must be a finite number in [0, 256], got 100000"),
@@ -274,12 +274,65 @@ def _limited_cli(tool, *args):
     ("head.out_dim=100000000", "head.out_dim must be a finite number in [1, 262144]"),
     # inside every range, but 1.3B parameters x (student + teacher) x 2.5 for training: far past 10 GiB
     ("model.arch=vit_huge_patch14_224", "needs about"),
-])
-def test_model_sizes_are_refused_before_anything_is_allocated(tiny_catalog, tmp_path, setting, message):
-    out = tmp_path / "run"
-    extra = ["--set", "model.depth=64", "--set", "model.patch_size=8"] if "vit_huge" in setting else []
-    proc = _limited_cli("slotmim-train", "--catalog", tiny_catalog, *TINY, "--batch-size", "8", "--max-steps", "1",
-                        "--set", setting, *extra, "--out", out)
+]
+
+# One real process under the address-space limit runs every model-size case through slotmim-train's entry point
+# (`slotmim.cli.main`, what the console script calls), each with its own stderr (file descriptor 2, so whatever
+# writes there is caught) and exit status: one interpreter start instead of one per case.
+_SIZES_DRIVER = """
+import json, os, sys, tempfile, traceback
+from slotmim.cli import main
+results = []
+for args in json.loads(sys.argv[1]):
+    with tempfile.TemporaryFile() as err:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(err.fileno(), 2)
+        try:
+            code = main(args)
+        except SystemExit as exc:
+            code = exc.code
+        except BaseException:
+            traceback.print_exc()
+            code = "raised"
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+        err.seek(0)
+        results.append([code, err.read().decode(errors="replace")])
+print(json.dumps(results))
+"""
+
+
+@pytest.fixture(scope="module")
+def size_refusals(tiny_catalog, tmp_path_factory):
+    """{setting: (completed process of that case, its --out folder)} for every SIZE_CASES setting."""
+    import json
+    import resource
+    import sys
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (AS_LIMIT, AS_LIMIT))
+
+    root = tmp_path_factory.mktemp("sizes")
+    cases = []
+    for n, (setting, _) in enumerate(SIZE_CASES):
+        extra = ["--set", "model.depth=64", "--set", "model.patch_size=8"] if "vit_huge" in setting else []
+        cases.append(["--catalog", str(tiny_catalog), *TINY, "--batch-size", "8", "--max-steps", "1",
+                      "--set", setting, *extra, "--out", str(root / f"run{n}")])
+    env = {**SUBPROCESS_ENV, "COLUMNS": "200"}
+    proc = subprocess.run([sys.executable, "-c", _SIZES_DRIVER, json.dumps(cases)], capture_output=True, text=True,
+                          env=env, timeout=600, preexec_fn=limit)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads(proc.stdout.strip().splitlines()[-1])
+    return {setting: (subprocess.CompletedProcess(case, code, "", err), root / f"run{n}")
+            for n, ((setting, _), case, (code, err)) in enumerate(zip(SIZE_CASES, cases, results))}
+
+
+@pytest.mark.parametrize("setting, message", SIZE_CASES)
+def test_model_sizes_are_refused_before_anything_is_allocated(size_refusals, setting, message):
+    proc, out = size_refusals[setting]
     line = _one_line_exit_2(proc, message)
     if "needs about" in message:
         assert "address-space limit (ulimit -v)" in line and "GiB" in line, line
