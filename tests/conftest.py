@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from tests.helpers import run_cli
+from tests.helpers.serve_data import make_named_build
 
 # The slotmim tiny catalog fixture (tiny_catalog), shared by every test module and built once per session; its
 # helpers (write_catalog, TINY, SUBPROCESS_ENV) are imported from the module directly.
@@ -41,3 +42,10 @@ def demo_catalog(demo_build) -> Path:
     """The demo build's catalog.parquet: the real `builders build demo` output the trainer tests read (the same
     bytes as a --workers 1 build, which tests/builders/test_runner_resume.py checks)."""
     return demo_build / "catalog.parquet"
+
+
+@pytest.fixture(scope="session")
+def named_build(sample_root, tmp_path_factory) -> Path:
+    """The demo build from a raw tree that also carries ImageNet's synset mapping file (class names), once per
+    session (the viewer's explorer pages and the browser tests); users that add files work on a copy."""
+    return make_named_build(sample_root, tmp_path_factory.mktemp("named"))

@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from tests.helpers import BIN, REPO
-from tests.helpers.serve_data import HOSTILE, make_named_build, make_results, make_serve_root, write_catalog
+from tests.helpers.serve_data import HOSTILE, make_results, make_serve_root, write_catalog
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
@@ -190,11 +190,11 @@ ODD_IDS = ["..", ".", "a\nb"]
 
 
 @pytest.fixture(scope="module")
-def explorer(sample_root, tmp_path_factory):
+def explorer(named_build, tmp_path_factory):
     """A server over the demo build made from a raw tree with ImageNet's synset mapping file, plus `small`
     (40 of its rows, three with ids that are not URL-safe, one an exact copy) for similar images."""
-    base = tmp_path_factory.mktemp("explorer")
-    named = make_named_build(sample_root, base)
+    named = tmp_path_factory.mktemp("explorer") / "cats" / "demo"
+    shutil.copytree(named_build, named)  # the session's build, copied: `small` and the serve caches go next to it
     small = named.parent / "small"
     shutil.copytree(named, small)
     tbl = pq.read_table(small / "catalog.parquet").sort_by("id")

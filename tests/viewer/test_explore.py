@@ -19,13 +19,13 @@ import pytest
 from starlette.testclient import TestClient
 
 from tests.helpers import run_cli
-from tests.helpers.serve_data import SYNSETS, make_named_build, make_serve_root, write_catalog
+from tests.helpers.serve_data import SYNSETS, make_serve_root, write_catalog
 from viewer.app import create_app
 
 
 @pytest.fixture(scope="module")
-def named(sample_root, tmp_path_factory):
-    return make_named_build(sample_root, tmp_path_factory.mktemp("named"))
+def named(named_build):
+    return named_build
 
 
 @pytest.fixture(scope="module")
