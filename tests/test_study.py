@@ -32,6 +32,7 @@ MAIN = """
 name = "short"
 description = "the tiny study, shortened for the tests"
 [run]
+jobs = 2
 threads = 1
 data_root = "{data_root}"
 [[data]]
