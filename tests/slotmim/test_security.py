@@ -43,10 +43,13 @@ def _one_line_exit_2(proc, *fragments):
 
 @pytest.fixture(scope="module")
 def tiny_run(tiny_catalog, tmp_path_factory):
+    """2 steps of the tiny model, run in this process (slotmim-train's entry point; the tests below use real
+    processes where the process matters)."""
+    from slotmim.cli import main
+
     out = tmp_path_factory.mktemp("sec") / "run"
-    proc = _cli("slotmim-train", "--catalog", tiny_catalog, *TINY, "--batch-size", "8", "--max-steps", "2",
-                "--out", out)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    args = ["--catalog", str(tiny_catalog), *TINY, "--batch-size", "8", "--max-steps", "2", "--out", str(out)]
+    assert main(args) == 0
     return out
 
 
