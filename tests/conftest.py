@@ -1,43 +1,32 @@
-"""Shared fixtures: the generated sample raw tree (once per session) and a CLI runner."""
+"""Shared fixtures for every test folder: the generated sample raw tree and the demo build (once per
+session; `demo_catalog` is the demo build's catalog file), and the slotmim tiny catalog (tiny_catalog,
+registered from tests/helpers/slotmim_catalogs.py). Test modules import helpers from `tests.helpers`, never from here.
+Folder-specific fixtures sit in each folder's conftest.py."""
 
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-# The slotmim catalog fixtures (tiny_catalog, demo_catalog), shared by every test module and built once per
-# session; their helpers (write_catalog, BIN, TINY, SUBPROCESS_ENV) are imported from the module directly.
-pytest_plugins = ["test_slotmim_fixtures"]
+from tests.helpers import run_cli
+from tests.helpers.serve_data import make_named_build
+
+# The slotmim tiny catalog fixture (tiny_catalog), shared by every test module and built once per session; its
+# helpers (write_catalog, TINY, SUBPROCESS_ENV) are imported from the module directly.
+pytest_plugins = ["tests.helpers.slotmim_catalogs"]
 
 # Offscreen MuJoCo rendering on CPU (Mesa EGL; scripts/bootstrap installs it) unless the user chose.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
-
 
 @pytest.fixture(scope="session")
 def sample_root(tmp_path_factory) -> Path:
-    """A data root holding `sample/` (the tree `builders build demo` reads)."""
-    from builders.sample_data import write_sample_tree
-
+    """A data root holding `sample/` (the tree `builders build demo` reads), written by `builders sample-data`."""
     root = tmp_path_factory.mktemp("data")
-    write_sample_tree(root / "sample")
+    run_cli("sample-data", str(root / "sample"))
     return root
-
-
-def run_cli(*args: str, cwd: Path | None = None, env: dict | None = None, check: bool = True,
-            tool: str = "builders") -> subprocess.CompletedProcess:
-    full_env = {**os.environ, "COLUMNS": "200", **(env or {})}
-    full_env = {k: v for k, v in full_env.items() if v is not None}  # None unsets a variable
-    proc = subprocess.run([str(BIN / tool), *args], cwd=cwd, env=full_env, capture_output=True, text=True)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{tool} {' '.join(args)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
-    return proc
 
 
 @pytest.fixture(scope="session")
@@ -46,3 +35,17 @@ def demo_build(sample_root, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("catalogs")
     run_cli("build", "demo", "--data-root", str(sample_root), "--out", str(out), "--workers", "2")
     return out / "demo"
+
+
+@pytest.fixture(scope="session")
+def demo_catalog(demo_build) -> Path:
+    """The demo build's catalog.parquet: the real `builders build demo` output the trainer tests read (the same
+    bytes as a --workers 1 build, which tests/builders/test_runner_resume.py checks)."""
+    return demo_build / "catalog.parquet"
+
+
+@pytest.fixture(scope="session")
+def named_build(sample_root, tmp_path_factory) -> Path:
+    """The demo build from a raw tree that also carries ImageNet's synset mapping file (class names), once per
+    session (the viewer's explorer pages and the browser tests); users that add files work on a copy."""
+    return make_named_build(sample_root, tmp_path_factory.mktemp("named"))
