@@ -69,7 +69,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
-from slotmim.config import Config
+from slotmim.config import Config, layout_before_moves
 from slotmim.errors import SlotMIMError
 from slotmim.layers import IMAGENET_MEAN, IMAGENET_STD, mlp, timm_kwargs
 from slotmim.methods import build_method, check_fits
@@ -316,7 +316,7 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
 
 def config_digest(config: dict[str, Any]) -> str:
     """Digest of a training config without its seed: runs of one recipe that differ only in the seed share it."""
-    plain = json.loads(json.dumps(config, default=str))
+    plain = json.loads(json.dumps(layout_before_moves(config), default=str))  # the same for either layout
     if isinstance(plain.get("train"), dict):
         plain["train"].pop("seed", None)
     return hashlib.sha256(json.dumps(plain, sort_keys=True).encode()).hexdigest()[:16]

@@ -132,6 +132,20 @@ class TrainConfig:
 # through `Config.update`, so the old spelling keeps loading everywhere; `to_dict` writes the new one.
 MOVED_KEYS = {f"loss.{f.name}": "slotmim" for f in dataclasses.fields(SlotMIMConfig)}
 
+
+def layout_before_moves(config: dict[str, Any]) -> dict[str, Any]:
+    """A config dict (`Config.to_dict`) with the moved keys back where they were: what a run's digest
+    (`slotmim.checkpoint.config_digest`) is taken of, so it does not depend on the layout a checkpoint holds."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}
+    for old, section in MOVED_KEYS.items():
+        where, name = old.split(".")
+        if isinstance(out.get(section), dict) and name in out[section] and isinstance(out.get(where), dict):
+            out[where][name] = out[section].pop(name)
+    for section in set(MOVED_KEYS.values()):
+        if out.get(section) == {}:
+            del out[section]
+    return out
+
 SECTIONS = {
     "model": ModelConfig,
     "loss": LossConfig,

@@ -65,6 +65,18 @@ def test_old_presets_and_old_set_keys_keep_working(tmp_path: Path):
     assert cfg.slotmim.teacher_assign == "sinkhorn" and "teacher_assign" not in cfg.to_dict()["loss"]
 
 
+def test_a_runs_digest_does_not_depend_on_the_layout_its_checkpoint_holds():
+    """`config_digest` (evaluation records' run_config) of a new-layout config equals that of the same config
+    in the old layout, so runs from before and after [slotmim] group together."""
+    from slotmim.checkpoint import config_digest
+
+    cfg = load_preset("cpu-smoke").to_dict()
+    assert config_digest(cfg) == config_digest(old_layout(cfg))
+    changed = load_preset("cpu-smoke")
+    changed.slotmim.slot_temp = 0.3
+    assert config_digest(changed.to_dict()) != config_digest(cfg)
+
+
 def test_errors_of_a_moved_key_name_the_new_key():
     with pytest.raises(SlotMIMError) as info:
         Config().update(parse_override("loss.slot_temp=-1"), "--set")
