@@ -37,19 +37,17 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Optional
+from typing import Optional
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from evals.catalogs import CatalogImages, CatalogRows
 from evals.encoders import Encoder
 from evals.errors import EvalInputError
 from evals.results import make_record
 from evals.voc import BACKGROUND_LABEL, VOC_CLASSES, VOID_LABEL, VOCSegmentation
-
-if TYPE_CHECKING:
-    from evals.catalogs import CatalogRows
 
 DEFAULT_HEAD_FRACTION = 0.9  # Burns et al. 2024
 DEFAULT_PROTOTYPE_FRACTION = 0.99  # SlotMIM reference eval_voc.py
@@ -377,8 +375,6 @@ def kbar_over_catalog(
     progress: Optional[Callable[[int, int], None]] = None,
 ) -> dict:
     """K̄: mean number of active prototypes (argmax of >= 1 patch) per image over a catalog."""
-    from evals.catalogs import CatalogImages
-
     if not encoder.has_prototypes:
         raise EvalInputError(f"K̄ needs prototypes; encoder {encoder.spec} has none "
                              "(use a slotmim:<checkpoint> encoder)")
