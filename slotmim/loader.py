@@ -38,7 +38,6 @@ from slotmim.errors import SlotMIMError
 from slotmim.masking import BlockMasking
 from slotmim.views import TwoViewTransform
 from slotmim_data.catalogs import Catalog
-from slotmim_data.errors import UserError
 
 logger = logging.getLogger(__name__)
 
@@ -51,12 +50,9 @@ AUTO_OPEN_SHARDS = 16  # train.open_shards = 0 on a grouped catalog (benchmarks/
 
 def open_catalog(arg: str | os.PathLike) -> Catalog:
     """The finished build ``arg`` names, its shard list read and checked (every shard inside its ``shards/``
-    folder, every shard file there, at least one row); the core's one-line errors as :class:`SlotMIMError`."""
-    try:
-        catalog = Catalog.open(arg)
-        catalog.shards  # noqa: B018 - read and checked here, before any worker starts
-    except UserError as exc:
-        raise SlotMIMError(str(exc)) from None
+    folder, every shard file there, at least one row); the core's one-line errors pass through as they are."""
+    catalog = Catalog.open(arg)
+    catalog.shards  # noqa: B018 - read and checked here, before any worker starts
     if not catalog.num_rows:
         raise SlotMIMError(f"catalog {catalog.path} has no rows (empty shard list); nothing to train on")
     return catalog

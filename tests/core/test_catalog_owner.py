@@ -17,7 +17,6 @@ from builders.query import built_catalogs
 from builders.verify import verify
 from evals.catalogs import CatalogImages, read_catalog
 from evals.manipulation.demos import read_demos
-from slotmim.errors import SlotMIMError
 from slotmim.loader import open_catalog
 from slotmim_data.catalogs import (
     BUILD_FORMAT,
@@ -91,7 +90,7 @@ def test_a_folder_without_build_json_is_refused_everywhere(demo_build, tmp_path)
     expected = (f"catalog {unfinished}: {unfinished / 'build.json'} is missing, so it is not a finished build (an "
                 f"interrupted or hand-made one); rerun `builders build RECIPE --out {out}` to finish it")
     assert _one_line(Catalog.open, unfinished, error=CatalogNotFound) == expected
-    assert _one_line(open_catalog, unfinished, error=SlotMIMError) == expected  # training
+    assert _one_line(open_catalog, unfinished, error=CatalogNotFound) == expected  # training
     assert _one_line(read_catalog, unfinished) == expected  # the evaluations
     assert _one_line(read_demos, unfinished) == expected  # the manipulation demos
     assert _one_line(Catalog.open, "unfinished", out) == expected.replace(f"catalog {unfinished}:",
@@ -137,7 +136,7 @@ def test_one_containment_rule_in_training_evaluations_verify_and_the_viewer(case
     assert {"symlink": "resolves to", "sub-folder": "not a file name directly under shards/",
             "dotdot": "leaves the catalog's shards/ folder"}[case] in message
 
-    assert _one_line(open_catalog, build, error=SlotMIMError) == message  # training
+    assert _one_line(open_catalog, build, error=UserError) == message  # training
     rows = read_catalog(build)
     assert _one_line(CatalogImages, rows, error=BadCatalog) == message  # the evaluations' image reader
     assert f"{message}; not read" in verify(build)  # builders verify

@@ -12,6 +12,7 @@ from slotmim.config import load_preset
 from slotmim.errors import SlotMIMError
 from slotmim.loader import StreamPlan, _arch_patch_size, make_loader, open_catalog, steps_per_epoch
 from slotmim_data.catalogs import BadCatalog, BuildInfo, shard_path
+from slotmim_data.errors import UserError
 from tests.helpers.slotmim_catalogs import write_catalog
 
 torch.set_num_threads(1)
@@ -33,7 +34,7 @@ def test_resolve_catalog_by_path_folder_and_recipe_name(tiny_catalog, monkeypatc
 
 def test_missing_catalog_is_a_one_line_error(tmp_path, monkeypatch):
     monkeypatch.setenv("SLOTMIM_CATALOGS", str(tmp_path))
-    with pytest.raises(SlotMIMError, match="catalog nope not found.*builders build nope"):
+    with pytest.raises(UserError, match="catalog nope not found.*builders build nope"):
         open_catalog("nope")
 
 
@@ -47,10 +48,10 @@ def test_empty_and_broken_catalogs_are_errors(tmp_path, tiny_catalog):
     with pytest.raises(SlotMIMError, match="no rows"):
         open_catalog(tmp_path / "empty")
     pq.write_table(table, tmp_path / "noshards" / "catalog.parquet")
-    with pytest.raises(SlotMIMError, match="4 of 4 shards missing"):
+    with pytest.raises(UserError, match="4 of 4 shards missing"):
         open_catalog(tmp_path / "noshards")
     (tmp_path / "junk.parquet").write_text("not parquet")
-    with pytest.raises(SlotMIMError, match="could not be read"):
+    with pytest.raises(UserError, match="could not be read"):
         open_catalog(tmp_path / "junk.parquet")
     with pytest.raises(SlotMIMError, match="fewer than one global batch"):
         steps_per_epoch(open_catalog(tiny_catalog), 64)
@@ -218,7 +219,7 @@ def test_catalog_rows_without_a_shard(tmp_path):
     path = tmp_path / "catalog.parquet"
     pq.write_table(pa.table({"shard": pa.array(["000000.tar", None], pa.string())}), path)
     BuildInfo(recipe="holes").write(tmp_path)  # a finished build whose catalog has a row without a shard
-    with pytest.raises(SlotMIMError) as info:
+    with pytest.raises(BadCatalog) as info:
         open_catalog(path)
     assert str(info.value) == f"catalog {path} has rows without a shard; rebuild it with `builders build`"
 
