@@ -359,7 +359,7 @@ def test_the_circle_checker_sees_function_level_and_importlib_edges(tmp_path):
         "slotmim/data.py": "import importlib\n\n\ndef stream(name):\n"
                            "    return importlib.import_module(f'slotmim.streams.{name}')\n",
         "slotmim/streams/__init__.py": "",
-        "slotmim/streams/two.py": "from slotmim.loader import stream\n",
+        "slotmim/streams/two.py": "from slotmim.data import stream\n",
         "evals/__init__.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from evals.b import B\n",
         "evals/b.py": "import evals\n",
         "builders/__init__.py": "",
@@ -376,8 +376,8 @@ def test_the_circle_checker_sees_function_level_and_importlib_edges(tmp_path):
         "evals.b -> evals (evals/b.py:1 module-level)",
         "slotmim.config, slotmim.methods: slotmim.config -> slotmim.methods (slotmim/config.py:2 function-level); "
         "slotmim.methods -> slotmim.config (slotmim/methods/__init__.py:1 module-level)",
-        "slotmim.loader, slotmim.streams.two: slotmim.loader -> slotmim.streams.two (slotmim/data.py:5 importlib); "
-        "slotmim.streams.two -> slotmim.loader (slotmim/streams/two.py:1 module-level)",
+        "slotmim.data, slotmim.streams.two: slotmim.data -> slotmim.streams.two (slotmim/data.py:5 importlib); "
+        "slotmim.streams.two -> slotmim.data (slotmim/streams/two.py:1 module-level)",
     ]
     for rel in ("slotmim/config.py", "slotmim/data.py", "evals/__init__.py", "builders/records.py"):
         (tmp_path / rel).write_text("import os\n")

@@ -116,5 +116,9 @@ SOURCES: Registry[type[Source]] = Registry("source", error=LayoutError)
 
 def register(cls: type[Source]) -> type[Source]:
     """Class decorator: enter a reader in :data:`SOURCES` under its ``name``, described by its ``layout``."""
-    SOURCES.add(cls.name, cls, cls.layout)
+    if cls.name in SOURCES:
+        if SOURCES.get(cls.name) is cls:  # a module imported twice registers the same class again
+            return cls
+        raise RuntimeError(f"two source readers are named {cls.name!r}")
+    SOURCES.add(cls.name, cls, getattr(cls, "layout", ""))
     return cls

@@ -17,10 +17,10 @@ from slotmim_data.catalogs import BadCatalog, BuildInfo
 from tests.helpers import one_line_error as _message
 
 
-def test_read_catalog_limit_and_columns(toy, tmp_path):
-    assert _message(EvalInputError, read_catalog, toy, limit=0) == \
+def test_read_catalog_limit_and_columns(two_colour_catalog, tmp_path):
+    assert _message(EvalInputError, read_catalog, two_colour_catalog, limit=0) == \
         "limit must be a positive number of images, got 0; leave it out to use every image"
-    assert len(read_catalog(toy, limit=2).ids) == 2
+    assert len(read_catalog(two_colour_catalog, limit=2).ids) == 2
     bare = tmp_path / "bare" / "catalog.parquet"
     bare.parent.mkdir()
     pq.write_table(pa.table({"id": ["a"], "shard": ["x.tar"]}), bare)
@@ -39,8 +39,8 @@ def test_resize_center_crop_sizes():
     assert small.size == (64, 64) and np.all(np.array(small) == (10, 200, 30))
 
 
-def test_catalog_images_errors_and_unlabelled_rows(toy, tmp_path):
-    rows = read_catalog(toy)
+def test_catalog_images_errors_and_unlabelled_rows(two_colour_catalog, tmp_path):
+    rows = read_catalog(two_colour_catalog)
     unlabelled = CatalogRows(rows.path, rows.ids, rows.shards, rows.offsets, rows.sizes, labels=None)
     ds = CatalogImages(unlabelled, img_size=32)
     index, image, label = ds[1]
