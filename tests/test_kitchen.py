@@ -180,7 +180,7 @@ def test_planner_is_deterministic_and_its_actions_replay_exactly():
 
 
 def test_planned_episodes_are_cached_by_code(tmp_path, monkeypatch):
-    from slotmim_data.robots.kitchen import planner as planner_module
+    from slotmim_data.robots.kitchen import demonstrators as planner_module
 
     with KitchenEnv("ldoor_open") as env:
         first = demonstrate(env, 7, horizon=3, cache=tmp_path)  # the reach only: no planning, quick

@@ -1,11 +1,21 @@
 """Franka Kitchen (gymnasium-robotics ``FrankaKitchen-v1``) as hu2023pre uses it: five single-element tasks, Hu's
 cameras added through MuJoCo model editing, Hu's start state and success test, a scripted IK expert and a
-sampling-based MPC demonstrator (see :mod:`.env`, :mod:`.expert`, :mod:`.planner` and docs/kitchen.md).
+sampling-based MPC demonstrator (see :mod:`.env`, :mod:`.expert`, :mod:`.planner`, :mod:`.demonstrators` and
+docs/kitchen.md).
 
 As a robot suite it exposes ``NAME``, ``TASKS`` (name, camera, horizon in environment steps, action repeat,
 success rule), ``ACTION_DIM``, ``make_env(task, camera=None, render=None)`` and ``make_expert(env)``.
 """
 
+from .demonstrators import (
+    DEMONSTRATORS,
+    Episode,
+    default_episode_cache,
+    demonstrate,
+    demonstrator_name,
+    make_demonstrator,
+    make_expert,
+)
 from .env import (
     EXTRA_CAMERAS,
     HU_TOLERANCE,
@@ -24,17 +34,7 @@ from .env import (
     versions,
 )
 from .expert import KitchenExpert, run_expert
-from .planner import (
-    DEMONSTRATORS,
-    Episode,
-    Planner,
-    default_episode_cache,
-    demonstrate,
-    demonstrator_name,
-    make_demonstrator,
-    make_expert,
-    run_planner,
-)
+from .planner import Planner, run_planner
 
 NAME = "kitchen"
 ACTION_DIM = 9  # joint velocities of the 7 arm joints and the 2 fingers
