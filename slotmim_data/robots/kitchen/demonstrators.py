@@ -24,8 +24,8 @@ from .planner import Planner
 
 # The demonstrator of each task (docs/kitchen.md): the scripted IK expert where it reaches Hu's region within the
 # horizon, the planner where it does not.
-DEMONSTRATORS = {"knob1_on": "planner", "light_on": "script", "sdoor_open": "script", "ldoor_open": "planner",
-                 "micro_open": "planner"}
+DEMONSTRATORS = {"knob1_on": "script", "light_on": "script", "sdoor_open": "script", "ldoor_open": "planner",
+                 "micro_open": "script"}
 
 
 def demonstrator_name(task: str) -> str:

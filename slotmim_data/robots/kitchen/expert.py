@@ -35,13 +35,20 @@ KNOB_PITCH = -0.3
 KNOB_GRIP_HEIGHT = 0.025
 SLIDE_PUSH = 0.5  # m the fingertips push the sliding door's handle (Hu's goal needs > 0.374)
 LDOOR_GRIP = -0.13  # m below the handle site: the lower end of the bar is within reach, its middle is not
-# The microwave's handle is carried along the door's arc with the hand turning the other way (-0.6 rad per rad
+# The microwave's handle is carried along the door's arc with the hand turning the other way (-0.8 rad per rad
 # of door): turning with the door, the handle leaves the arm's reach past 0.45 rad; this way (the grip 12 cm
-# above the handle site, nearer the shoulder, held by the fingertips) it stays within 3 mm of the IK target to
-# 1.2 rad.
-MICRO_OPENED, MICRO_GRIP, MICRO_YAW = -1.2, 0.12, -0.6
-MICRO_BACK = 0.035  # m: along the arc the fingertips, not the palm, hold the bar (3.5 cm more reach)
-KNOB_TURN = 2.4  # rad the hand turns about the knob's axis (the knob lags it: Hu's goal needs < -1.335)
+# above the handle site, nearer the shoulder, held by the fingertips) it stays within reach. The arc's poses run
+# to -1.7 rad although Hu's region ends at -0.94: the door lags the poses, and poses further on keep the arm
+# moving at full speed (the door ends at -1.2 to -1.36, inside Hu's region (-1.564, -0.936)).
+MICRO_OPENED, MICRO_GRIP, MICRO_YAW = -1.7, 0.12, -0.8
+MICRO_BACK = 0.06  # m: along the arc the fingertips, not the palm, hold the bar (6 cm more reach)
+# rad: the hand settles in front of the handle before it goes in (with 0.15 it arrived ~3 cm to the side on half
+# of the seeds, and a finger hit the bar)
+MICRO_APPROACH_TOLERANCE = 0.06
+# rad the hand turns about the knob's axis, in 4 poses: the knob lags the hand, and far-off poses keep the arm at
+# full speed (the knob ends at -1.57 to -1.73, inside Hu's region < -1.335).
+KNOB_TURN, KNOB_POSES = 3.0, 4
+KNOB_APPROACH_TOLERANCE = 0.2, 0.08  # rad: before the knob, then at it (tighter ones cost ~3 steps Hu's rule needs)
 SEGMENT, SEGMENT_ROT = 0.03, 0.2  # longest straight piece between two IK waypoints (m, rad)
 ORIENTATION_WEIGHT = 0.3  # metres per radian in the IK error: position first
 
@@ -150,9 +157,9 @@ class KitchenExpert:
             # so the pads close on the bar in front of the knob's base disc.
             grip = np.array([0.0, -0.035, KNOB_GRIP_HEIGHT])
             turns = [at(knob, _rot([0, 1, 0], a) @ grip, _rot([0, 1, 0], a) @ base)
-                     for a in np.linspace(0.3, KNOB_TURN, 6)]
-            return [Phase([at(knob, grip + [0, -0.06, 0], base)], OPEN, 25, 0.12),
-                    Phase([at(knob, grip, base)], OPEN, 12, 0.04),
+                     for a in np.linspace(0.3, KNOB_TURN, KNOB_POSES)]
+            return [Phase([at(knob, grip + [0, -0.06, 0], base)], OPEN, 25, KNOB_APPROACH_TOLERANCE[0]),
+                    Phase([at(knob, grip, base)], OPEN, 12, KNOB_APPROACH_TOLERANCE[1]),
                     Phase([at(knob, grip, base)], CLOSED, 2, 0.0),
                     Phase(turns, CLOSED, 2, 0.15)]
         if task == "light_on":
@@ -178,8 +185,8 @@ class KitchenExpert:
             for angle in np.linspace(0, opened, count + 1)[1:]:
                 rot = _rot(axis, yaw * angle) @ FORWARD
                 arc.append((anchor + _rot(axis, angle) @ (handle - anchor) - back * rot[:, 2], rot))
-            if task == "micro_open":  # looser tolerances: the door must be at -0.94 by step 44
-                return [Phase([at(handle, (0, -0.10, 0))], OPEN, 25, 0.15),
+            if task == "micro_open":  # looser tolerances at the handle: the door must be at -0.94 by step 44
+                return [Phase([at(handle, (0, -0.10, 0))], OPEN, 25, MICRO_APPROACH_TOLERANCE),
                         Phase([at(handle, (0, 0.0, 0))], OPEN, 8, 0.08),
                         Phase([at(handle, (0, 0.0, 0))], CLOSED, 1, 0.0),
                         Phase(arc, CLOSED, 3, 0.05)]
