@@ -3,6 +3,7 @@
     python benchmarks/bench_kitchen_experts.py [--episodes 50] [--planner-episodes 10] [--tasks micro_open,...]
                                                [--seed 0] [--stream eval] [--env-seeds 1000,1001] [--cache]
     python benchmarks/bench_kitchen_experts.py --joint-speed     # the arm's top speeds under both action scales
+    python benchmarks/bench_kitchen_experts.py --ldoor-reach     # how far ldoor_open's handle and door are in reach
 
 Each task's demonstrator (`slotmim_data.robots.kitchen.DEMONSTRATORS`: the scripted IK expert, or the sampling-
 based MPC planner) runs on episodes of the "eval" seed stream (the evaluation's; `--stream demo` gives the demo
@@ -47,6 +48,43 @@ def joint_speed() -> None:
             print(f"scale {scale:.2f} rad/s: rad per step, joints 1-7: " + " ".join(f"{v:.3f}" for v in speeds))
 
 
+def ldoor_reach() -> None:
+    """From Hu's start (seed 1), inverse kinematics to the points ldoor_open's demonstrator must touch, the door
+    turned to several angles: the handle bar's lower end (2 cm inside the fingers) and a point 6 cm behind the
+    door's back face near its free edge; the best of 12 hand orientations (yaw 0.3-1.2 rad from +y, pitch
+    -0.3..0.3). Prints the residual distance (m) and the largest joint change from the start (rad) per angle."""
+    import mujoco
+    import numpy as np
+
+    from slotmim_data.robots.kitchen import KitchenEnv
+    from slotmim_data.robots.kitchen.expert import FORWARD, _rot, solve_ik
+
+    with KitchenEnv("ldoor_open") as env:
+        env.reset(1)
+        data, model = env.data, env.model
+        anchor = data.joint("left_hinge_cabinet").xanchor.copy()
+        bar = data.site("hinge_site1").xpos - anchor + np.array([0.0, 0.0, -0.13])  # the door's frame at 0 rad
+        behind = np.array([0.35, 0.06, -0.13])
+        q0 = data.qpos[:7].copy()
+        scratch = mujoco.MjData(model)
+        for label, point in (("handle bar, lower end", bar), ("behind the free edge", behind)):
+            for angle in (0.0, -0.3, -0.5, -0.8, -1.0, -1.2):
+                best = None
+                for yaw in (0.3, 0.6, 0.9, 1.2):
+                    for pitch in (-0.3, 0.0, 0.3):
+                        rot = _rot([0, 0, 1], yaw) @ _rot([1, 0, 0], pitch) @ FORWARD
+                        target = anchor + _rot([0, 0, 1], angle) @ point - 0.02 * rot[:, 2]
+                        q = solve_ik(env, target, rot, q0, np.asarray(env.start_qpos[:7]), iterations=400)
+                        scratch.qpos[:] = data.qpos
+                        scratch.qpos[:7] = q
+                        mujoco.mj_kinematics(model, scratch)
+                        miss = float(np.linalg.norm(scratch.site("end_effector").xpos - target))
+                        if best is None or miss < best[0]:
+                            best = (miss, abs(float(q[0] - q0[0])), float(np.max(np.abs(q[1:4] - q0[1:4]))))
+                print(f"{label:22s} door {angle:5.2f} rad: out of reach by {best[0]:.3f} m; joint 1 turns "
+                      f"{best[1]:.2f} rad, joints 2-4 up to {best[2]:.2f}", flush=True)
+
+
 def main() -> None:
     import numpy as np
 
@@ -69,12 +107,17 @@ def main() -> None:
                         "seed stream (e.g. 1000,1001: the episodes docs/kitchen.md quotes)")
     parser.add_argument("--joint-speed", action="store_true", help="only measure the arm's top joint speeds under "
                         "both action scales (docs/kitchen.md, 'Action scale')")
+    parser.add_argument("--ldoor-reach", action="store_true", help="only measure how far ldoor_open's handle and "
+                        "door are within the arm's reach at several door angles (docs/kitchen.md)")
     parser.add_argument("--cache", action="store_true", help="read/store planned episodes in the demo builder's "
                         "episode cache ($SLOTMIM_CACHE/kitchen-episodes): with --stream demo this plans the demo "
                         "catalog's attempts ahead of `builders build kitchen-demos`")
     args = parser.parse_args()
     if args.joint_speed:
         joint_speed()
+        return
+    if args.ldoor_reach:
+        ldoor_reach()
         return
     cache = default_episode_cache() if args.cache else None
     print(f"{'task':11s} {'demonstrator':12s} {'hu >5':>6s} {'hu any':>6s} {'gym >5':>6s} {'gym any':>7s} "
