@@ -9,10 +9,11 @@ does (``FrankaRobot.step``: velocity x 2, integrated from the joint positions ov
 noisy observation of them; re-planning every step absorbs the difference.
 
 Nothing is planned while the hand travels to the task. Unguided (``ldoor_open``), the hand goes to a pose 5 cm in
-front of the interaction point (inverse kinematics once, then straight joint-space motion at full speed, fingers
-open). Guided (:data:`GUIDED`: ``knob1_on``, ``micro_open``), the scripted expert does the approach, and while
-planning its own continuation over the horizon (simulated closed-loop on the scratch state) is one candidate and
-the centre of the samples: the planner keeps what the script does well and speeds it up where it stalls.
+front of the interaction point, turned 0.5 rad towards the hinge (inverse kinematics once, then straight
+joint-space motion at full speed, fingers open). Guided (:data:`GUIDED`: ``knob1_on``, ``micro_open``, whose
+demonstrators are now the scripts alone), the scripted expert does the approach, and while planning its own
+continuation over the horizon (simulated closed-loop on the scratch state) is one candidate and the centre of
+the samples: the planner keeps what the script does well and speeds it up where it stalls.
 
 The score of a simulated state is mj_envs' own dense reward made a cost (``kitchen_multitask_v2.py``: the goal
 error of the task joint, and the distance from the end effector to the task's interaction point) plus a penalty
@@ -34,7 +35,7 @@ import copy
 import numpy as np
 
 from .env import ROBOT_DOFS, KitchenEnv
-from .expert import FORWARD, MICRO_GRIP, OPEN, KitchenExpert, solve_ik
+from .expert import FORWARD, MICRO_GRIP, OPEN, KitchenExpert, _rot, solve_ik
 
 ARM = 7
 HORIZON = 8  # simulated policy steps per plan
@@ -50,7 +51,11 @@ GUIDED_SAMPLES = 12
 GUIDE_NEAR = 0.06  # m: the guided planner starts planning when the hand is this close to the interaction point
 REACH_TOLERANCE = 0.08  # rad: the reach ends when every arm joint is this close to the reach pose
 REACH_STEPS = 30  # ... or after this many steps
-PRE_GRASP = np.array([0.0, -0.05, 0.0])  # the reach pose: the end effector 5 cm in front of the interaction point
+PRE_GRASP = 0.05  # m: the reach pose puts the end effector this far in front of the interaction point
+# The reach pose's hand orientation: the gripper pointing at the kitchen (+y) turned 0.5 rad about the vertical
+# towards the door's hinge: the left door's handle bar is then within reach (pointing along +y the pose stays
+# short of it; `bench_kitchen_experts.py --ldoor-reach`), and the pull starts a few steps earlier.
+REACH_YAW = 0.5
 ELITES = 4
 KNOT = 2  # a sampled action is held this many steps (smoother, fewer dimensions)
 SIGMA = 0.6  # initial spread of the arm's actions (action units, [-1, 1])
@@ -190,7 +195,8 @@ class Planner:
                 return None
             return self.expert(env)
         if self.reach is None:
-            self.reach = solve_ik(env, self.points(data) + PRE_GRASP, FORWARD, data.qpos[:ARM].copy(),
+            rot = _rot([0.0, 0.0, 1.0], REACH_YAW) @ FORWARD
+            self.reach = solve_ik(env, self.points(data) - PRE_GRASP * rot[:, 2], rot, data.qpos[:ARM].copy(),
                                   np.asarray(env.start_qpos[:ARM]))
         if self.t >= REACH_STEPS or np.max(np.abs(self.reach - data.qpos[:ARM])) < REACH_TOLERANCE:
             self.reaching = False
