@@ -3,7 +3,7 @@
 The rates over 25 episodes per task are measured by ``benchmarks/bench_kitchen_experts.py`` (docs/kitchen.md); here
 one episode per scripted task, the demo catalog's first attempt, must succeed under Hu's test (mj_envs' ``solved``
 on more than 5 of the 50 steps), and the recorded flags must agree with the recorded object states.
-``ldoor_open``'s planner solves about 1 episode in 4 at ~100 s of CPU each: only its registry entry is checked.
+``ldoor_open``'s planner (~20 s of CPU an episode) is checked on one evaluation seed it solves with a margin.
 """
 
 import numpy as np
@@ -52,3 +52,14 @@ def test_scripted_demonstrator_solves_the_first_demo_attempt_under_hu_rule(task)
     inside = np.abs(episode.objects[1:, index] - spec.hu_goal) < tolerance
     assert inside[episode.success[:-1]].all()
     assert not episode.success[:10].any()  # the arm starts far from every part: an early flag is a bug
+
+
+@pytest.mark.slow
+def test_planned_demonstrator_solves_a_left_door_episode_under_hu_rule():
+    seed = episode_seed(0, "eval", "ldoor_open", 1)  # solved on 11 steps when measured (6 are needed)
+    with KitchenEnv("ldoor_open") as env:
+        episode = demonstrate(env, seed)
+    assert episode.demonstrator == "planner"
+    solved = int(episode.success.sum())
+    assert solved > TASKS["ldoor_open"].success_steps, f"ldoor_open: solved on {solved} steps"
+    assert episode.objects[-1, 6] < -1.0  # the left door (index 6 of mj_envs' 15 object joints) in Hu's region
