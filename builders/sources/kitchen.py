@@ -146,7 +146,15 @@ class Kitchen(Source):
     def load(self, root: Path, records: list[Record]) -> Iterator[tuple[Record, Any]]:
         from PIL import Image
 
-        from slotmim_data.robots.kitchen import KitchenEnv, KitchenExpert, RenderSettings, make_demonstrator
+        from slotmim_data.robots.kitchen import (
+            KitchenEnv,
+            KitchenExpert,
+            RenderSettings,
+            default_episode_cache,
+            demonstrate,
+        )
+
+        cache = default_episode_cache() if self.options.get("episode_cache", True) else None
 
         episodes: dict[str, list[Record]] = {}
         for rec in records:
@@ -162,19 +170,23 @@ class Kitchen(Source):
                     envs[key] = KitchenEnv(meta["task"], meta["camera"], settings)
                 env = envs[key]
                 # A scripted episode is replayed by its script (checked against the recorded actions); a
-                # planned one by its recorded actions (the planner rounds its actions as the catalog does), and
-                # where a shard starts in the middle of an episode, its earlier steps by planning them again
-                # (the planner is deterministic given the episode seed).
+                # planned one by its actions as the demonstrator sent them (the planner rounds them as the
+                # catalog does): the whole episode from the episode cache, or planned again (deterministic given
+                # the seed) where there is none, since a shard may hold only some of an episode's frames and a
+                # planner that skips steps would plan the others differently.
                 scripted = meta.get("demonstrator", "script") == "script"
+                planned = None
+                if not scripted:
+                    planned = demonstrate(env, meta["episode_seed"], meta["horizon"], cache).actions
                 env.reset(meta["episode_seed"])
-                expert = KitchenExpert(env.task) if scripted else make_demonstrator(env, meta["episode_seed"])
+                expert = KitchenExpert(env.task) if scripted else None
                 wanted = {r.frame_index: r for r in recs}
                 for step in range(max(wanted) + 1):
                     rec = wanted.get(step)
-                    if scripted or rec is None:
+                    if scripted:
                         action = np.asarray(expert(env), dtype=np.float64)
                     else:
-                        action = np.asarray(rec.meta["action"], dtype=np.float64)
+                        action = np.asarray(planned[step], dtype=np.float64)
                     if rec is None:
                         env.step(action)
                         continue
