@@ -143,6 +143,9 @@ class Kitchen(Source):
     def load(self, root: Path, records: list[Record]) -> Iterator[tuple[Record, Any]]:
         from PIL import Image
 
+        suite = _suite()
+        cache = suite.default_episode_cache() if self.options.get("episode_cache", True) else None
+
         episodes: dict[str, list[Record]] = {}
         for rec in records:
             episodes.setdefault(rec.video_uid, []).append(rec)
@@ -154,24 +157,26 @@ class Kitchen(Source):
                 settings = RenderSettings.from_dict(meta["render"])
                 key = (meta["task"], meta["camera"], settings)
                 if key not in envs:
-                    envs[key] = _suite().KitchenEnv(meta["task"], meta["camera"], settings)
+                    envs[key] = suite.KitchenEnv(meta["task"], meta["camera"], settings)
                 env = envs[key]
                 # A scripted episode is replayed by its script (checked against the recorded actions); a
-                # planned one by its recorded actions (the planner rounds its actions as the catalog does), and
-                # where a shard starts in the middle of an episode, its earlier steps by planning them again
-                # (the planner is deterministic given the episode seed).
+                # planned one by its actions as the demonstrator sent them (the planner rounds them as the
+                # catalog does): the whole episode from the episode cache, or planned again (deterministic given
+                # the seed) where there is none, since a shard may hold only some of an episode's frames and a
+                # planner that skips steps would plan the others differently.
                 scripted = meta.get("demonstrator", "script") == "script"
+                planned = None
+                if not scripted:
+                    planned = suite.demonstrate(env, meta["episode_seed"], meta["horizon"], cache).actions
                 env.reset(meta["episode_seed"])
-                suite = _suite()
-                seed = meta["episode_seed"]
-                expert = suite.KitchenExpert(env.task) if scripted else suite.make_demonstrator(env, seed)
+                expert = suite.KitchenExpert(env.task) if scripted else None
                 wanted = {r.frame_index: r for r in recs}
                 for step in range(max(wanted) + 1):
                     rec = wanted.get(step)
-                    if scripted or rec is None:
+                    if scripted:
                         action = np.asarray(expert(env), dtype=np.float64)
                     else:
-                        action = np.asarray(rec.meta["action"], dtype=np.float64)
+                        action = np.asarray(planned[step], dtype=np.float64)
                     if rec is None:
                         env.step(action)
                         continue
