@@ -5,7 +5,7 @@
     python benchmarks/bench_kitchen_experts.py --joint-speed     # the arm's top speeds under both action scales
     python benchmarks/bench_kitchen_experts.py --ldoor-reach     # how far ldoor_open's handle and door are in reach
 
-Each task's demonstrator (`slotmim_data.robots.kitchen.DEMONSTRATORS`: the scripted IK expert, or the sampling-
+Each task's demonstrator (`slotmim_core.robots.kitchen.DEMONSTRATORS`: the scripted IK expert, or the sampling-
 based MPC planner) runs on episodes of the "eval" seed stream (the evaluation's; `--stream demo` gives the demo
 catalog's attempts). Success = the flag set on more than 5 of the 50 steps (Hu et al.), with the flag from Hu's
 test (mj_envs' `solved`: every object joint within 0.15 x its range of the goal) and from gymnasium-robotics'
@@ -29,7 +29,7 @@ def joint_speed() -> None:
     the mean |dq| per 80 ms step over steps 2-6, with gymnasium-robotics' action scale (2 rad/s) and Hu's (2 pi)."""
     import numpy as np
 
-    from slotmim_data.robots.kitchen import KitchenEnv
+    from slotmim_core.robots.kitchen import KitchenEnv
 
     with KitchenEnv("micro_open") as env:
         for scale in (2.0, 2 * np.pi):
@@ -56,8 +56,8 @@ def ldoor_reach() -> None:
     import mujoco
     import numpy as np
 
-    from slotmim_data.robots.kitchen import KitchenEnv
-    from slotmim_data.robots.kitchen.expert import FORWARD, _rot, solve_ik
+    from slotmim_core.robots.kitchen import KitchenEnv
+    from slotmim_core.robots.kitchen.expert import FORWARD, _rot, solve_ik
 
     with KitchenEnv("ldoor_open") as env:
         env.reset(1)
@@ -88,7 +88,7 @@ def ldoor_reach() -> None:
 def main() -> None:
     import numpy as np
 
-    from slotmim_data.robots.kitchen import (
+    from slotmim_core.robots.kitchen import (
         DEMONSTRATORS,
         TASKS,
         KitchenEnv,

@@ -39,8 +39,8 @@ sys.path.insert(0, str(REPO))
 
 
 from evals.manipulation.frames import FrameCodec  # noqa: E402
-from slotmim_data.robots import episode_seed  # noqa: E402
-from slotmim_data.robots.metaworld import MetaWorldEnv, RenderSettings, expert_policy  # noqa: E402
+from slotmim_core.robots import episode_seed  # noqa: E402
+from slotmim_core.robots.metaworld import MetaWorldEnv, RenderSettings, expert_policy  # noqa: E402
 
 PAPER_TASKS = {"hammer-v3": 125, "door-open-v3": 125, "drawer-close-v3": 125, "button-press-topdown-v3": 125,
                "window-close-v3": 125, "coffee-pull-v3": 125, "bin-picking-v3": 175, "lever-pull-v3": 175}

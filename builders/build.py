@@ -24,8 +24,8 @@ from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from slotmim_data.atomic import fsync_dir, write_atomic, write_error
-from slotmim_data.catalogs import BUILD_FILE, BuildInfo, ShardInfo, inside, is_finished
+from slotmim_core.atomic import fsync_dir, write_atomic, write_error
+from slotmim_core.catalogs import BUILD_FILE, BuildInfo, ShardInfo, inside, is_finished
 
 from . import __version__, content, runner, schemas, shard_task
 from . import plan as planning

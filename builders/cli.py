@@ -26,11 +26,11 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
-from slotmim_data.atomic import atomic_path, write_error
-from slotmim_data.catalogs import BadCatalog, BuildInfo, catalogs_root, data_root, inside, resolve_catalog
-from slotmim_data.cli import App
-from slotmim_data.errors import UserError
-from slotmim_data.log import ProgressLines
+from slotmim_core.atomic import atomic_path, write_error
+from slotmim_core.catalogs import BadCatalog, BuildInfo, catalogs_root, data_root, inside, resolve_catalog
+from slotmim_core.cli import App
+from slotmim_core.errors import UserError
+from slotmim_core.log import ProgressLines
 
 from .recipes import all_recipes
 

@@ -1,5 +1,5 @@
 """SQL over built catalogs with DuckDB: every `<out>/<name>/catalog.parquet` of a finished build (its build.json
-parses: `slotmim_data.catalogs.is_finished`) is a view named after it (`inet-241k` -> `inet_241k`), and
+parses: `slotmim_core.catalogs.is_finished`) is a view named after it (`inet-241k` -> `inet_241k`), and
 `catalogs` is the union of all of them with a `catalog` column. A build's report tables are views too:
 `<view>__duplicates`, `<view>__near_duplicates`, `<view>__leakage` and `<view>__rejects` (where the build wrote
 that file).
@@ -30,7 +30,7 @@ from pathlib import Path
 import duckdb
 import pyarrow as pa
 
-from slotmim_data.catalogs import CATALOG_FILE, finished_builds
+from slotmim_core.catalogs import CATALOG_FILE, finished_builds
 
 from .recipes import UNION_VIEW, view_name
 

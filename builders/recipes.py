@@ -25,9 +25,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from slotmim_data.catalogs import check_name
-from slotmim_data.errors import UserError, require_file
-from slotmim_data.tomlcfg import ConfigError, check_table, load_toml
+from slotmim_core.catalogs import check_name
+from slotmim_core.errors import UserError, require_file
+from slotmim_core.tomlcfg import ConfigError, check_table, load_toml
 
 log = logging.getLogger(__name__)
 

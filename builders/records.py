@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from slotmim_data.errors import UserError
-from slotmim_data.images import Payload, Reject  # noqa: F401 - the image codec's types, owned by the core
+from slotmim_core.errors import UserError
+from slotmim_core.images import Payload, Reject  # noqa: F401 - the image codec's types, owned by the core
 
 
 class BuildError(UserError):

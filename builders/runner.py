@@ -7,7 +7,7 @@ one shard's work is lives apart, in `shard_task.py`).
 `fn` is a module-level function `fn(task, progress)` of one picklable task; results come back in completion
 order. `progress(n)` reports n items done, whatever process the task runs in: each engine hands its task a
 `progress` that carries the counts to `on_progress` in the calling process. Engines (`ENGINES`, a
-`slotmim_data.registry.Registry`):
+`slotmim_core.registry.Registry`):
 
 * `serial`: in the calling process (one worker, one task, or a pool that would cost more to start
   than it saves);
@@ -31,8 +31,8 @@ import queue
 import signal
 from collections.abc import Callable, Iterable, Iterator
 
-from slotmim_data.extras import require
-from slotmim_data.registry import Registry
+from slotmim_core.extras import require
+from slotmim_core.registry import Registry
 
 from .records import BuildError
 

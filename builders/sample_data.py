@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from slotmim_data.voc import voc_palette
+from slotmim_core.voc import voc_palette
 
 # The 20 Pascal VOC classes; each gets a shape, a colour and a texture, so they are learnable.
 VOC_CLASSES = ("aeroplane", "bicycle", "bird", "boat", "bottle", "bus", "car", "cat", "chair", "cow",

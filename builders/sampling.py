@@ -18,7 +18,7 @@ from operator import itemgetter
 
 import numpy as np
 
-from slotmim_data.errors import UserError
+from slotmim_core.errors import UserError
 
 from .records import Record
 

@@ -21,10 +21,10 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from slotmim_data.atomic import atomic_path
-from slotmim_data.catalogs import catalog_schema
+from slotmim_core.atomic import atomic_path
+from slotmim_core.catalogs import catalog_schema
 
-CATALOG = catalog_schema()  # the catalog's columns: owned by the core (slotmim_data.catalogs)
+CATALOG = catalog_schema()  # the catalog's columns: owned by the core (slotmim_core.catalogs)
 
 REJECTS = pa.schema([
     ("id", pa.string()),

@@ -17,7 +17,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from slotmim_data.atomic import temp_path
+from slotmim_core.atomic import temp_path
 
 from . import images, schemas
 from .records import Record, Reject, stamp

@@ -12,7 +12,7 @@ import os
 import tarfile
 from pathlib import Path
 
-from slotmim_data.atomic import fsync_dir, temp_path
+from slotmim_core.atomic import fsync_dir, temp_path
 
 MTIME = 946684800  # 2000-01-01: fixed so shard bytes depend on content only
 

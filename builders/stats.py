@@ -7,7 +7,7 @@ from pathlib import Path
 import duckdb
 import pyarrow.parquet as pq
 
-from slotmim_data.catalogs import BadCatalog, BuildInfo
+from slotmim_core.catalogs import BadCatalog, BuildInfo
 
 COLUMNS = ("source", "source_split", "label", "num_objects", "video_uid", "orig_width", "orig_height", "width",
            "height", "size")

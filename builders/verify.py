@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from slotmim_data.catalogs import BUILD_FILE, CATALOG_FILE, BadCatalog, BuildInfo, shard_path
+from slotmim_core.catalogs import BUILD_FILE, CATALOG_FILE, BadCatalog, BuildInfo, shard_path
 
 from .shards import file_digest
 

@@ -21,8 +21,8 @@ import torch
 from PIL import Image
 
 from evals.errors import EvalInputError
-from slotmim_data.catalogs import LOCATION_COLUMNS, Catalog
-from slotmim_data.errors import UserError
+from slotmim_core.catalogs import LOCATION_COLUMNS, Catalog
+from slotmim_core.errors import UserError
 
 REQUIRED_COLUMNS = LOCATION_COLUMNS
 

@@ -39,7 +39,7 @@ from evals.manipulation.cli import app as manipulation_app
 from evals.manipulation.cli import robot_objectness_command
 from evals.report import build_report
 from evals.results import make_record, write_result
-from slotmim_data.cli import App
+from slotmim_core.cli import App
 
 app = App(
     no_args_is_help=True,

@@ -24,11 +24,11 @@ from rich.markup import escape
 
 from evals.errors import EvalInputError
 from evals.results import infer_method
-from slotmim_data.catalogs import data_root
-from slotmim_data.cli import one_line
-from slotmim_data.errors import UserError
-from slotmim_data.log import ProgressLines, setup_logging
-from slotmim_data.tomlcfg import Range, field_range, ranged
+from slotmim_core.catalogs import data_root
+from slotmim_core.cli import one_line
+from slotmim_core.errors import UserError
+from slotmim_core.log import ProgressLines, setup_logging
+from slotmim_core.tomlcfg import Range, field_range, ranged
 
 console = Console(stderr=True)
 
@@ -78,7 +78,7 @@ FRACTION = Range(0, 1, low_open=True)  # mass kept per map: (0, 1]
 @dataclass
 class CommandOptions:
     """The numeric options of the ``slotmim-eval`` commands (and ``slotmim-eval manipulation``), each with its
-    range next to it (:func:`slotmim_data.tomlcfg.ranged`). A command's options of these names are checked
+    range next to it (:func:`slotmim_core.tomlcfg.ranged`). A command's options of these names are checked
     before it runs (:func:`check_values`); absent or None is fine."""
 
     img_size: Optional[int] = ranged(None, POSITIVE_INT)
@@ -132,7 +132,7 @@ def check_values(values: dict) -> None:
 
 def friendly(fn: Callable) -> Callable:
     """Turn user errors (EvalInputError, the shared layer's catalog/config errors, the simulators' setup
-    errors: all :class:`slotmim_data.errors.UserError`) into one line + exit 2, also when a test invokes the
+    errors: all :class:`slotmim_core.errors.UserError`) into one line + exit 2, also when a test invokes the
     typer app directly."""
 
     @functools.wraps(fn)
@@ -168,7 +168,7 @@ def split_list(text: Optional[str], cast=str) -> Optional[list]:
 
 class Progress:
     """Progress of a command's phases on stderr, with an ETA: a rich bar per phase at a terminal; plain lines
-    (:class:`slotmim_data.log.ProgressLines`: one every $SLOTMIM_PROGRESS_EVERY seconds, 10 by default, and a
+    (:class:`slotmim_core.log.ProgressLines`: one every $SLOTMIM_PROGRESS_EVERY seconds, 10 by default, and a
     final one per phase) when stderr is not a terminal."""
 
     def __init__(self, terminal: Optional[bool] = None) -> None:

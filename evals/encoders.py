@@ -20,7 +20,7 @@ Spec grammar (``slotmim-eval encoders`` prints this list)::
                                      embeddings resampled).
 
 Weight files: :mod:`evals.weights`; the SlotMIM kind: :mod:`evals.slotmim_encoder`. The kinds live in one
-:class:`slotmim_data.registry.Registry` (``ENCODER_KINDS``); :func:`register_encoder_kind` adds one.
+:class:`slotmim_core.registry.Registry` (``ENCODER_KINDS``); :func:`register_encoder_kind` adds one.
 
 The Encoder API: :mod:`evals.encoder`.
 """
@@ -41,8 +41,8 @@ from evals.errors import EvalInputError
 from evals.slotmim_encoder import SLOTMIM_KIND, load_slotmim
 from evals.weights import file_digest, load_timm_weights, read_weights, source_info
 from slotmim.export import export_weights_file, is_export_folder
-from slotmim_data.errors import require_file
-from slotmim_data.registry import Registry
+from slotmim_core.errors import require_file
+from slotmim_core.registry import Registry
 
 # ---------------------------------------------------------------------- registry
 LoaderFn = Callable[..., Encoder]

@@ -8,7 +8,7 @@ traceback.
 
 from __future__ import annotations
 
-from slotmim_data.errors import UserError
+from slotmim_core.errors import UserError
 
 
 class EvalInputError(UserError, ValueError):

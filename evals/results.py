@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from evals.errors import EvalInputError
-from slotmim_data.atomic import write_json_atomic
+from slotmim_core.atomic import write_json_atomic
 
 SCHEMA = "slotmim-eval/result/v1"
 REQUIRED_FIELDS = ("kind", "encoder", "metric", "value")

@@ -26,7 +26,7 @@ from slotmim.checkpoint import CHECKPOINT_FORMAT, load_backbone
 from slotmim.errors import SlotMIMError
 from slotmim.export import export_build_args, export_weights_file, heads_path, is_export_folder, safetensors_metadata
 from slotmim.teacher import NoPrototypesError, load_teacher
-from slotmim_data.errors import path_kind
+from slotmim_core.errors import path_kind
 
 
 class _TeacherPrototypeHead(nn.Module):

@@ -23,7 +23,7 @@ import torch
 from PIL import Image
 
 from evals.errors import EvalInputError
-from slotmim_data.voc import voc_palette
+from slotmim_core.voc import voc_palette
 
 VOC_CLASSES = (
     "background", "aeroplane", "bicycle", "bird", "boat", "bottle", "bus", "car", "cat", "chair", "cow",
@@ -35,7 +35,7 @@ BACKGROUND_LABEL = 0
 
 def voc_colormap(n: int = 256) -> np.ndarray:
     """The VOC palette as an (n, 3) array: class index -> RGB; 255 is void (one definition, in
-    slotmim_data.voc, shared with builders.sample_data, which writes the sample's palette PNGs)."""
+    slotmim_core.voc, shared with builders.sample_data, which writes the sample's palette PNGs)."""
     return np.asarray(voc_palette(), dtype=np.uint8).reshape(256, 3)[:n]
 
 

@@ -25,7 +25,7 @@ from slotmim.export import EXPORT_FORMAT, export_int
 from slotmim.reference import REFERENCE_FORMAT, is_reference_checkpoint
 from slotmim.safeload import SAFE_PICKLE_GLOBALS, key_prefixes, load_weights_only
 from slotmim.teacher import KNOWN_LAYOUTS
-from slotmim_data.errors import require_file
+from slotmim_core.errors import require_file
 
 # Keys under which training scripts nest the backbone state dict, tried in this order (DINO saves both
 # "student" and "teacher": the teacher is the one evaluated, as in DINO's own eval scripts).

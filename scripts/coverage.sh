@@ -19,7 +19,7 @@ cat > "$RC" <<RC
 [run]
 branch = true
 parallel = true
-source = builders, slotmim, evals, slotmim_data, viewer
+source = builders, slotmim, evals, slotmim_core, viewer
 data_file = $DATA/cov
 patch = subprocess, fork, _exit
 sigterm = true

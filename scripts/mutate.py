@@ -154,12 +154,12 @@ CURATED = [
       'out[rule.name] = 100.0 * float(np.mean([rule(row) for row in flags])) if len(flags) else float("nan")',
       'out[rule.name] = 0.0', MANIP),
     # image stage
-    M("images/la-on-black", "slotmim_data/images.py", "background = Image.new(\"RGB\", rgba.size, (255, 255, 255))",
+    M("images/la-on-black", "slotmim_core/images.py", "background = Image.new(\"RGB\", rgba.size, (255, 255, 255))",
       "background = Image.new(\"RGB\", rgba.size, (0, 0, 0))", IMAGES, IMAGES, FUZZ),
-    M("images/16bit-scale", "slotmim_data/images.py", "arr = arr / 257.0", "arr = arr / 256.0", IMAGES, IMAGES, FUZZ),
-    M("images/target-rounding", "slotmim_data/images.py", "return max(1, round(width * scale)), max_side",
+    M("images/16bit-scale", "slotmim_core/images.py", "arr = arr / 257.0", "arr = arr / 256.0", IMAGES, IMAGES, FUZZ),
+    M("images/target-rounding", "slotmim_core/images.py", "return max(1, round(width * scale)), max_side",
       "return max(1, int(width * scale)), max_side", IMAGES, IMAGES, CORE),
-    M("images/no-end-marker-check", "slotmim_data/images.py",
+    M("images/no-end-marker-check", "slotmim_core/images.py",
       'return Reject("truncated image", "JPEG has no end-of-image marker")',
       "pass", IMAGES, FUZZ),
 ]
@@ -204,10 +204,10 @@ INDEPENDENT = [
       "targets = test_labels[:len(feats)]", KNN),
     M("manipulation/final-is-first", "evals/manipulation/rollout.py", "return bool(success[-1])",
       "return bool(success[0])", MANIP),
-    M("images/p-transparency", "slotmim_data/images.py",
+    M("images/p-transparency", "slotmim_core/images.py",
       'img = img.convert("RGBA" if "transparency" in img.info else "RGB")', 'img = img.convert("RGB")',
       IMAGES, IMAGES, FUZZ),
-    M("images/upscale", "slotmim_data/images.py", "if max_side <= 0 or short <= max_side:", "if max_side <= 0:",
+    M("images/upscale", "slotmim_core/images.py", "if max_side <= 0 or short <= max_side:", "if max_side <= 0:",
       IMAGES, CORE),
 ]
 

@@ -26,9 +26,9 @@ from slotmim.errors import SlotMIMError
 from slotmim.methods import build_method
 from slotmim.reference import is_reference_checkpoint
 from slotmim.safeload import first_line, key_prefixes, load_weights_only
-from slotmim_data.atomic import atomic_path
-from slotmim_data.atomic import sweep_stale_temps as sweep_temps
-from slotmim_data.errors import require_file
+from slotmim_core.atomic import atomic_path
+from slotmim_core.atomic import sweep_stale_temps as sweep_temps
+from slotmim_core.errors import require_file
 
 CHECKPOINT_FORMAT = "slotmim-train-checkpoint"
 CHECKPOINT_VERSION = 2  # 2: RNG states as tensors (1: as lists; both load with weights_only=True)

@@ -20,7 +20,7 @@ import typer
 
 from slotmim.config import Config, list_presets, load_preset, parse_override
 from slotmim.errors import SlotMIMError
-from slotmim_data.cli import App
+from slotmim_core.cli import App
 
 PROG = "slotmim-train"
 

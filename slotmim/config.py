@@ -35,8 +35,8 @@ from slotmim.method_config import (
     MultiCropConfig,
     SlotMIMConfig,
 )
-from slotmim_data import tomlcfg
-from slotmim_data.tomlcfg import ConfigError, Range, load_chain, load_toml, ranged, suggestion, unknown_key
+from slotmim_core import tomlcfg
+from slotmim_core.tomlcfg import ConfigError, Range, load_chain, load_toml, ranged, suggestion, unknown_key
 
 PRESET_DIR = Path(__file__).parent / "presets"
 

@@ -1,7 +1,7 @@
 """The one error type that the CLI turns into a single line and a non-zero exit."""
 
 
-from slotmim_data.errors import UserError
+from slotmim_core.errors import UserError
 
 
 class SlotMIMError(UserError):

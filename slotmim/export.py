@@ -37,8 +37,8 @@ from slotmim.checkpoint import CHECKPOINT_FORMAT, config_digest, method_from_che
 from slotmim.errors import SlotMIMError
 from slotmim.layers import IMAGENET_MEAN, IMAGENET_STD, timm_kwargs
 from slotmim.safeload import first_line, load_strict
-from slotmim_data.atomic import atomic_path, fsync_dir, write_error
-from slotmim_data.errors import require_file
+from slotmim_core.atomic import atomic_path, fsync_dir, write_error
+from slotmim_core.errors import require_file
 
 EXPORT_FORMAT = "slotmim-teacher-backbone"
 

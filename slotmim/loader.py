@@ -37,7 +37,7 @@ from slotmim.config import Config
 from slotmim.errors import SlotMIMError
 from slotmim.masking import BlockMasking
 from slotmim.views import TwoViewTransform
-from slotmim_data.catalogs import Catalog
+from slotmim_core.catalogs import Catalog
 
 logger = logging.getLogger(__name__)
 
@@ -45,7 +45,7 @@ AUTO_OPEN_SHARDS = 16  # train.open_shards = 0 on a grouped catalog (benchmarks/
 
 
 # ---------------------------------------------------------------------------------------------
-# Catalog: the core's (slotmim_data.catalogs.Catalog: the finished-build rule, the shard containment rule)
+# Catalog: the core's (slotmim_core.catalogs.Catalog: the finished-build rule, the shard containment rule)
 
 
 def open_catalog(arg: str | os.PathLike) -> Catalog:

@@ -12,7 +12,7 @@ restate every value with its source.
 
 Each method's settings checks are here too, beside its section (`METHOD_CHECKS`: run by
 `slotmim.config.Config.validate`, which therefore needs no method code), and every numeric field carries
-its allowed range (`ranged(default, Range(...))`, checked by `slotmim_data.tomlcfg.check_ranges`).
+its allowed range (`ranged(default, Range(...))`, checked by `slotmim_core.tomlcfg.check_ranges`).
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from slotmim.errors import SlotMIMError
-from slotmim_data.registry import Registry
-from slotmim_data.tomlcfg import Range, ranged
+from slotmim_core.registry import Registry
+from slotmim_core.tomlcfg import Range, ranged
 
 # Allowed values, shared with slotmim.config. Sizes have an upper end too: far past any published model (ViT-22B
 # has 48 blocks; DINOv2 heads 131,072 outputs), so a typo such as depth=100000 is one line, not 23 GB of

@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from slotmim_data.log import clock
+from slotmim_core.log import clock
 
 
 def memory_gb(device: torch.device) -> float:

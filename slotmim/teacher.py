@@ -41,7 +41,7 @@ from slotmim.methods import check_fits
 from slotmim.methods.slotmim import Prototypes, SlotMIMTeacher, build_teacher
 from slotmim.reference import is_reference_checkpoint, projector_from_state, reference_teacher
 from slotmim.safeload import first_line, key_prefixes, load_strict, load_weights_only
-from slotmim_data.errors import path_kind, require_file
+from slotmim_core.errors import path_kind, require_file
 
 # Layouts a SlotMIM loader recognises, named in the error for a file that matches none of them.
 KNOWN_LAYOUTS = (

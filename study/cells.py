@@ -27,10 +27,10 @@ from evals.manipulation.demos import selected_suites, tasks_by_suite
 from evals.manipulation.presets import load_preset as load_manipulation_preset
 from evals.manipulation.train import evaluation_points
 from slotmim.config import load_preset, parse_override
-from slotmim_data.catalogs import BadCatalog, BuildInfo
-from slotmim_data.catalogs import data_root as default_data_root
-from slotmim_data.errors import UserError
-from slotmim_data.robots import get_suite
+from slotmim_core.catalogs import BadCatalog, BuildInfo
+from slotmim_core.catalogs import data_root as default_data_root
+from slotmim_core.errors import UserError
+from slotmim_core.robots import get_suite
 
 from .config import Study, StudyError, resolve_recipe
 

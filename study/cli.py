@@ -22,7 +22,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from slotmim_data.cli import App
+from slotmim_core.cli import App
 
 from .cells import Graph, build_graph, cpu_count, gpu_hours
 from .config import Study, StudyError, load_study, shipped_studies

@@ -12,7 +12,7 @@
     [eval.knn]                 train, test (catalogs as for kbar), k, temperature, pool, img_size, limits
     [eval.manipulation]        preset, suites, tasks, seeds (policy seeds), steps, eval_every, eval_episodes, ...
 
-An unknown key or a value of the wrong type is one line with a "did you mean" (slotmim_data.tomlcfg). Shipped
+An unknown key or a value of the wrong type is one line with a "did you mean" (slotmim_core.tomlcfg). Shipped
 studies live in ``study/studies/*.toml`` and are named without the suffix; any other study is a ``.toml`` path.
 Relative recipe and weight paths in a study file are read relative to that file.
 """
@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from slotmim_data.catalogs import check_name
-from slotmim_data.errors import UserError
-from slotmim_data.tomlcfg import check_table, load_toml, suggestion
+from slotmim_core.catalogs import check_name
+from slotmim_core.errors import UserError
+from slotmim_core.tomlcfg import check_table, load_toml, suggestion
 
 STUDY_DIR = Path(__file__).parent / "studies"
 RECIPE_DIR = Path(__file__).parent / "recipes"

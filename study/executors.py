@@ -21,7 +21,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-from slotmim_data.extras import require
+from slotmim_core.extras import require
 
 from .cells import Cell, Graph, cpu_count, data_root_of
 from .config import RunSettings, StudyError

@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 
 from evals.report import build_report  # noqa: E402
 from evals.results import load_all_records  # noqa: E402
-from slotmim_data.catalogs import BadCatalog, BuildInfo  # noqa: E402
+from slotmim_core.catalogs import BadCatalog, BuildInfo  # noqa: E402
 
 from .cells import Graph  # noqa: E402
 from .config import StudyError  # noqa: E402

@@ -22,8 +22,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from slotmim_data.atomic import pid_alive, write_json_atomic
-from slotmim_data.catalogs import is_finished
+from slotmim_core.atomic import pid_alive, write_json_atomic
+from slotmim_core.catalogs import is_finished
 
 from .cells import Cell, Graph, safe
 from .config import StudyError

@@ -34,8 +34,8 @@ from evals.voc import VOCSegmentation
 from slotmim.config import load_preset, parse_override
 from slotmim.export import export_teacher
 from slotmim.train import train
-from slotmim_data.cli import one_line
-from slotmim_data.errors import UserError
+from slotmim_core.cli import one_line
+from slotmim_core.errors import UserError
 
 from .cells import Cell
 from .state import log_path, output_exists, read_marker, write_marker

@@ -1,7 +1,7 @@
 """The test suite, laid out like the code it tests.
 
     tests/<package>/test_<module>.py   the unit and branch cases of one module (packages: builders, slotmim,
-                                       evals, core = slotmim_data, viewer; sub-packages get sub-folders:
+                                       evals, core = slotmim_core, viewer; sub-packages get sub-folders:
                                        builders/sources/, builders/sources/ego4d/, evals/manipulation/,
                                        core/robots/); test_<module>_<topic>.py where one module has a large
                                        topic of its own (test_images_fuzz.py, test_runner_resume.py)

@@ -143,7 +143,7 @@ def test_thread_choice_never_oversubscribes():
 def test_progress_lines_count_rate_and_eta():
     from io import StringIO
 
-    from slotmim_data.log import ProgressLines
+    from slotmim_core.log import ProgressLines
 
     now = [0.0]
     out = StringIO()

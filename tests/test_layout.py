@@ -2,7 +2,7 @@
 reach back up into the readers (`sources/`), the packages form a strict stack (`stack_violations`), and the
 README's layout tables name every module.
 
-The package stack (DESIGN.md), bottom to top: the core (`slotmim_data`); `builders` and `slotmim` on it;
+The package stack (DESIGN.md), bottom to top: the core (`slotmim_core`); `builders` and `slotmim` on it;
 `evals` on them; the viewer (`viewer`, `builders serve`) and the study (`study`) at the top. An import may
 only go down: never up, never sideways (`builders` and `slotmim` do not import each other). Every way a
 module gets loaded counts: module-level, function-level and `TYPE_CHECKING` imports, and string loads through
@@ -118,7 +118,7 @@ def graph(roots: tuple[str, ...] = ("builders",)) -> dict[str, set[str]]:
     return {module_name(f): imports_of(f, modules, roots) for f in files}
 
 
-ALL_PACKAGES = ("builders", "slotmim", "evals", "slotmim_data", "viewer", "study")  # a missing folder: no files
+ALL_PACKAGES = ("builders", "slotmim", "evals", "slotmim_core", "viewer", "study")  # a missing folder: no files
 
 
 def test_builders_import_graph_has_no_circle():
@@ -126,7 +126,7 @@ def test_builders_import_graph_has_no_circle():
 
 
 def test_no_import_circle_within_or_across_the_packages():
-    """builders, slotmim, evals, slotmim_data, viewer (and study) together: no circle, counting every way a
+    """builders, slotmim, evals, slotmim_core, viewer (and study) together: no circle, counting every way a
     module gets loaded at run time or for the type checker (`load_graph`: module-level, function-level,
     `TYPE_CHECKING` imports and `importlib` string loads)."""
     circles = circle_report(load_graph(REPO))
@@ -209,7 +209,7 @@ def test_readme_layout_table_names_every_builders_module():
 SECTIONS = {  # package -> the README sentence its module table starts with
     "slotmim": "The training package's modules",
     "evals": "The evaluation package's modules",
-    "slotmim_data": "The shared layer's modules",
+    "slotmim_core": "The shared layer's modules",
     "viewer": "The viewer's modules",
     "study": "The study package's modules",
 }
@@ -225,7 +225,7 @@ def test_nothing_imports_the_study():
 
 
 def test_readme_names_every_module_of_the_other_packages():
-    """Every file of slotmim/, evals/, slotmim_data/ and viewer/ is named (as `path/under/package.py`, a
+    """Every file of slotmim/, evals/, slotmim_core/ and viewer/ is named (as `path/under/package.py`, a
     subpackage as `its/folder/`) in the README's section for its package."""
     readme = (REPO / "README.md").read_text()
     missing = []
@@ -244,7 +244,7 @@ def test_readme_names_every_module_of_the_other_packages():
     assert not missing, f"README's module tables do not name: {', '.join(missing)}"
 
 
-STACK = {"slotmim_data": 0, "builders": 1, "slotmim": 1, "evals": 2, "viewer": 3, "study": 3}  # level: may import lower
+STACK = {"slotmim_core": 0, "builders": 1, "slotmim": 1, "evals": 2, "viewer": 3, "study": 3}  # level: may import lower
 LOADERS = {"import_module", "__import__"}  # importlib.import_module(...), import_module(...), __import__(...)
 
 
@@ -412,9 +412,9 @@ def test_the_stack_checker_sees_every_kind_of_load(tmp_path):
     f-string), a sideways `TYPE_CHECKING` import and a sideways module-level one are each reported; the
     allowed downward imports, relative imports and this-package loads are not."""
     files = {
-        "slotmim_data/__init__.py": "import os\n",
-        "slotmim_data/core.py": "def late():\n    from evals.report import tables  # up\n    return tables\n",
-        "builders/__init__.py": "from slotmim_data import core\nfrom . import plan\n",
+        "slotmim_core/__init__.py": "import os\n",
+        "slotmim_core/core.py": "def late():\n    from evals.report import tables  # up\n    return tables\n",
+        "builders/__init__.py": "from slotmim_core import core\nfrom . import plan\n",
         "builders/plan.py": "import importlib\n\n\ndef reader(name):\n"
                             "    return importlib.import_module(f'{__name__}.{name}')\n",
         "builders/load.py": "import importlib\nREG = importlib.import_module('viewer.app')  # up\n",
@@ -423,14 +423,14 @@ def test_the_stack_checker_sees_every_kind_of_load(tmp_path):
         "slotmim/methods.py": "from importlib import import_module\n\n\ndef method(name):\n"
                               "    return import_module(f'evals.methods.{name}')  # up\n",
         "slotmim/loader.py": "import builders.plan  # sideways\n",
-        "evals/__init__.py": "import builders\nfrom slotmim import methods\nfrom slotmim_data.core import late\n",
-        "viewer/__init__.py": "import evals\nfrom builders import plan\n\n\ndef f():\n    import slotmim_data\n",
+        "evals/__init__.py": "import builders\nfrom slotmim import methods\nfrom slotmim_core.core import late\n",
+        "viewer/__init__.py": "import evals\nfrom builders import plan\n\n\ndef f():\n    import slotmim_core\n",
     }
     for rel, text in files.items():
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_text(text)
     assert stack_violations(tmp_path) == [
-        "slotmim_data/core.py:2: slotmim_data imports evals.report (function-level; up)",
+        "slotmim_core/core.py:2: slotmim_core imports evals.report (function-level; up)",
         "builders/load.py:2: builders imports viewer.app (importlib; up)",
         "slotmim/__init__.py:3: slotmim imports builders.plan (TYPE_CHECKING; sideways)",
         "slotmim/loader.py:1: slotmim imports builders.plan (module-level; sideways)",

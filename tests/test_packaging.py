@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 import tomllib
 
-from slotmim_data.extras import EXTRA_OF
+from slotmim_core.extras import EXTRA_OF
 from tests.helpers import REPO
 
 PROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
@@ -52,7 +52,7 @@ def test_core_is_the_builder_and_extras_match_the_code():
     for module, extra in EXTRA_OF.items():
         dist = {"gymnasium_robotics": "gymnasium-robotics"}.get(module, module)
         names = {re.split(r"[<>=\[ ]", s)[0].lower() for s in extras[extra]}
-        assert dist in names, f"slotmim_data.extras says {module} comes with [{extra}], pyproject.toml does not"
+        assert dist in names, f"slotmim_core.extras says {module} comes with [{extra}], pyproject.toml does not"
     assert set(extras["all"][0].split("[")[1].rstrip("]").split(",")) == set(extras) - {"all", "dev"}
 
 

@@ -15,7 +15,7 @@ package sits at the top of the stack, above `builders` and `evals`; nothing belo
 
 from __future__ import annotations
 
-from slotmim_data.extras import MissingExtra, require
+from slotmim_core.extras import MissingExtra, require
 
 EXTRA_MODULES = ("starlette", "uvicorn", "jinja2")
 

@@ -28,7 +28,7 @@ import duckdb
 from PIL import Image
 
 from builders.query import UNION_VIEW, Catalogs, QueryError, built_catalogs, check_read_only, open_catalogs, quote_ident
-from slotmim_data.catalogs import BUILD_FILE, CATALOG_FILE, BadCatalog, BuildInfo, shard_path
+from slotmim_core.catalogs import BUILD_FILE, CATALOG_FILE, BadCatalog, BuildInfo, shard_path
 
 log = logging.getLogger(__name__)
 

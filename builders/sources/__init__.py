@@ -1,4 +1,4 @@
-"""The source readers, one :data:`SOURCES` registry (``slotmim_data.registry.Registry``) of them: every module in
+"""The source readers, one :data:`SOURCES` registry (``slotmim_core.registry.Registry``) of them: every module in
 this package defines a ``Source`` subclass and enters it with the ``@register`` class decorator (``base.py``);
 this package imports them all below, so adding a source is adding its file and its name to that import line.
 Heavy imports (PyAV, MuJoCo) belong inside the readers' methods."""

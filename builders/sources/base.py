@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from slotmim_data.registry import Registry
+from slotmim_core.registry import Registry
 
 from ..records import LayoutError, Payload, Record, Reject, read_file
 

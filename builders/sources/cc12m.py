@@ -21,7 +21,7 @@ import logging
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from slotmim_data.atomic import atomic_path
+from slotmim_core.atomic import atomic_path
 
 from .base import LayoutError, Payload, Record, Reject, Source, register
 

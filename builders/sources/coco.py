@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from slotmim_data.errors import path_kind
+from slotmim_core.errors import path_kind
 
 from ..listing import image_names
 from ._cocoformat import read_images_and_counts

@@ -1,6 +1,6 @@
 """Franka Kitchen demonstrations, rendered: the `kitchen` source (no raw data).
 
-A thin source over :mod:`slotmim_data.robots.kitchen` (environment, tasks, cameras, demonstrators). Like the
+A thin source over :mod:`slotmim_core.robots.kitchen` (environment, tasks, cameras, demonstrators). Like the
 `metaworld` source: `records()` runs each task's demonstrator physics-only to find the first `demos_per_task`
 successful episodes (success: Hu's test, mj_envs' `solved`, on more than 5 of the 50 steps); `load()` replays
 them from their seeds with rendering on. The demonstrator is the scripted IK expert or, where no script reaches
@@ -9,7 +9,7 @@ script again (a frame whose action differs from the recorded one is rejected), a
 recorded actions (planning is not repeated), and an episode whose replayed success flags differ from the
 recorded ones is rejected from there on.
 
-Episode seeds are `slotmim_data.robots.episode_seed(seed, "demo", task, attempt)` (the suites' one rule);
+Episode seeds are `slotmim_core.robots.episode_seed(seed, "demo", task, attempt)` (the suites' one rule);
 evaluation episodes use the stream "eval", so no evaluation episode is a demonstration.
 
 Recipe options (see `builders/recipes/kitchen-demos.toml`)::
@@ -37,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from slotmim_data.robots import episode_seed, get_suite
-from slotmim_data.robots.rendering import RenderSettings
+from slotmim_core.robots import episode_seed, get_suite
+from slotmim_core.robots.rendering import RenderSettings
 
 from .base import LayoutError, Record, Reject, Source, register
 

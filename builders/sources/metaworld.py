@@ -1,6 +1,6 @@
 """Meta-World 3.x scripted-expert demonstrations, rendered: the `metaworld` source (no raw data).
 
-A thin reader over the simulator package :mod:`slotmim_data.robots.metaworld` (environment, renderer, experts,
+A thin reader over the simulator package :mod:`slotmim_core.robots.metaworld` (environment, renderer, experts,
 masks), which the behaviour-cloning evaluation (`evals.manipulation`) uses too, with the settings recorded in
 the demo catalog, so demos and rollouts cannot drift apart (camera, size, shadows, reflections, anti-aliasing,
 the 180-degree fix of the corner cameras, action clipping, action repeat).
@@ -45,8 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from slotmim_data.robots import TaskSpec, episode_seed, get_suite, policy_step, run_policy_episode
-from slotmim_data.robots.rendering import RenderSettings
+from slotmim_core.robots import TaskSpec, episode_seed, get_suite, policy_step, run_policy_episode
+from slotmim_core.robots.rendering import RenderSettings
 
 from .base import LayoutError, Record, Reject, Source, register
 
@@ -55,7 +55,7 @@ MAX_HORIZON = 500  # Meta-World truncates episodes at 500 environment steps
 
 @dataclass(frozen=True)
 class DemoConfig:
-    tasks: tuple  # of slotmim_data.robots.TaskSpec
+    tasks: tuple  # of slotmim_core.robots.TaskSpec
     demos_per_task: int = 25
     max_attempts: int = 200
     seed: int = 0

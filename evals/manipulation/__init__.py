@@ -5,7 +5,7 @@ Sec. 4 / appendix, "remaining details follow hu2023pre").
                    -> hu2023pre's MLP (LayerNorm, 512-256-128, ReLU, tanh) -> action
                    (no proprioception, no augmentation; one decision every action_repeat env steps)
 
-The suites (Meta-World, Franka Kitchen) live in :mod:`slotmim_data.robots`; this package is suite-agnostic.
+The suites (Meta-World, Franka Kitchen) live in :mod:`slotmim_core.robots`; this package is suite-agnostic.
 Modules, one stage each:
 
 * :mod:`.demos`     the demonstrations of a demo catalog, per task (``read_demos``), the suites to evaluate

@@ -34,8 +34,8 @@ from evals.cli_common import (
 )
 from evals.errors import EvalInputError
 from evals.results import make_record, write_result
-from slotmim_data.cli import App
-from slotmim_data.robots import as_spec, get_suite
+from slotmim_core.cli import App
+from slotmim_core.robots import as_spec, get_suite
 
 log = logging.getLogger(__name__)
 

@@ -1,9 +1,9 @@
 """Demonstrations of a ``metaworld-demos`` catalog, grouped by task, and the frame codec shared with rollouts.
 
-A demo frame is a JPEG inside a shard: rendered by ``slotmim_data.robots.metaworld.MetaWorldEnv`` and encoded by
+A demo frame is a JPEG inside a shard: rendered by ``slotmim_core.robots.metaworld.MetaWorldEnv`` and encoded by
 the builder's image stage with the build's ``max_side`` and ``quality`` (``build.json``). A rollout frame must
 look the same to the encoder, so :class:`FrameCodec` sends it through that very image stage (the core's codec,
-``slotmim_data.images.process``) and both then share :meth:`FrameCodec.decode` (decode, resize to the encoder's
+``slotmim_core.images.process``) and both then share :meth:`FrameCodec.decode` (decode, resize to the encoder's
 input size; :mod:`evals.manipulation.frames`). Camera, horizon and render settings come from the catalog rows,
 never from defaults.
 """
@@ -25,10 +25,10 @@ from builders.recipes import Component, Recipe, get_recipe
 from evals.catalogs import CatalogImages, CatalogRows
 from evals.errors import EvalInputError
 from evals.manipulation.frames import FrameCodec
-from slotmim_data import robots
-from slotmim_data.catalogs import Catalog, catalogs_root, is_finished
-from slotmim_data.robots import TaskSpec
-from slotmim_data.robots.rendering import RenderSettings
+from slotmim_core import robots
+from slotmim_core.catalogs import Catalog, catalogs_root, is_finished
+from slotmim_core.robots import TaskSpec
+from slotmim_core.robots.rendering import RenderSettings
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from evals.manipulation.rollout import SuccessRule, evaluation_seeds, reported_rules, success_rates
-from slotmim_data.robots import TaskSpec, get_suite, run_policy_episode
+from slotmim_core.robots import TaskSpec, get_suite, run_policy_episode
 
 
 def expert_flags(spec: TaskSpec, seeds: list[int], variants: dict | None = None) -> np.ndarray:

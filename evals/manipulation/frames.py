@@ -1,5 +1,5 @@
 """The frame codec demo frames and rollout frames share: the builder's image stage (the core's image codec,
-``slotmim_data.images``), then decode and resize.
+``slotmim_core.images``), then decode and resize.
 
 Kept free of torch so rollout worker processes import it cheaply.
 """
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
-from slotmim_data import images
+from slotmim_core import images
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from evals.errors import EvalInputError
 from evals.manipulation.train import ManipulationConfig
-from slotmim_data.tomlcfg import check_dataclass, load_chain, load_toml
+from slotmim_core.tomlcfg import check_dataclass, load_chain, load_toml
 
 PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
 PREFIX = "manipulation-"

@@ -2,7 +2,7 @@
 
 Simulated scenes come with exact object masks: MuJoCo's segmentation rendering gives the geom behind every
 pixel. For each task, the manipulated object and (where the goal is a visible body) the target are the geoms
-of fixed body subtrees (``slotmim_data.robots.metaworld.ROLE_BODIES``: e.g. hammer + nail, cube + goal bin). A
+of fixed body subtrees (``slotmim_core.robots.metaworld.ROLE_BODIES``: e.g. hammer + nail, cube + goal bin). A
 demo frame's masks are rendered by replaying its episode from the seed stored in the catalog, with the
 expert's actions checked against the recorded ones at every scored step, through the same camera, size and
 upright fix as the frame itself.
@@ -36,8 +36,8 @@ from evals.objectness import (
     mass_threshold,
     resolve_map_kind,
 )
-from slotmim_data.robots import get_suite, policy_step
-from slotmim_data.robots.rendering import ROLE_LABELS
+from slotmim_core.robots import get_suite, policy_step
+from slotmim_core.robots.rendering import ROLE_LABELS
 
 KIND = "robot-objectness"
 ROLE_NAMES = {label: role for role, label in ROLE_LABELS.items()}

@@ -1,7 +1,7 @@
 """Evaluation episodes in parallel worker processes, and the success rules.
 
 A :class:`RolloutPool` owns ``workers`` processes (spawned, so no GL or torch state is forked), each holding
-``envs_per_worker`` environments of one task of a robot suite (:mod:`slotmim_data.robots`). Episodes run in
+``envs_per_worker`` environments of one task of a robot suite (:mod:`slotmim_core.robots`). Episodes run in
 lockstep waves on the policy's clock: every policy step, each worker applies its environments' actions for
 the task's ``action_repeat`` environment steps (the last decision of an episode gets what is left of the
 horizon), renders their frames (with the demo catalog's camera and render settings) and passes them through
@@ -43,8 +43,8 @@ import numpy as np
 
 from evals.errors import EvalInputError
 from evals.manipulation.frames import FrameCodec
-from slotmim_data.robots import TaskSpec, episode_seed, get_suite, policy_step, run_policy_episode, variant_flags
-from slotmim_data.robots.rendering import RenderSettings, ensure_offscreen_gl
+from slotmim_core.robots import TaskSpec, episode_seed, get_suite, policy_step, run_policy_episode, variant_flags
+from slotmim_core.robots.rendering import RenderSettings, ensure_offscreen_gl
 
 ActFn = Callable[[np.ndarray], np.ndarray]  # frames B x S x S x 3 uint8 (or states B x D) -> actions B x A
 

@@ -46,7 +46,7 @@ from evals.manipulation.train import (
     result_records,
 )
 from evals.results import write_result
-from slotmim_data.robots import get_suite, policy_step
+from slotmim_core.robots import get_suite, policy_step
 
 log = logging.getLogger(__name__)
 ENCODER = "state"  # the encoder spec of the oracle's results (its own row in the report)

@@ -42,7 +42,7 @@ from evals.manipulation.rollout import (
     success_rates,
 )
 from evals.results import make_record, write_result
-from slotmim_data.robots import SUITES
+from slotmim_core.robots import SUITES
 
 KIND = "manipulation"
 log = logging.getLogger(__name__)

@@ -13,7 +13,7 @@ import torch.nn as nn
 from slotmim.config import Config
 from slotmim.errors import SlotMIMError
 from slotmim.layers import ema_update
-from slotmim_data.registry import Registry
+from slotmim_core.registry import Registry
 
 
 class Method(nn.Module):

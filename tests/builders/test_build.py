@@ -86,7 +86,7 @@ def test_a_cut_plan_json_and_dead_temps_are_not_trusted(sample_root, tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     (out / "demo" / ".build" / "plan.json").write_bytes(b"")  # what a crash on a full disk left
-    from slotmim_data.atomic import pid_alive
+    from slotmim_core.atomic import pid_alive
 
     dead = next(pid for pid in range(4_000_000, 4_001_000) if not pid_alive(pid))
     stray = out / "demo" / "shards" / f".000007.tar.tmp-{dead}"
@@ -192,7 +192,7 @@ def test_disk_full_without_a_file_name_names_the_build_folder_and_its_mount(samp
     """Issue 26 item 12: an ENOSPC that carries no file name named the cwd's mount ("the output folder")."""
     from builders import shards
     from builders.build import BuildError, BuildOptions, build
-    from slotmim_data.atomic import mount_point
+    from slotmim_core.atomic import mount_point
 
     def full(self, *args, **kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))

@@ -199,7 +199,7 @@ def test_scan_start_walks_standalone_markers_and_refuses_bad_lengths():
 
 
 def test_strict_check_falls_back_to_pillow_without_simplejpeg(monkeypatch):
-    from slotmim_data import images  # the codec's module (builders.images re-exports it)
+    from slotmim_core import images  # the codec's module (builders.images re-exports it)
 
     buf = io.BytesIO()
     Image.new("RGB", (16, 16), (1, 2, 3)).save(buf, "JPEG")

@@ -9,7 +9,7 @@ from builders.records import BuildError, Record
 from builders.runner import Progress
 from builders.sources import get_source, source_names
 from builders.sources.base import Source
-from slotmim_data.registry import Registry
+from slotmim_core.registry import Registry
 
 
 def square_and_report(x: int, progress) -> int:

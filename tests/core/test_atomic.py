@@ -1,4 +1,4 @@
-"""slotmim_data.atomic: process liveness for lock files."""
+"""slotmim_core.atomic: process liveness for lock files."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from slotmim_data import atomic
-from slotmim_data.atomic import pid_alive
+from slotmim_core import atomic
+from slotmim_core.atomic import pid_alive
 
 
 def test_pid_alive_non_positive_pids():

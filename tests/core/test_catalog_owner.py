@@ -1,4 +1,4 @@
-"""The core's catalog (slotmim_data.catalogs): the build record written by the builder and read back through
+"""The core's catalog (slotmim_core.catalogs): the build record written by the builder and read back through
 BuildInfo, the one definition of a finished build, the one shard containment rule as training, the evaluations,
 `builders verify` and the viewer apply it, and row access at the tar offset against what webdataset reads."""
 
@@ -18,7 +18,7 @@ from builders.verify import verify
 from evals.catalogs import CatalogImages, read_catalog
 from evals.manipulation.demos import read_demos
 from slotmim.loader import open_catalog
-from slotmim_data.catalogs import (
+from slotmim_core.catalogs import (
     BUILD_FORMAT,
     BadCatalog,
     BuildInfo,
@@ -29,7 +29,7 @@ from slotmim_data.catalogs import (
     is_finished,
     shard_path,
 )
-from slotmim_data.errors import UserError
+from slotmim_core.errors import UserError
 from tests.helpers import run_cli
 from viewer.store import BadRow, Store
 

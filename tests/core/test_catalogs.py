@@ -1,11 +1,11 @@
-"""slotmim_data.catalogs: the catalogs root and names that would leave it."""
+"""slotmim_core.catalogs: the catalogs root and names that would leave it."""
 
 from __future__ import annotations
 
 import pytest
 
-from slotmim_data import catalogs
-from slotmim_data.catalogs import BadName, catalogs_root, inside
+from slotmim_core import catalogs
+from slotmim_core.catalogs import BadName, catalogs_root, inside
 
 
 def test_catalogs_root_and_names_that_leave_the_root(tmp_path, monkeypatch):

@@ -1,11 +1,11 @@
-"""`slotmim_data.cli.App.run`: the shared CLI set-up as a `main(argv) -> int` (slotmim-train's entry point): the
+"""`slotmim_core.cli.App.run`: the shared CLI set-up as a `main(argv) -> int` (slotmim-train's entry point): the
 exit status comes back, bad input is one `PROG: error: ...` line and status 2, an interrupt status 130."""
 
 import pytest
 import typer
 
-from slotmim_data.cli import App
-from slotmim_data.errors import UserError
+from slotmim_core.cli import App
+from slotmim_core.errors import UserError
 
 
 def _app() -> App:
@@ -19,7 +19,7 @@ def _app() -> App:
             raise UserError("input x is bad;\nfix it")
         if fail == "worker":
             raise UserError("Caught UserError in DataLoader worker process 0.\nOriginal Traceback (most recent call "
-                            "last):\n  File \"x.py\", line 1, in f\nslotmim_data.errors.UserError: shard 0.tar: bad")
+                            "last):\n  File \"x.py\", line 1, in f\nslotmim_core.errors.UserError: shard 0.tar: bad")
         if fail == "interrupt":
             raise KeyboardInterrupt
         if fail == "bug":

@@ -1,11 +1,11 @@
-"""slotmim_data.extras: a missing optional extra is one line."""
+"""slotmim_core.extras: a missing optional extra is one line."""
 
 from __future__ import annotations
 
 import pytest
 
-from slotmim_data.errors import UserError
-from slotmim_data.extras import MissingExtra, require
+from slotmim_core.errors import UserError
+from slotmim_core.extras import MissingExtra, require
 
 
 def test_missing_extra_is_one_line():

@@ -6,9 +6,9 @@ import dataclasses
 
 import pytest
 
-from slotmim_data.errors import UserError
-from slotmim_data.registry import Registry
-from slotmim_data.tomlcfg import ConfigError, Range, check_ranges, field_range, ranged
+from slotmim_core.errors import UserError
+from slotmim_core.registry import Registry
+from slotmim_core.tomlcfg import ConfigError, Range, check_ranges, field_range, ranged
 
 
 class KindError(UserError):

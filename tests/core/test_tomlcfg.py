@@ -1,4 +1,4 @@
-"""slotmim_data.tomlcfg: the strict TOML loader (tables that name file, table and key; base chains) and its spec
+"""slotmim_core.tomlcfg: the strict TOML loader (tables that name file, table and key; base chains) and its spec
 language."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ from typing import Any, Literal
 
 import pytest
 
-from slotmim_data import tomlcfg
-from slotmim_data.tomlcfg import ConfigError, check_dataclass, check_table, check_value, dataclass_spec, load_chain
+from slotmim_core import tomlcfg
+from slotmim_core.tomlcfg import ConfigError, check_dataclass, check_table, check_value, dataclass_spec, load_chain
 
 
 def test_strict_tables_name_file_table_and_key(tmp_path):

@@ -13,7 +13,7 @@ from PIL import Image
 
 from evals.catalogs import CatalogImages, CatalogRows, read_catalog, resize_center_crop
 from evals.errors import EvalInputError
-from slotmim_data.catalogs import BadCatalog, BuildInfo
+from slotmim_core.catalogs import BadCatalog, BuildInfo
 from tests.helpers import one_line_error as _message
 
 

@@ -23,7 +23,7 @@ from evals.encoders import load_encoder
 from evals.report import build_report
 from evals.results import make_record, write_result
 from slotmim.teacher import load_teacher
-from slotmim_data.errors import UserError
+from slotmim_core.errors import UserError
 from tests.helpers.reference_formats import cvmi_slotmim, dino_like, mae_like, vit
 from tests.helpers.voc_trees import random_scenes, write_voc_tree
 from viewer import results as results_page

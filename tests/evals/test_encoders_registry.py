@@ -1,4 +1,4 @@
-"""The encoder kinds live in the core's one registry mechanism (`slotmim_data.registry.Registry`): a kind added with
+"""The encoder kinds live in the core's one registry mechanism (`slotmim_core.registry.Registry`): a kind added with
 `register_encoder_kind` resolves through `load_encoder`, in registration order, with the same one-line errors."""
 
 import pytest
@@ -7,7 +7,7 @@ import torch.nn as nn
 import evals.encoders as encoders
 from evals.encoder import Encoder
 from evals.errors import EvalInputError
-from slotmim_data.registry import Registry
+from slotmim_core.registry import Registry
 
 
 @pytest.fixture

@@ -17,7 +17,7 @@ from evals.cli import app
 from evals.encoders import load_encoder
 from evals.errors import EvalInputError
 from evals.knn import evaluate_knn, weighted_knn
-from slotmim_data.catalogs import CatalogNotFound
+from slotmim_core.catalogs import CatalogNotFound
 from tests.helpers import one_line_error as _message
 from tests.helpers.voc_trees import separable_images, write_toy_catalog
 

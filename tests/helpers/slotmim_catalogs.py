@@ -34,7 +34,7 @@ def write_catalog(root: Path, num_images: int = 40, per_shard: int = 10, corrupt
     catalog schema (so offsets, sizes and column types are the real contract)."""
     from builders import schemas
     from builders.shards import ShardWriter
-    from slotmim_data.catalogs import BuildInfo
+    from slotmim_core.catalogs import BuildInfo
 
     rng = np.random.default_rng(seed)
     shard_dir = root / "shards"

@@ -111,7 +111,7 @@ def write_toy_catalog(out_dir: Path, images: list[np.ndarray], labels: list[str 
     written with the builders' own shard writer and catalog schema."""
     from builders import schemas
     from builders.shards import ShardWriter
-    from slotmim_data.catalogs import BuildInfo
+    from slotmim_core.catalogs import BuildInfo
 
     recipe_dir = Path(out_dir) / name
     shard_dir = recipe_dir / "shards"

@@ -29,7 +29,7 @@ from slotmim.export import create_timm_backbone, export_teacher, heads_path
 from slotmim.methods import build_method
 from slotmim.safeload import UnsafePickleError, load_weights_only
 from slotmim.teacher import NoPrototypesError, load_teacher
-from slotmim_data.errors import UserError
+from slotmim_core.errors import UserError
 
 SIZE = 32
 

@@ -11,7 +11,7 @@ import pytest
 from slotmim import cli
 from slotmim.config import Config, load_preset
 from slotmim.errors import SlotMIMError
-from slotmim_data.errors import UserError
+from slotmim_core.errors import UserError
 
 
 # ------------------------------------------------------------------------------------------- slotmim.config

@@ -11,8 +11,8 @@ import torch
 from slotmim.config import load_preset
 from slotmim.errors import SlotMIMError
 from slotmim.loader import StreamPlan, _arch_patch_size, make_loader, open_catalog, steps_per_epoch
-from slotmim_data.catalogs import BadCatalog, BuildInfo, shard_path
-from slotmim_data.errors import UserError
+from slotmim_core.catalogs import BadCatalog, BuildInfo, shard_path
+from slotmim_core.errors import UserError
 from tests.helpers.slotmim_catalogs import write_catalog
 
 torch.set_num_threads(1)

@@ -14,7 +14,7 @@ from slotmim.errors import SlotMIMError
 from slotmim.method_config import METHOD_CHECKS
 from slotmim.methods import build_method, method_class, method_names
 from slotmim.methods.base import METHODS, Method
-from slotmim_data.registry import Registry
+from slotmim_core.registry import Registry
 
 
 def test_every_registered_method_has_its_settings_check_and_nothing_else():

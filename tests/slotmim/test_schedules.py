@@ -9,7 +9,7 @@ from slotmim.errors import SlotMIMError
 from slotmim.layers import ema_update
 from slotmim.schedules import Schedules
 from slotmim.train import clip_gradients, param_groups
-from slotmim_data.errors import UserError
+from slotmim_core.errors import UserError
 
 torch.set_num_threads(1)
 

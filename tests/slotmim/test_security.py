@@ -436,7 +436,7 @@ def test_an_export_is_replaced_as_a_pair_and_its_heads_are_checked(tiny_catalog,
     from safetensors.torch import save_file
 
     from evals.encoders import load_encoder
-    from slotmim_data.errors import UserError
+    from slotmim_core.errors import UserError
 
     def refused(*fragments):  # the real loader on the real files, in this process (one CLI run below)
         with pytest.raises(UserError) as info:
@@ -495,7 +495,7 @@ def test_files_that_are_not_files_are_named_as_what_they_are(tiny_catalog, tmp_p
     from slotmim.checkpoint import read_checkpoint
     from slotmim.cli import main
     from slotmim.export import create_timm_backbone
-    from slotmim_data.errors import UserError
+    from slotmim_core.errors import UserError
 
     os.mkfifo(tmp_path / "fifo.pt")
     (tmp_path / "zero.pt").symlink_to("/dev/zero")

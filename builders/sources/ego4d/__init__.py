@@ -27,8 +27,8 @@ from collections.abc import Iterable, Iterator
 from fractions import Fraction
 from pathlib import Path
 
-from slotmim_data.errors import path_kind
-from slotmim_data.extras import require
+from slotmim_core.errors import path_kind
+from slotmim_core.extras import require
 
 from ...records import LayoutError, Payload, Record, Reject
 from ..base import Source, register

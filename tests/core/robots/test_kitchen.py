@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slotmim_data.robots import RobotError
-from slotmim_data.robots.kitchen import (
+from slotmim_core.robots import RobotError
+from slotmim_core.robots.kitchen import (
     REST_QPOS,
     TASKS,
     KitchenEnv,
@@ -19,7 +19,7 @@ from slotmim_data.robots.kitchen import (
     demonstrate,
     run_expert,
 )
-from slotmim_data.robots.kitchen.env import _euler_xyz_to_quat, kettle_coordinates, rest_qpos
+from slotmim_core.robots.kitchen.env import _euler_xyz_to_quat, kettle_coordinates, rest_qpos
 
 SIZE = 96
 
@@ -180,7 +180,7 @@ def test_planner_is_deterministic_and_its_actions_replay_exactly():
 
 
 def test_planned_episodes_are_cached_by_code(tmp_path, monkeypatch):
-    from slotmim_data.robots.kitchen import demonstrators as planner_module
+    from slotmim_core.robots.kitchen import demonstrators as planner_module
 
     with KitchenEnv("ldoor_open") as env:
         first = demonstrate(env, 7, horizon=3, cache=tmp_path)  # the reach only: no planning, quick

@@ -1,4 +1,4 @@
-"""Each Franka Kitchen task's demonstrator (``slotmim_data.robots.kitchen.DEMONSTRATORS``) on one seeded episode.
+"""Each Franka Kitchen task's demonstrator (``slotmim_core.robots.kitchen.DEMONSTRATORS``) on one seeded episode.
 
 The rates over 25 episodes per task are measured by ``benchmarks/bench_kitchen_experts.py`` (docs/kitchen.md); here
 one episode per scripted task, the demo catalog's first attempt, must succeed under Hu's test (mj_envs' ``solved``
@@ -9,7 +9,7 @@ on more than 5 of the 50 steps), and the recorded flags must agree with the reco
 import numpy as np
 import pytest
 
-from slotmim_data.robots.kitchen import (
+from slotmim_core.robots.kitchen import (
     DEMONSTRATORS,
     HU_TOLERANCE,
     TASKS,

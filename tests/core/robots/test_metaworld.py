@@ -15,11 +15,11 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from slotmim_data.robots import episode_seed
-from slotmim_data.robots.metaworld import MetaWorldEnv, RenderSettings, expert_policy, run_expert
-from slotmim_data.robots.metaworld import env as mw_env
-from slotmim_data.robots.metaworld.env import MetaWorldError
-from slotmim_data.robots.rendering import needs_flip
+from slotmim_core.robots import episode_seed
+from slotmim_core.robots.metaworld import MetaWorldEnv, RenderSettings, expert_policy, run_expert
+from slotmim_core.robots.metaworld import env as mw_env
+from slotmim_core.robots.metaworld.env import MetaWorldError
+from slotmim_core.robots.rendering import needs_flip
 from tests.helpers import one_line_error as _message
 from tests.helpers.metaworld_demos import (
     ACTION_REPEAT,
@@ -227,7 +227,7 @@ def test_physics_only_env_and_role_bodies(monkeypatch):
         assert "reach-v3" not in mw_env.ROLE_BODIES
         text = _message(MetaWorldError, env.role_geoms)
         assert text.startswith("no object/target bodies are defined for task reach-v3; known: ")
-        assert text.endswith(" (slotmim_data/robots/metaworld/env.py)")
+        assert text.endswith(" (slotmim_core/robots/metaworld/env.py)")
         monkeypatch.setitem(mw_env.ROLE_BODIES, "reach-v3", {"object": "no_such_body"})
         assert _message(MetaWorldError, env.role_geoms) == \
             "task reach-v3 has no body 'no_such_body' (role object)"

@@ -1,4 +1,4 @@
-"""The suite interface of slotmim_data.robots: registry, task specs, the policy clock (action repeat)."""
+"""The suite interface of slotmim_core.robots: registry, task specs, the policy clock (action repeat)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from slotmim_data.robots import (
+from slotmim_core.robots import (
     RobotError,
     TaskSpec,
     available_suites,

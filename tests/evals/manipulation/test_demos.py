@@ -13,7 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-import slotmim_data.robots as robots
+import slotmim_core.robots as robots
 from evals.manipulation.demos import (
     ensure_demo_catalog,
     load_suite_demos,
@@ -22,7 +22,7 @@ from evals.manipulation.demos import (
     selected_suites,
     tasks_by_suite,
 )
-from slotmim_data.errors import UserError
+from slotmim_core.errors import UserError
 from tests.helpers import REPO
 from tests.helpers.metaworld_demos import DEMOS, STEPS, TASK, tiny_demo_catalog
 

@@ -24,10 +24,10 @@ def test_frame_codec(monkeypatch):
     same = codec.decode(data, 32)  # stored at its own size: no resize
     assert same.shape == (32, 32, 3) and abs(int(same[0, 0, 0]) - 0) < 8 and abs(int(same[0, 31, 0]) - 200) < 8
     assert codec.decode(data, 16).shape == (16, 16, 3)
-    import slotmim_data.images
-    from slotmim_data.images import Reject
+    import slotmim_core.images
+    from slotmim_core.images import Reject
 
-    monkeypatch.setattr(slotmim_data.images, "process", lambda *a, **k: Reject("corrupt image", "bad"))
+    monkeypatch.setattr(slotmim_core.images, "process", lambda *a, **k: Reject("corrupt image", "bad"))
     with pytest.raises(RuntimeError) as info:
         codec.encode(frame)
     assert str(info.value).startswith("the image stage rejected a rendered frame: Reject(")

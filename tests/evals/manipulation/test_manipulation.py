@@ -111,7 +111,7 @@ def test_success_rules():
     flags[2, 19] = True  # only at the last step
     assert success_rates(flags) == {"any": 75.0, "final": 50.0, "more_than_10": 25.0}
     assert SuccessRule.parse("more-than-2")(flags[1])
-    from slotmim_data.robots import TaskSpec
+    from slotmim_core.robots import TaskSpec
 
     assert SuccessRule.parse("hu", TaskSpec("kitchen", "k", "c", 50, 1, 5)).name == "more_than_5"
     with pytest.raises(ValueError, match="unknown success rule"):
@@ -120,7 +120,7 @@ def test_success_rules():
 
 def test_presets_load_and_reject_unknown_keys(tmp_path):
     from evals.manipulation.presets import list_presets, load_preset
-    from slotmim_data.tomlcfg import ConfigError
+    from slotmim_core.tomlcfg import ConfigError
 
     assert {"paper", "cpu-smoke"} <= set(list_presets())
     paper = load_preset("paper")
@@ -170,8 +170,8 @@ def test_expert_in_evaluation_loop_reaches_expert_success():
     expert run inside the workers."""
     from evals.manipulation.frames import FrameCodec
     from evals.manipulation.rollout import RolloutPool, evaluation_seeds, success_rates
-    from slotmim_data.robots import TaskSpec, run_policy_episode
-    from slotmim_data.robots.metaworld import MetaWorldEnv, RenderSettings, make_expert
+    from slotmim_core.robots import TaskSpec, run_policy_episode
+    from slotmim_core.robots.metaworld import MetaWorldEnv, RenderSettings, make_expert
 
     spec = TaskSpec("metaworld", TASK, "corner", HORIZON, action_repeat=2, success_steps=10)
     seeds = evaluation_seeds(TASK, 3)
@@ -283,7 +283,7 @@ def test_suite_option_and_experts_command(tmp_path):
     from typer.testing import CliRunner
 
     from evals.cli import app
-    from slotmim_data.robots import SUITES, available_suites
+    from slotmim_core.robots import SUITES, available_suites
 
     bad = CliRunner().invoke(app, ["manipulation", "--preset", "cpu-smoke", "--suite", "lab", "--out", str(tmp_path)])
     assert bad.exit_code == 2 and "'--suite': 'lab' is not one of 'metaworld', 'kitchen', 'all'" in bad.output
@@ -305,7 +305,7 @@ def test_run_task_scores_a_policy_that_succeeds():
     from types import SimpleNamespace
 
     from evals.manipulation.train import ManipulationConfig, run_task
-    from slotmim_data.robots import TaskSpec
+    from slotmim_core.robots import TaskSpec
 
     spec = TaskSpec("metaworld", TASK, "corner", 40, action_repeat=2, success_steps=10)  # 20 policy steps
 
@@ -354,8 +354,8 @@ def test_a_rollout_worker_killed_or_raising_is_a_one_line_error_without_a_hang(c
 
     from evals.manipulation.frames import FrameCodec
     from evals.manipulation.rollout import RolloutError, RolloutPool, evaluation_seeds
-    from slotmim_data.robots import TaskSpec
-    from slotmim_data.robots.metaworld import RenderSettings
+    from slotmim_core.robots import TaskSpec
+    from slotmim_core.robots.metaworld import RenderSettings
 
     spec = TaskSpec("metaworld", TASK, "corner", HORIZON, action_repeat=2, success_steps=10)
     seeds = evaluation_seeds(TASK, 2)

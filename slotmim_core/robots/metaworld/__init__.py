@@ -1,4 +1,4 @@
-"""Meta-World 3.x as a robot suite (:mod:`slotmim_data.robots`): the 8 tasks of hu2023pre.
+"""Meta-World 3.x as a robot suite (:mod:`slotmim_core.robots`): the 8 tasks of hu2023pre.
 
 * :mod:`.env`      ``MetaWorldEnv`` (goal-observable v3 environments, seeded episodes, our renderer, role masks);
 * :mod:`.experts`  the scripted experts of ``metaworld.policies`` and physics-only expert episodes.
@@ -11,7 +11,7 @@ tasks of the same names stand in (docs/manipulation.md, protocol table).
 
 from __future__ import annotations
 
-from slotmim_data.robots.metaworld.env import (
+from slotmim_core.robots.metaworld.env import (
     ROLE_BODIES,
     MetaWorldEnv,
     MetaWorldError,
@@ -19,9 +19,9 @@ from slotmim_data.robots.metaworld.env import (
     known_tasks,
     versions,
 )
-from slotmim_data.robots.metaworld.experts import ExpertEpisode, expert_policy, make_expert, run_expert
-from slotmim_data.robots.protocol import TaskSpec
-from slotmim_data.robots.rendering import RenderSettings
+from slotmim_core.robots.metaworld.experts import ExpertEpisode, expert_policy, make_expert, run_expert
+from slotmim_core.robots.protocol import TaskSpec
+from slotmim_core.robots.rendering import RenderSettings
 
 NAME = "metaworld"
 ACTION_DIM = 4

@@ -25,8 +25,8 @@ except ImportError:
     except ImportError:  # older click prints the help itself
         NoArgsIsHelpError = ()  # type: ignore[assignment,misc]  # matches no exception
 
-from slotmim_data.errors import UserError
-from slotmim_data.log import setup_logging
+from slotmim_core.errors import UserError
+from slotmim_core.log import setup_logging
 
 
 def one_line(message: str) -> str:

@@ -47,7 +47,7 @@ def setup_logging(verbose: bool = False) -> None:
         root.addHandler(handler)
         root.setLevel(logging.WARNING)
         _configured = True
-    for name in ("builders", "slotmim", "evals", "slotmim_data"):
+    for name in ("builders", "slotmim", "evals", "slotmim_core"):
         logging.getLogger(name).setLevel(level)
 
 

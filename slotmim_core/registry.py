@@ -20,8 +20,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from typing import Generic, TypeVar
 
-from slotmim_data.errors import UserError
-from slotmim_data.tomlcfg import suggestion
+from slotmim_core.errors import UserError
+from slotmim_core.tomlcfg import suggestion
 
 T = TypeVar("T")
 

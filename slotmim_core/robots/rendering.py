@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from slotmim_data.robots.protocol import RobotError
+from slotmim_core.robots.protocol import RobotError
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
-"""What every robot suite shares (see :mod:`slotmim_data.robots` for the suite interface): the task record
+"""What every robot suite shares (see :mod:`slotmim_core.robots` for the suite interface): the task record
 (:class:`TaskSpec`), the one-line setup error (:class:`RobotError`), the episode-seed rule and the policy clock
 (:func:`policy_step`, :func:`run_policy_episode`). The suites import it; the suite registry
-(:data:`slotmim_data.robots.SUITES`) imports the suites."""
+(:data:`slotmim_core.robots.SUITES`) imports the suites."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slotmim_data.errors import UserError
+from slotmim_core.errors import UserError
 
 
 class RobotError(UserError):

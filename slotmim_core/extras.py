@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
-from slotmim_data.errors import UserError
+from slotmim_core.errors import UserError
 
 # import name -> the extra that installs it
 EXTRA_OF = {

@@ -26,7 +26,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from slotmim_data.errors import UserError, path_kind
+from slotmim_core.errors import UserError, path_kind
 
 
 class ConfigError(UserError):

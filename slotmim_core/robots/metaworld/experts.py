@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slotmim_data.robots.metaworld.env import MetaWorldEnv, MetaWorldError, clip_action
-from slotmim_data.robots.rendering import ensure_offscreen_gl
+from slotmim_core.robots.metaworld.env import MetaWorldEnv, MetaWorldError, clip_action
+from slotmim_core.robots.rendering import ensure_offscreen_gl
 
 
 def expert_policy(task: str) -> Callable[[np.ndarray], np.ndarray]:

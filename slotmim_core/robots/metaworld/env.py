@@ -1,4 +1,4 @@
-"""One Meta-World 3.x task as an environment of the suite interface (:mod:`slotmim_data.robots`)."""
+"""One Meta-World 3.x task as an environment of the suite interface (:mod:`slotmim_core.robots`)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ from importlib.metadata import version
 
 import numpy as np
 
-from slotmim_data.extras import require
-from slotmim_data.robots.protocol import RobotError
-from slotmim_data.robots.rendering import Camera, RenderSettings, ensure_offscreen_gl, subtree_geoms
+from slotmim_core.extras import require
+from slotmim_core.robots.protocol import RobotError
+from slotmim_core.robots.rendering import Camera, RenderSettings, ensure_offscreen_gl, subtree_geoms
 
 # Bodies whose subtree is the manipulated object / the visible target of each task (from the task XMLs:
 # the body that carries the joint the task moves, and the body the goal is defined on). Tasks whose goal is
@@ -50,7 +50,7 @@ def clip_action(action: np.ndarray) -> np.ndarray:
 class MetaWorldEnv:
     """One Meta-World task with the goal observable (the experts need it), seeded episodes and our renderer.
 
-    Rendering bypasses gymnasium's viewer: a :class:`slotmim_data.robots.rendering.Camera` on the environment's
+    Rendering bypasses gymnasium's viewer: a :class:`slotmim_core.robots.rendering.Camera` on the environment's
     model, with the scene flags of ``RenderSettings``, turned upright from the camera's own geometry.
     ``camera=None``: physics only. Close it (or use it as a context manager): an EGL context left to the
     interpreter's exit raises noise.
@@ -128,7 +128,7 @@ class MetaWorldEnv:
         roles = ROLE_BODIES.get(self.task)
         if roles is None:
             raise MetaWorldError(f"no object/target bodies are defined for task {self.task}; known: "
-                                 f"{', '.join(sorted(ROLE_BODIES))} (slotmim_data/robots/metaworld/env.py)")
+                                 f"{', '.join(sorted(ROLE_BODIES))} (slotmim_core/robots/metaworld/env.py)")
         out = {}
         for role, body_name in roles.items():
             geoms = subtree_geoms(self.model, body_name)

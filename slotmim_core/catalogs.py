@@ -32,8 +32,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from slotmim_data.atomic import write_atomic
-from slotmim_data.errors import UserError
+from slotmim_core.atomic import write_atomic
+from slotmim_core.errors import UserError
 
 CATALOG_FILE = "catalog.parquet"
 BUILD_FILE = "build.json"

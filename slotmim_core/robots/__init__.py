@@ -1,13 +1,13 @@
 """Simulated robot suites: environments, scripted experts and the evaluation protocol of each task.
 
-Two suites are known by name, in the :data:`SUITES` registry (``slotmim_data.registry.Registry``); each lives
+Two suites are known by name, in the :data:`SUITES` registry (``slotmim_core.registry.Registry``); each lives
 in its own sub-package, registered as a lazy entry: imported on first use (``get_suite``), since a suite module
 costs ~0.2 s to import and every importer of this package would pay it. The suite modules import their
 simulators (MuJoCo, Meta-World, gymnasium-robotics: heavier still, and the ``robot`` extra may be missing) inside
 their functions:
 
-* ``metaworld`` -> :mod:`slotmim_data.robots.metaworld` (Meta-World 3.x, 8 tasks of hu2023pre)
-* ``kitchen``   -> :mod:`slotmim_data.robots.kitchen` (gymnasium-robotics ``FrankaKitchen-v1``, 5 tasks)
+* ``metaworld`` -> :mod:`slotmim_core.robots.metaworld` (Meta-World 3.x, 8 tasks of hu2023pre)
+* ``kitchen``   -> :mod:`slotmim_core.robots.kitchen` (gymnasium-robotics ``FrankaKitchen-v1``, 5 tasks)
 
 **The suite interface.** A suite module exposes
 
@@ -19,7 +19,7 @@ their functions:
     length of an action vector;
 ``make_env(task, camera=None, render=None) -> env``
     one environment of ``task``; ``camera=None`` means physics only (no renderer). ``render`` is a
-    :class:`slotmim_data.robots.rendering.RenderSettings`;
+    :class:`slotmim_core.robots.rendering.RenderSettings`;
 ``make_expert(env) -> act``
     the scripted expert of ``env``'s task: ``act(obs) -> action`` (float32, already inside the action space).
     It may read ``env``'s simulator state (an IK expert does); call it once per policy step.
@@ -58,7 +58,7 @@ A suite may also expose ``replay_from_actions(task) -> bool``: True where a demo
 actions instead of by its expert (Kitchen's planned tasks).
 
 What the suites share (:class:`TaskSpec`, :class:`RobotError`, :func:`episode_seed`, :func:`policy_step`,
-:func:`run_policy_episode`) lives in :mod:`slotmim_data.robots.protocol` and is re-exported here.
+:func:`run_policy_episode`) lives in :mod:`slotmim_core.robots.protocol` and is re-exported here.
 
 **Registering a suite**: add a sub-package exposing the attributes above (importing what it shares from
 ``protocol``, never from this package) and its lazy entry in :data:`SUITES` below.
@@ -68,7 +68,7 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from slotmim_data.registry import Registry
+from slotmim_core.registry import Registry
 
 from .protocol import (
     RobotError,
@@ -87,13 +87,13 @@ SUITES: Registry[ModuleType] = Registry("robot suite", error=RobotError)
 
 
 def _metaworld() -> ModuleType:
-    from slotmim_data.robots import metaworld  # start-up: each suite module costs ~0.2 s, loaded on first use
+    from slotmim_core.robots import metaworld  # start-up: each suite module costs ~0.2 s, loaded on first use
 
     return metaworld
 
 
 def _kitchen() -> ModuleType:
-    from slotmim_data.robots import kitchen  # start-up: as _metaworld
+    from slotmim_core.robots import kitchen  # start-up: as _metaworld
 
     return kitchen
 

@@ -38,7 +38,7 @@ Cameras: mj_envs' ``left_cap2`` (at (-1.4, -1.0, 1.8), aimed at the body ``knob 
 (1.3, -0.7, 3.4), aimed at the body ``microwave``) are not in gymnasium-robotics' model, whose ``left_cap`` /
 ``right_cap`` sit elsewhere (docs/kitchen.md shows both). They are added to the loaded model through MuJoCo's
 model editing (``mujoco.MjSpec``); the package's XML files are not touched. Frames are rendered with our own
-``mujoco.Renderer`` (``slotmim_data.robots.rendering.Camera``, with the suites' shared ``RenderSettings``).
+``mujoco.Renderer`` (``slotmim_core.robots.rendering.Camera``, with the suites' shared ``RenderSettings``).
 
 Start state (Hu's): mj_envs' rest keyframe (``franka_kitchen.xml`` key 1, which ``kitchen_multitask_v2.py``
 loads as ``init_qpos``; :data:`REST_QPOS`), the task joint at 0 (the task's ``obj_init``), zero velocities, and
@@ -59,8 +59,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slotmim_data.robots.protocol import RobotError, TaskProtocol, episode_seed  # noqa: F401 - episode_seed: the suites' one stream rule
-from slotmim_data.robots.rendering import Camera, RenderSettings, ensure_offscreen_gl, subtree_geoms
+from slotmim_core.robots.protocol import RobotError, TaskProtocol, episode_seed  # noqa: F401 - episode_seed: the suites' one stream rule
+from slotmim_core.robots.rendering import Camera, RenderSettings, ensure_offscreen_gl, subtree_geoms
 
 
 class KitchenError(RobotError):
