@@ -4,6 +4,7 @@ or size-0 last boxes where asked (the MP4 reader's rare layouts, made from real 
 from __future__ import annotations
 
 import struct
+from pathlib import Path
 
 CONTAINERS = {b"moov", b"trak", b"mdia", b"minf", b"stbl", b"edts", b"dinf", b"udta"}
 
@@ -32,3 +33,30 @@ def write_boxes(boxes: list, large: bool, zero_last: bool) -> bytes:
         else:
             out += struct.pack(">I4s", 8 + len(payload), kind) + payload
     return out
+
+
+# Hand-written boxes: the smallest MP4 layouts the box reader and the frame tables must handle.
+
+
+def box(kind: bytes, payload: bytes = b"") -> bytes:
+    return (8 + len(payload)).to_bytes(4, "big") + kind + payload
+
+
+def tkhd(track_id: int) -> bytes:
+    return box(b"tkhd", b"\0\0\0\0" + b"\0" * 8 + track_id.to_bytes(4, "big") + b"\0" * 64)
+
+
+def ctts(runs: list[tuple[int, int]], claimed: int | None = None) -> bytes:
+    body = b"\0\0\0\0" + (claimed if claimed is not None else len(runs)).to_bytes(4, "big")
+    body += b"".join(c.to_bytes(4, "big") + o.to_bytes(4, "big", signed=True) for c, o in runs)
+    return box(b"ctts", body)
+
+
+def mp4(path: Path, *tracks: bytes, before: bytes = b"") -> Path:
+    path.write_bytes(box(b"ftyp", b"isom\0\0\0\0") + before + box(b"moov", b"".join(tracks)))
+    return path
+
+
+def trak(track_id: int, stbl_children: bytes | None) -> bytes:
+    mdia = box(b"mdia", b"" if stbl_children is None else box(b"minf", box(b"stbl", stbl_children)))
+    return box(b"trak", tkhd(track_id) + mdia)

@@ -23,6 +23,7 @@ from slotmim.methods.loss_ibot import IBOTPatchLoss, masked_patch_loss
 from slotmim.methods.loss_mae import mae_loss, patchify
 from slotmim.methods.mae import random_masking
 from slotmim.multicrop import IBOTMasking, MultiCropTransform
+from tests.helpers.method_configs import method_cfg as _method_cfg
 
 torch.set_num_threads(1)
 
@@ -385,18 +386,6 @@ def test_dino_pos_embed_is_the_table_on_its_own_grid_and_refuses_nothing_else():
     x = torch.randn(2, 4, 4, vit.embed_dim)
     assert torch.equal(add_pos_embed(vit, x, "timm"), vit._pos_embed(x))
     assert not torch.allclose(add_pos_embed(vit, x, "dino"), vit._pos_embed(x))
-
-
-def _method_cfg(method: str, **sections):
-    cfg = load_preset(f"{method}-cpu-smoke")
-    cfg.model.img_size, cfg.model.depth = 32, 1
-    if method != "mae":
-        cfg.multicrop.local_crops, cfg.multicrop.local_size = 2, 16
-        cfg.head.out_dim, cfg.head.hidden_dim, cfg.head.bottleneck_dim = 32, 32, 16
-    else:
-        cfg.mae.decoder_dim, cfg.mae.decoder_depth, cfg.mae.decoder_heads = 32, 1, 2
-    cfg.update(sections, "cfg")
-    return cfg
 
 
 def test_unknown_method_class():

@@ -11,16 +11,7 @@ import numpy as np
 import pytest
 
 from builders.records import Reject
-
-
-def _table(pts, decode_pos=None, dts=None, keys=(0,), origin="container index", end=None):
-    from builders.sources.ego4d.frames import FrameTable
-
-    pts = np.array(pts, np.int64)
-    decode_pos = np.arange(len(pts)) if decode_pos is None else np.array(decode_pos, np.int64)
-    dts = pts.copy() if dts is None else np.array(dts, np.int64)
-    keys = np.array(keys, np.int64)
-    return FrameTable(Fraction(1, 30), pts, decode_pos, dts, end, keys, pts[keys], origin)
+from tests.helpers.frame_tables import frame_table as _table
 
 
 def test_video_stream_skips_cover_art():

@@ -3,44 +3,15 @@
 from __future__ import annotations
 
 from fractions import Fraction
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
-
-def _box(kind: bytes, payload: bytes = b"") -> bytes:
-    return (8 + len(payload)).to_bytes(4, "big") + kind + payload
-
-
-def _tkhd(track_id: int) -> bytes:
-    return _box(b"tkhd", b"\0\0\0\0" + b"\0" * 8 + track_id.to_bytes(4, "big") + b"\0" * 64)
-
-
-def _ctts(runs: list[tuple[int, int]], claimed: int | None = None) -> bytes:
-    body = b"\0\0\0\0" + (claimed if claimed is not None else len(runs)).to_bytes(4, "big")
-    body += b"".join(c.to_bytes(4, "big") + o.to_bytes(4, "big", signed=True) for c, o in runs)
-    return _box(b"ctts", body)
-
-
-def _mp4(path: Path, *tracks: bytes, before: bytes = b"") -> Path:
-    path.write_bytes(_box(b"ftyp", b"isom\0\0\0\0") + before + _box(b"moov", b"".join(tracks)))
-    return path
-
-
-def _trak(track_id: int, stbl_children: bytes | None) -> bytes:
-    mdia = _box(b"mdia", b"" if stbl_children is None else _box(b"minf", _box(b"stbl", stbl_children)))
-    return _box(b"trak", _tkhd(track_id) + mdia)
-
-
-def _table(pts, decode_pos=None, dts=None, keys=(0,), origin="container index", end=None):
-    from builders.sources.ego4d.frames import FrameTable
-
-    pts = np.array(pts, np.int64)
-    decode_pos = np.arange(len(pts)) if decode_pos is None else np.array(decode_pos, np.int64)
-    dts = pts.copy() if dts is None else np.array(dts, np.int64)
-    keys = np.array(keys, np.int64)
-    return FrameTable(Fraction(1, 30), pts, decode_pos, dts, end, keys, pts[keys], origin)
+from tests.helpers.frame_tables import frame_table as _table
+from tests.helpers.mp4_boxes import box as _box
+from tests.helpers.mp4_boxes import ctts as _ctts
+from tests.helpers.mp4_boxes import mp4 as _mp4
+from tests.helpers.mp4_boxes import trak as _trak
 
 
 def test_frame_table_keyframe_before_the_first_key_and_unknown_sizes():
