@@ -27,44 +27,13 @@ from typing import Any
 
 from slotmim_core.catalogs import check_name
 from slotmim_core.errors import UserError, require_file
-from slotmim_core.tomlcfg import ConfigError, check_table, load_toml
+from slotmim_core.tomlcfg import SKIP, ConfigError, check_dataclass, check_table, checked, dataclass_spec, load_toml
 
 log = logging.getLogger(__name__)
 
 
 class RecipeError(UserError):
     pass
-
-
-@dataclass(frozen=True)
-class Component:
-    source: str
-    splits: tuple[str, ...] | None
-    count: int | None  # None = all
-    options: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class Recipe:
-    name: str
-    description: str
-    type: str
-    provenance: str
-    components: tuple[Component, ...]
-    data_subdir: str = ""
-    dedup: dict[str, Any] = field(default_factory=dict)
-    defaults: dict[str, Any] = field(default_factory=dict)  # build option defaults, e.g. shard_size_mb
-    path: str = ""
-
-    @property
-    def size(self) -> int | None:
-        """Nominal number of images, when every component has a count."""
-        counts = [c.count for c in self.components]
-        return None if any(c is None for c in counts) else sum(counts)
-
-    @property
-    def view_name(self) -> str:
-        return view_name(self.name)
 
 
 UNION_VIEW = "catalogs"  # `builders query`'s view over every catalog: no build may have it as its own view
@@ -115,26 +84,72 @@ def _relative_subdir(value: Any) -> str:
     return value
 
 
-COMPONENT_SPEC = {"source": str, "splits": [str], "count": _positive_count, "options": dict}
-DEDUP_SPEC = {"same_file": bool, "exact": _one_of("off", "bytes", "pixels"), "exact_within_source": bool,
-              "near_duplicates": _one_of("off", "report", "remove"), "near_max_distance": int}
-DEFAULTS_SPEC = {"shard_size_mb": _shard_size}  # the build options a recipe may default (flags override)
-RECIPE_SPEC = {"name": _safe_name, "description": str, "type": str, "provenance": str,
-               "data_subdir": _relative_subdir, "components": [dict], "dedup": DEDUP_SPEC,
-               "defaults": DEFAULTS_SPEC}
+@dataclass(frozen=True)
+class Component:
+    """One ``[[components]]`` table: a source, its splits and how many images to sample from it."""
+
+    source: str
+    splits: tuple[str, ...] | None = None  # None: the source's default splits
+    count: int | None = checked(None, _positive_count)  # None = all
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class DedupTable:
+    """The keys a recipe's ``[dedup]`` table may set, each checked as written here; a key left out takes the
+    build's default (`builders.content.DedupConfig`), so none is given here."""
+
+    same_file: bool | None = checked(None, bool)
+    exact: str | None = checked(None, _one_of("off", "bytes", "pixels"))
+    exact_within_source: bool | None = checked(None, bool)
+    near_duplicates: str | None = checked(None, _one_of("off", "report", "remove"))
+    near_max_distance: int | None = checked(None, int)
+
+
+@dataclass(frozen=True)
+class DefaultsTable:
+    """The build options a recipe may default (command-line flags override them; the build's own defaults
+    apply where a recipe gives none)."""
+
+    shard_size_mb: float | None = checked(None, _shard_size)
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str = checked(spec=_safe_name)
+    description: str = ""
+    type: str = ""
+    provenance: str = ""
+    components: tuple[Component, ...] = checked((), [dict])  # each checked as a Component
+    data_subdir: str = checked("", _relative_subdir)
+    dedup: dict[str, Any] = checked(spec=dataclass_spec(DedupTable), default_factory=dict)  # the keys given
+    defaults: dict[str, Any] = checked(spec=dataclass_spec(DefaultsTable), default_factory=dict)  # e.g. shard_size_mb
+    path: str = checked("", SKIP)  # where it was read from
+
+    @property
+    def size(self) -> int | None:
+        """Nominal number of images, when every component has a count."""
+        counts = [c.count for c in self.components]
+        return None if any(c is None for c in counts) else sum(counts)
+
+    @property
+    def view_name(self) -> str:
+        return view_name(self.name)
 
 
 def parse(path: Path) -> Recipe:
     """Read and check one recipe file strictly: unknown keys and wrong types are one line, naming the key."""
     try:
-        data = check_table(load_toml(path), RECIPE_SPEC, f"recipe {path}:", required=("name", "components"))
+        data = check_table(load_toml(path), dataclass_spec(Recipe), f"recipe {path}:",
+                           required=("name", "components"))
         if not data["components"]:
             raise RecipeError(f"recipe {path}: components is empty; a recipe needs at least one [[components]]")
         comps = []
         for i, table in enumerate(data["components"], 1):
-            c = check_table(table, COMPONENT_SPEC, f"recipe {path}: [[components]] #{i}", required=("source",))
-            comps.append(Component(source=c["source"], splits=tuple(c["splits"]) if "splits" in c else None,
-                                   count=c.get("count"), options=dict(c.get("options", {}))))
+            c = check_dataclass(table, Component, f"recipe {path}: [[components]] #{i}")
+            if "source" not in c:
+                raise ConfigError(f"recipe {path}: [[components]] #{i}: missing key 'source'")
+            comps.append(Component(**{**c, "options": dict(c.get("options", {}))}))
     except ConfigError as exc:  # the strict loader's generic error, named as the recipe's: scan_recipes keeps a
         raise RecipeError(str(exc)) from None  # RecipeError per broken file (not a re-wrap of a RecipeError)
     return Recipe(name=data["name"], description=data.get("description", ""), type=data.get("type", ""),

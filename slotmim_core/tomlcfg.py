@@ -178,10 +178,25 @@ def _any(value: Any) -> Any:
 _any.expected = "any value"  # type: ignore[attr-defined]
 
 
+def checked(default: Any = dataclasses.MISSING, spec: Any = None, **kwargs: Any) -> Any:
+    """A dataclass field whose TOML check sits next to it, where the annotation alone cannot say it (a validator,
+    a table of its own): ``count: int | None = checked(None, positive_count)``. ``spec`` is any spec value (see the
+    module docstring); ``spec=SKIP`` keeps the field out of the file (set by the program, never by a user)."""
+    return dataclasses.field(default=default, metadata={"spec": spec}, **kwargs)
+
+
+SKIP = object()  # `checked(..., spec=SKIP)`: a field no TOML file may set
+
+
 def dataclass_spec(cls: type) -> dict[str, Any]:
-    """The spec of a dataclass's fields from their annotations (for presets that fill a dataclass)."""
+    """The spec of a dataclass's fields: a field's own `checked` spec, else its annotation's."""
     hints = typing.get_type_hints(cls)
-    return {f.name: _hint_spec(hints[f.name]) for f in dataclasses.fields(cls) if f.init}
+    spec = {}
+    for f in dataclasses.fields(cls):
+        own = f.metadata.get("spec")
+        if f.init and own is not SKIP:
+            spec[f.name] = own if own is not None else _hint_spec(hints[f.name])
+    return spec
 
 
 def check_dataclass(table: dict[str, Any], cls: type, where: str) -> dict[str, Any]:
