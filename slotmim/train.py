@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import logging
 import os
 import random
 import time
@@ -35,8 +34,6 @@ from slotmim.methods import build_method
 from slotmim.methods.base import Method
 from slotmim.metrics import MetricsLog, RunningMean, StepTimer, memory_gb
 from slotmim.schedules import Schedules
-
-logger = logging.getLogger(__name__)
 
 # Values that may change between a run and its --resume without changing what is computed
 # (num_workers does change the data order; the loader then warns and restarts the epoch's stream).
@@ -83,8 +80,6 @@ class TrainState:
     step: int = 0
     skipped_steps: int = 0
     kbar: RunningMean = dataclasses.field(default_factory=RunningMean)
-    num_workers: int = 0
-    world_size: int = 1
 
 
 def param_groups(module: nn.Module) -> list[dict[str, Any]]:
@@ -176,7 +171,7 @@ def _restore(ckpt: dict, ckpt_path: Path, model: Method, optimizer, scaler, rank
             raise TypeError(f"values {vars(kbar)}")
         entry = "method state"
         state = TrainState(step=ckpt["step"], skipped_steps=ckpt["skipped_steps"],
-                           kbar=kbar, num_workers=cfg.train.num_workers, world_size=world)
+                           kbar=kbar)
         model.load_train_state(ckpt)  # the method's own entries (SlotMIM's slot lists)
     except (RuntimeError, ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
@@ -242,7 +237,7 @@ def _train(cfg: Config, catalog_arg: str, out_dir: Path, resume: bool, stop_at: 
         model.compile_()
     optimizer, scaler = build_optimizer(model, cfg, device)
 
-    state = TrainState(num_workers=cfg.train.num_workers, world_size=world)
+    state = TrainState()
     # per-rank randomness (drop-path); restored exactly on resume
     torch.manual_seed(cfg.train.seed + 1000 * (rank + 1))
     random.seed(cfg.train.seed + rank)
@@ -537,8 +532,8 @@ def _save(out_dir: Path, model: Method, optimizer, scaler, state: TrainState, cf
             "skipped_steps": state.skipped_steps,
             "corrupt_total": position["corrupt_total"],
             "kbar": state.kbar.state(),
-            "world_size": state.world_size,
-            "num_workers": state.num_workers,
+            "world_size": position["world_size"],  # the loader's, which owns the stream
+            "num_workers": position["num_workers"],
             **model.train_state(),  # the method's own entries (SlotMIM: slot_capacity, slot_keys_max, ...)
             "ranks": ranks,
         }, out_dir / "checkpoints" / "last.pt")
