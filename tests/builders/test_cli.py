@@ -179,7 +179,7 @@ def test_a_file_size_limit_is_one_line(sample_root, tmp_path):
     import resource
     import subprocess
 
-    from tests.helpers import BIN
+    from tests.helpers import BIN, without_coverage
 
     def limit():
         resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
@@ -187,7 +187,7 @@ def test_a_file_size_limit_is_one_line(sample_root, tmp_path):
     out = tmp_path / "out"
     proc = subprocess.run([str(BIN / "builders"), "build", "demo", "--data-root", str(sample_root), "--out", str(out),
                            "--workers", "1", "--no-check-leakage", "--shard-size-mb", "5"], capture_output=True,
-                          text=True, preexec_fn=limit, timeout=300)
+                          text=True, preexec_fn=limit, timeout=300, env=without_coverage())
     assert_clean_error(proc, "grew past the largest file allowed", "ulimit -f", str(out / "demo"))
     assert not (out / "demo" / "build.json").exists()
 

@@ -231,7 +231,7 @@ def test_output_file_errors_are_one_line_and_writes_are_atomic(tmp_path, home):
     import resource
     import subprocess
 
-    from tests.helpers import BIN
+    from tests.helpers import BIN, without_coverage
 
     _refused(_query("SELECT 1", tmp_path, home, tmp_path, "-o", str(tmp_path / "nope" / "r.csv"), "-f", "csv"),
              "does not exist")
@@ -246,7 +246,7 @@ def test_output_file_errors_are_one_line_and_writes_are_atomic(tmp_path, home):
         sql = "SELECT range AS x, 'row ' || range AS y FROM range(200000)"
         proc = subprocess.run([str(BIN / "builders"), "query", sql, "--out", str(tmp_path), "-f", fmt,
                                "-o", str(target), "--max-rows", "100000"], capture_output=True, text=True,
-                              preexec_fn=small_files, env={**os.environ, "HOME": str(home)})
+                              preexec_fn=small_files, env=without_coverage({**os.environ, "HOME": str(home)}))
         _refused(proc, str(target), "largest file allowed")
         assert target.read_text() == "[]\n", fmt
         assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == [], "a temporary was left"

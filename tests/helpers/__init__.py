@@ -28,6 +28,14 @@ def run_cli(*args: str, cwd: Path | None = None, env: dict | None = None, check:
     return proc
 
 
+def without_coverage(env: dict | None = None) -> dict:
+    """`env` (default: this process's) minus coverage's subprocess hand-off (scripts/coverage.sh). For a child
+    run under a file-size limit (RLIMIT_FSIZE): coverage could not write its data file there, and its warning
+    would be a second line on the stderr the test checks."""
+    base = dict(os.environ if env is None else env)
+    return {k: v for k, v in base.items() if k not in ("COVERAGE_PROCESS_CONFIG", "COVERAGE_PROCESS_START")}
+
+
 def one_line_error(exc_type, fn, *args, **kwargs) -> str:
     """The message of the `exc_type` that fn(*args, **kwargs) raises, checked to be one line."""
     with pytest.raises(exc_type) as info:

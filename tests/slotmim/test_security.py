@@ -20,6 +20,7 @@ import pytest
 import torch
 
 from slotmim.checkpoint import CHECKPOINT_FORMAT
+from tests.helpers import without_coverage
 from tests.helpers.slotmim_catalogs import BIN, SUBPROCESS_ENV, TINY
 
 ARCH = "vit_tiny_patch16_224"
@@ -480,8 +481,9 @@ def test_an_export_is_replaced_as_a_pair_and_its_heads_are_checked(tiny_catalog,
         resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, 64 * 1024))
 
     proc = subprocess.run([str(BIN / "slotmim-train"), "export", str(tiny_run / "checkpoints" / "last.pt"),
-                           str(first)], capture_output=True, text=True, env={**SUBPROCESS_ENV, "COLUMNS": "200"},
-                          timeout=180, preexec_fn=small_files)
+                           str(first)], capture_output=True, text=True,
+                          env=without_coverage({**SUBPROCESS_ENV, "COLUMNS": "200"}), timeout=180,
+                          preexec_fn=small_files)
     _one_line_exit_2(proc, f"export to {first} failed", "previous export")
     assert (first.read_bytes(), heads.read_bytes()) == before
     assert sorted(p.name for p in first.parent.iterdir()) == ["t.heads.safetensors", "t.safetensors"]
