@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 import timm
+import torch
 from safetensors.torch import load_file
 from timm.models.vision_transformer import VisionTransformer
 
@@ -115,13 +116,13 @@ def _convert(src: Path, out: Path, arch, method, pretrain_dataset) -> dict[str, 
     if arch:
         if not timm.is_model(arch):
             raise EvalInputError(f"--arch {arch!r} is not a timm architecture")
+        with torch.device("meta"):  # its class only: no memory, no init
+            _refuse_non_vit(timm.create_model(arch, pretrained=False, num_classes=0), arch, src)
         name, kwargs = arch, (infer_vit(state, str(src), None)[1] if "pos_embed" in state else {})
     else:
         name, kwargs = infer_vit(state, f"weights file {src}", hint)
     model = timm.create_model(name, pretrained=False, num_classes=0, **kwargs)
-    if not isinstance(model, VisionTransformer):
-        raise EvalInputError(f"convert writes ViT exports; {name} is a {type(model).__name__}: evaluate it as "
-                             f"timm:{name}@{src} instead")
+    _refuse_non_vit(model, name, src)
     load_timm_weights(model, state, src)  # every backbone tensor present, shapes checked
     own = model.state_dict()
     dropped = _prefix_list([k for k in state if k not in own])
@@ -129,6 +130,12 @@ def _convert(src: Path, out: Path, arch, method, pretrain_dataset) -> dict[str, 
     meta = {**_labels(stated, method, pretrain_dataset, src), "source_format": fmt}
     backbone_file, heads_file = write_export(out, model, name=name, kwargs=kwargs, meta=meta)
     return _summary(fmt, meta, backbone_file, heads_file, dropped)
+
+
+def _refuse_non_vit(model: Any, name: str, src: Path) -> None:
+    if not isinstance(model, VisionTransformer):
+        raise EvalInputError(f"convert writes ViT exports; {name} is a {type(model).__name__}: evaluate it as "
+                             f"timm:{name}@{src} instead")
 
 
 def _from_export(src: Path, out: Path, method, pretrain_dataset) -> dict[str, Any]:

@@ -22,9 +22,11 @@ from evals.convert import convert
 from evals.encoders import load_encoder
 from evals.report import build_report
 from evals.results import make_record, write_result
+from slotmim.cli import main as train_main
 from slotmim.teacher import load_teacher
 from slotmim_core.errors import UserError
 from tests.helpers.reference_formats import cvmi_slotmim, dino_like, mae_like, vit
+from tests.helpers.slotmim_catalogs import TINY as TINY_ARGS
 from tests.helpers.voc_trees import random_scenes, write_voc_tree
 from viewer import results as results_page
 
@@ -347,3 +349,42 @@ def test_scatter_pairs_pretraining_seeds_of_one_recipe_on_the_run_config(tmp_pat
     summary = build_report([tmp_path], tmp_path / "out")
     points = sorted(summary["points"], key=lambda p: p["objectness"])
     assert [(p["objectness"], p["success"], p["seeds"]) for p in points] == [(20.0, 30.0, 1), (42.0, 62.0, 2)]
+
+
+def test_convert_run_folders_checkpoints_exports_and_the_arch_option(released, tiny_catalog, tmp_path):
+    """Every source kind `convert` accepts besides the released files (a slotmim-train run folder or checkpoint,
+    an export folder or its .safetensors file, a state dict with --arch) and the refusals on the way there."""
+    run = tmp_path / "run"
+    assert train_main(["--catalog", str(tiny_catalog), *TINY_ARGS, "--batch-size", "8", "--max-steps", "1",
+                 "--out", str(run)]) == 0
+    # where the source is not something convert reads
+    assert "does not exist; pass a checkpoint" in _one_line(convert, tmp_path / "none.pt", tmp_path / "o")
+    assert "onto itself" in _one_line(convert, released["ref"], released["ref"])
+    (tmp_path / "empty").mkdir()
+    assert "neither an export (config.json + model.safetensors) nor a run folder" in _one_line(
+        convert, tmp_path / "empty", tmp_path / "o")
+    # a run folder is its checkpoints/last.pt; its config names the architecture and method
+    assert "drop --arch/--method" in _one_line(convert, run, tmp_path / "o", method="slotmim")
+    from_run = convert(run, tmp_path / "from-run")
+    assert from_run["format_name"] == "slotmim-train checkpoint"
+    assert from_run["method"] == "slotmim" and from_run["heads"] is not None and from_run["num_prototypes"] > 0
+    enc = load_encoder(f"slotmim:{run / 'checkpoints' / 'last.pt'}", img_size=SIZE)
+    assert load_encoder(f"slotmim:{tmp_path / 'from-run'}", img_size=SIZE).encoder_id == enc.encoder_id
+    # an export converts to a folder again, carrying its labels, run config and heads
+    again = convert(tmp_path / "from-run", tmp_path / "again", pretrain_dataset="tiny")
+    assert again["format_name"] == "slotmim export" and again["pretrain_dataset"] == "tiny"
+    assert again["method"] == "slotmim" and again["num_prototypes"] == from_run["num_prototypes"]
+    assert "says it was trained with slotmim, not mae" in _one_line(convert, tmp_path / "again", tmp_path / "o2",
+                                                                   method="mae")
+    file_again = convert(tmp_path / "again" / "model.safetensors", tmp_path / "third")
+    assert file_again["format_name"] == "slotmim export" and file_again["folder"] == tmp_path / "third"
+    assert load_encoder(f"slotmim:{tmp_path / 'third'}", img_size=SIZE).encoder_id == enc.encoder_id
+    # a plain state dict with --arch: the name given is used, a wrong or non-ViT one refused
+    plain = tmp_path / "plain.pth"
+    torch.save({"model": released["backbone"].state_dict()}, plain)
+    assert "--arch 'vit_nope' is not a timm architecture" in _one_line(convert, plain, tmp_path / "o3", arch="vit_nope")
+    assert "convert writes ViT exports; resnet18 is a ResNet" in _one_line(convert, plain, tmp_path / "o3",
+                                                                         arch="resnet18")
+    named = convert(plain, tmp_path / "named", arch=TINY)
+    assert named["format"] == "state-dict" and named["heads"] is None
+    assert json.loads((tmp_path / "named" / "config.json").read_text())["architecture"] == TINY
