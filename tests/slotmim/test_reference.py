@@ -7,6 +7,7 @@ predictor) are shared: what is under test is the loss, the pairing, the schedule
 
 Rows refer to the audit's table (issue 11): 1 loss weights, 2 slot query mask, 3 within-view mean,
 4 teacher-temperature warm-up, 5 backbone init, 6 predictor width, 7 the 4M setting, 8 Sinkhorn per view.
+The last section tests slotmim/reference.py itself: the CVMI-Lab file format and its one-line refusals.
 """
 
 import math
@@ -18,8 +19,13 @@ import torch.nn.functional as F
 from torchvision.ops import roi_align
 
 from slotmim.config import load_preset
+from slotmim.errors import SlotMIMError
+from slotmim.layers import mlp
 from slotmim.methods.slotmim import SlotMIM, Views, patch_tokens
+from slotmim.reference import _create_vit, infer_vit, projector_from_state, reference_teacher
 from slotmim.schedules import Schedules
+from tests.helpers import one_line_error
+from tests.helpers.reference_formats import cvmi_slotmim, vit
 
 torch.set_num_threads(1)
 
@@ -330,3 +336,48 @@ def test_sinkhorn_targets_are_balanced_per_view_over_its_masked_patches():
             assert got[i].tolist() == pytest.approx(q.tolist(), rel=1e-5, abs=1e-9)
         unmasked = ~masks[half].flatten()
         assert torch.count_nonzero(got[unmasked]) == 0
+
+
+# ------------------------------------------------------------------------------------- slotmim/reference.py
+# The CVMI-Lab file format: a damaged or edited file is one line naming what does not fit.
+
+
+def _tiny_state(**kwargs) -> dict[str, torch.Tensor]:
+    return vit("vit_tiny_patch16_224", img_size=64, depth=2, **kwargs).state_dict()
+
+
+def test_infer_vit_names_the_timm_vit_and_refuses_what_is_not_one():
+    assert infer_vit(_tiny_state(), "x") == ("vit_tiny_patch16_224", {"img_size": 64, "patch_size": 16, "depth": 2})
+    # a patch size timm has no registered name for: the family's patch-16 name with the patch size passed
+    assert infer_vit(_tiny_state(patch_size=8), "x", "vit_tiny") == (
+        "vit_tiny_patch16_224", {"img_size": 64, "patch_size": 8, "depth": 2})
+    assert "its arguments say 'vit_small' but its tensors are a ViT-tiny (width 192)" in one_line_error(
+        SlotMIMError, infer_vit, _tiny_state(), "f.pth", "vit_small")
+    odd = vit("vit_tiny_patch16_224", img_size=64, depth=1, embed_dim=96, num_heads=3).state_dict()
+    assert "a ViT of width 96, 17 position embeddings and MLP ratio 4 is not one of timm's standard ViTs" in \
+        one_line_error(SlotMIMError, infer_vit, odd, "f.pth")
+    wide = vit("vit_tiny_patch16_224", img_size=64, depth=1, mlp_ratio=2.0).state_dict()
+    assert "MLP ratio 2 is not one of timm's standard ViTs" in one_line_error(SlotMIMError, infer_vit, wide, "f.pth")
+
+
+def test_projector_tensors_that_are_not_one_linear_gelu_stack_are_refused():
+    good = mlp(192, 64, 32, 3).state_dict()
+    assert projector_from_state(good, "f.pth")[-1].out_features == 32
+    skipped = {k: v for k, v in good.items() if not k.startswith("2.")}  # layers 0 and 4: a gap in the stack
+    assert "are not a Linear-GELU stack" in one_line_error(SlotMIMError, projector_from_state, skipped, "f.pth")
+    assert "projector tensors (none) are not" in one_line_error(SlotMIMError, projector_from_state, {}, "f.pth")
+    mismatched = {**good, "2.weight": torch.zeros(64, 50)}
+    assert "its projector tensors do not form one MLP (" in one_line_error(
+        SlotMIMError, projector_from_state, mismatched, "f.pth")
+
+
+def test_a_teacher_whose_prototypes_do_not_fit_its_projector_is_refused(tmp_path):
+    path = cvmi_slotmim(tmp_path / "ckpt_epoch_800.pth")
+    ckpt = torch.load(path, weights_only=False)  # our own test file: trusted
+    teacher, info = reference_teacher(ckpt, "f.pth")
+    assert info["timm_model"] == "vit_tiny_patch16_224" and teacher.prototype_layer.weight.shape == (16, 32)
+    ckpt["model"]["grouping_k.prototypes_patch.weight"] = torch.zeros(16, 31)
+    assert "grouping_k.prototypes_patch.weight has shape (16, 31), its projector gives 32-d features" in \
+        one_line_error(SlotMIMError, reference_teacher, ckpt, "f.pth")
+    assert "timm cannot build vit_tiny_patch16_224 with {'nope': 1} (TypeError: " in one_line_error(
+        SlotMIMError, _create_vit, "vit_tiny_patch16_224", {"nope": 1}, "f.pth")
