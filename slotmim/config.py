@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from slotmim.errors import SlotMIMError
+
+# the methods' config side: every method's section(s) and checks, registered when this package loads
 from slotmim.method_config import (
     ABOVE_0,
     AT_LEAST_0,
@@ -24,16 +26,10 @@ from slotmim.method_config import (
     HEAD_LAYERS,
     LAYERS,
     METHOD_CHECKS,
-    METHOD_PAIRS,
     METHOD_SECTIONS,
     SCALE,
     UNIT,
     UNIT_OPEN_TOP,
-    HeadConfig,
-    IBOTConfig,
-    MAEConfig,
-    MultiCropConfig,
-    SlotMIMConfig,
 )
 from slotmim_core import tomlcfg
 from slotmim_core.tomlcfg import ConfigError, Range, load_chain, load_toml, ranged, suggestion, unknown_key
@@ -58,7 +54,7 @@ class ModelConfig:
 @dataclass(slots=True)
 class LossConfig:
     """The settings every self-distillation method shares (SlotMIM, DINO, iBOT); SlotMIM's own loss settings
-    are its `[slotmim]` section (`slotmim.method_config.SlotMIMConfig`)."""
+    are its `[slotmim]` section (`slotmim.method_config.slotmim.SlotMIMConfig`)."""
 
     student_temp: float = ranged(0.1, ABOVE_0)
     teacher_temp: float = ranged(0.07, ABOVE_0)
@@ -78,8 +74,8 @@ class MaskConfig:
 
 @dataclass(slots=True)
 class ViewConfig:
-    crop_scale: tuple[float, float] = ranged((0.08, 1.0), SCALE)
-    crop_ratio: tuple[float, float] = ranged((3 / 4, 4 / 3), ABOVE_0)
+    crop_scale: tuple[float, float] = ranged((0.08, 1.0), SCALE, pair=True)
+    crop_ratio: tuple[float, float] = ranged((3 / 4, 4 / 3), ABOVE_0, pair=True)
     min_overlap: float = ranged(0.01, UNIT_OPEN_TOP)  # second crop must share this fraction of the smaller crop's area
     flip_p: float = ranged(0.5, UNIT)
     jitter: tuple[float, float, float, float] = ranged((0.4, 0.4, 0.2, 0.1), AT_LEAST_0)
@@ -128,9 +124,11 @@ class TrainConfig:
 
 
 # Keys that moved to another section, old "section.key" -> the section now holding it (the same name): SlotMIM's
-# loss settings left the shared [loss] for [slotmim]. Presets, `--set` and checkpoints' stored configs all go
-# through `Config.update`, so the old spelling keeps loading everywhere; `to_dict` writes the new one.
-MOVED_KEYS = {f"loss.{f.name}": "slotmim" for f in dataclasses.fields(SlotMIMConfig)}
+# loss settings left the shared [loss] for [slotmim] (each method section says where its keys came from,
+# `Section.moved_from`). Presets, `--set` and checkpoints' stored configs all go through `Config.update`, so
+# the old spelling keeps loading everywhere; `to_dict` writes the new one.
+MOVED_KEYS = {f"{section.moved_from}.{f.name}": name for name, section in METHOD_SECTIONS.items()
+              if section.moved_from for f in dataclasses.fields(section.cls)}
 
 
 def layout_before_moves(config: dict[str, Any]) -> dict[str, Any]:
@@ -146,36 +144,60 @@ def layout_before_moves(config: dict[str, Any]) -> dict[str, Any]:
             del out[section]
     return out
 
-SECTIONS = {
-    "model": ModelConfig,
-    "loss": LossConfig,
-    "mask": MaskConfig,
-    "views": ViewConfig,
-    "optim": OptimConfig,
-    "train": TrainConfig,
-    **METHOD_SECTIONS,
-}
+
+def method_sections() -> dict[str, Any]:
+    """A fresh instance of every method's registered section (`slotmim.method_config`), in registration order."""
+    return {name: section.cls() for name, section in METHOD_SECTIONS.items()}
 
 
 @dataclass(slots=True)
 class Config:
+    """The shared sections as fields; the methods' own ([slotmim], [multicrop], [head], [ibot], [mae], and any
+    method registered later) in `sections`, read and set as attributes all the same (`cfg.mae.mask_ratio`)."""
+
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     mask: MaskConfig = field(default_factory=MaskConfig)
     views: ViewConfig = field(default_factory=ViewConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-    slotmim: SlotMIMConfig = field(default_factory=SlotMIMConfig)
-    multicrop: MultiCropConfig = field(default_factory=MultiCropConfig)
-    head: HeadConfig = field(default_factory=HeadConfig)
-    ibot: IBOTConfig = field(default_factory=IBOTConfig)
-    mae: MAEConfig = field(default_factory=MAEConfig)
+    sections: dict[str, Any] = field(default_factory=method_sections)
     method: str = "slotmim"  # a name in the slotmim.methods registry: slotmim, mae, dino, ibot
     preset: str = ""
     description: str = ""
 
+    def __getattr__(self, name: str) -> Any:  # only for names that are not fields: the method sections
+        try:
+            sections = object.__getattribute__(self, "sections")
+        except AttributeError:  # not set yet (an object being unpickled or copied)
+            raise AttributeError(name) from None
+        if name in sections:
+            return sections[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        try:
+            object.__setattr__(self, name, value)
+        except AttributeError:  # not a field (slots): a method section, replaced whole
+            if name not in self.sections:
+                raise
+            self.sections[name] = value
+
+    def section_items(self) -> list[tuple[str, Any]]:
+        """(name, section object) of every section, shared then the methods', in the order `to_dict` writes."""
+        items: list[tuple[str, Any]] = []
+        for f in dataclasses.fields(self):
+            if f.name == "sections":
+                items.extend(self.sections.items())
+            elif f.name not in _NOT_SECTIONS:
+                items.append((f.name, getattr(self, f.name)))
+        return items
+
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Every section as a plain dict, then method/preset/description: the layout every checkpoint stores."""
+        out: dict[str, Any] = {name: dataclasses.asdict(section) for name, section in self.section_items()}
+        out.update({name: getattr(self, name) for name in _NOT_SECTIONS})
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str = "config") -> "Config":
@@ -184,42 +206,35 @@ class Config:
         return cfg
 
     def update(self, data: dict[str, Any], where: str) -> None:
+        tables = dict(self.section_items())
         for key, value in data.items():
-            if key in ("preset", "description", "method"):
+            if key in _NOT_SECTIONS:
                 setattr(self, key, str(value))
                 continue
             if key == "base":
                 continue
-            if key not in SECTIONS:
-                raise unknown_key(where, key, SECTIONS, kind="section")
+            if key not in tables:
+                raise unknown_key(where, key, tables, kind="section")
             if not isinstance(value, dict):
                 raise ConfigError(f"{where}: [{key}] must be a table of settings, got {value!r}")
-            for name, item in value.items():
-                section = MOVED_KEYS.get(f"{key}.{name}", key)  # a key that moved to another section
-                _set_field(getattr(self, section), name, item, f"{where}: [{key}]")
+            moved = {old.split(".")[1]: tables[new] for old, new in MOVED_KEYS.items()  # now in another section
+                     if old.split(".")[0] == key}
+            tomlcfg.fill(tables[key], value, f"{where}: [{key}]", SlotMIMError, moved)
         self.validate(where)
 
     def validate(self, where: str) -> None:
-        s = self.slotmim
-        if s.teacher_assign not in ("center", "sinkhorn"):
-            raise SlotMIMError(f"{where}: slotmim.teacher_assign must be 'center' or 'sinkhorn', "
-                               f"got {s.teacher_assign!r}")
-        if s.within_mean not in ("batch", "image"):
-            raise SlotMIMError(f"{where}: slotmim.within_mean must be 'batch' or 'image', got {s.within_mean!r}")
         if self.loss.warmup_teacher_temp_epochs < 0:
             raise SlotMIMError(f"{where}: loss.warmup_teacher_temp_epochs must be >= 0")
         if self.train.precision not in ("bf16", "fp16", "fp32"):
             raise SlotMIMError(f"{where}: train.precision must be bf16, fp16 or fp32, got {self.train.precision!r}")
-        if not (s.use_within or s.use_cross or s.use_slot):
-            raise SlotMIMError(f"{where}: every loss is switched off; enable one of "
-                               "slotmim.use_within/use_cross/use_slot")
-        if s.use_within and not self.mask.enabled:
-            raise SlotMIMError(f"{where}: slotmim.use_within needs mask.enabled "
-                               "(the within-view loss is computed on masked patches)")
         if not 0 <= self.mask.ratio_min <= self.mask.ratio_max < 1:
             raise SlotMIMError(f"{where}: need 0 <= mask.ratio_min <= mask.ratio_max < 1")
         if self.train.batch_size < 1:
             raise SlotMIMError(f"{where}: train.batch_size must be positive, got {self.train.batch_size}")
+        for name in self.sections:  # the methods' sections' own checks, on every config (whatever its method)
+            check = METHOD_SECTIONS.get(name).check
+            if check is not None:
+                check(self, where)
         check_ranges(self, where)
         if self.method not in METHOD_CHECKS:
             raise SlotMIMError(f"{where}: unknown method {self.method!r}; expected one of "
@@ -227,19 +242,17 @@ class Config:
         METHOD_CHECKS.get(self.method)(self, where)
 
 
-# (min, max) pairs
-PAIRS = ("views.crop_scale", "views.crop_ratio", *METHOD_PAIRS)
+_NOT_SECTIONS = ("method", "preset", "description")  # Config's plain fields
 
 
 def check_ranges(cfg: Config, where: str) -> None:
-    """Every numeric field inside the range declared next to it (`ranged`), ordered pairs ordered, the model
-    buildable."""
-    tomlcfg.check_ranges(cfg, where, error=SlotMIMError)
-    for dotted in PAIRS:
-        section, name = dotted.split(".")
-        low, high = getattr(getattr(cfg, section), name)
-        if low > high:
-            raise SlotMIMError(f"{where}: {dotted} is a (min, max) pair, got ({low}, {high})")
+    """Every numeric field inside the range declared next to it (`ranged`), every (min, max) pair ordered
+    (`ranged(..., pair=True)`), the model buildable."""
+    sections = cfg.section_items()
+    for name, section in sections:
+        tomlcfg.check_ranges(section, where, f"{name}.", error=SlotMIMError)
+    for name, section in sections:
+        tomlcfg.check_pairs(section, where, f"{name}.", error=SlotMIMError)
     _check_arch(cfg.model, where)
 
 
@@ -265,25 +278,6 @@ def _check_arch(model: ModelConfig, where: str) -> None:
     if model.img_size % patch:
         raise SlotMIMError(f"{where}: model.img_size {model.img_size} is not a multiple of the patch size {patch}; "
                            f"use e.g. {max(patch, model.img_size // patch * patch)}")
-
-
-def _set_field(section: Any, name: str, value: Any, where: str) -> None:
-    fields = {f.name: f for f in dataclasses.fields(section)}
-    if name not in fields:
-        raise unknown_key(where, name, fields)
-    current = getattr(section, name)
-    if isinstance(current, tuple) or (current is None and isinstance(value, list)):
-        value = tuple(value)
-    elif isinstance(current, bool):
-        if not isinstance(value, bool):
-            raise SlotMIMError(f"{where}: {name} must be true or false, got {value!r}")
-    elif isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    elif isinstance(current, int) and isinstance(value, float) and value.is_integer():
-        value = int(value)  # configs written when the field was a float
-    elif current is not None and value is not None and not isinstance(value, type(current)):
-        raise SlotMIMError(f"{where}: {name} must be {type(current).__name__}, got {value!r}")
-    setattr(section, name, value)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -210,6 +210,41 @@ def check_dataclass(table: dict[str, Any], cls: type, where: str) -> dict[str, A
     return checked
 
 
+def set_field(obj: Any, name: str, value: Any, where: str, error: type[UserError] = ConfigError) -> None:
+    """Set field ``name`` of dataclass ``obj`` from a TOML value, typed by the value the field holds now (its
+    default, or what an earlier file set): a list becomes a tuple (for a tuple field, or a None one given a list),
+    an integer becomes a float for a float field, an integral float (``7.0``) an int for an int field (configs
+    written when the field was a float), booleans are strict. An unknown name is :func:`unknown_key`'s
+    ConfigError; a wrong type is ``error``: ``{where}: {name} must be int, got 'x'``. A field holding None takes
+    any value (its :func:`ranged` range or the owner's checks judge it afterwards)."""
+    fields = {f.name for f in dataclasses.fields(obj)}
+    if name not in fields:
+        raise unknown_key(where, name, fields)
+    current = getattr(obj, name)
+    if isinstance(current, tuple) or (current is None and isinstance(value, list)):
+        value = tuple(value)
+    elif isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise error(f"{where}: {name} must be true or false, got {value!r}")
+    elif isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    elif isinstance(current, int) and isinstance(value, float) and value.is_integer():
+        value = int(value)
+    elif current is not None and value is not None and not isinstance(value, type(current)):
+        raise error(f"{where}: {name} must be {type(current).__name__}, got {value!r}")
+    setattr(obj, name, value)
+
+
+def fill(obj: Any, table: dict[str, Any], where: str, error: type[UserError] = ConfigError,
+         moved: dict[str, Any] | None = None) -> Any:
+    """Every key of TOML ``table`` set on dataclass ``obj`` in the table's order (:func:`set_field`), or on
+    ``moved[key]``, another dataclass that now holds a key which once sat in ``obj`` (its old spelling keeps
+    loading). Returns ``obj``."""
+    for name, value in table.items():
+        set_field((moved or {}).get(name, obj), name, value, where, error)
+    return obj
+
+
 # ------------------------------------------------------------------------------------- base chains
 
 def load_chain(name: str, find: Callable[[str], Path], key: str = "base") -> list[tuple[Path, dict[str, Any]]]:
@@ -266,11 +301,15 @@ class Range:
                 raise error(f"{where}: {name} must be a finite number {self.describe()}, got {value!r}")
 
 
-def ranged(default: Any, rule: Range, **kwargs: Any) -> Any:
-    """A dataclass field whose range sits next to it: ``lr: float = ranged(1e-3, Range(0, None, True))``."""
+def ranged(default: Any, rule: Range, *, pair: bool = False, **kwargs: Any) -> Any:
+    """A dataclass field whose range sits next to it: ``lr: float = ranged(1e-3, Range(0, None, True))``.
+    ``pair=True``: the value is a ``(min, max)`` pair, ordered (:func:`check_pairs`)."""
     if isinstance(default, (list, dict, set)):
         raise TypeError("ranged(): give a tuple (immutable) default")
-    return dataclasses.field(default=default, metadata={"range": rule}, **kwargs)
+    if pair and not (isinstance(default, tuple) and len(default) == 2):
+        raise TypeError("ranged(pair=True): the default is a (min, max) tuple")
+    metadata = {"range": rule, "pair": True} if pair else {"range": rule}
+    return dataclasses.field(default=default, metadata=metadata, **kwargs)
 
 
 def field_range(cls_or_obj: Any, name: str) -> Range | None:
@@ -291,3 +330,17 @@ def check_ranges(obj: Any, where: str, prefix: str = "", error: type[UserError] 
             check_ranges(value, where, f"{name}.", error)
         elif "range" in f.metadata:
             f.metadata["range"].check(value, name, where, error)
+
+
+def check_pairs(obj: Any, where: str, prefix: str = "", error: type[UserError] = ConfigError) -> None:
+    """Every ``ranged(..., pair=True)`` field of dataclass ``obj`` ordered (min <= max); nested dataclass fields
+    are walked like :func:`check_ranges`. Run it after :func:`check_ranges` (the entries are numbers then)."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            check_pairs(value, where, f"{name}.", error)
+        elif f.metadata.get("pair"):
+            low, high = value
+            if low > high:
+                raise error(f"{where}: {name} is a (min, max) pair, got ({low}, {high})")
