@@ -14,7 +14,8 @@ interface, so the training loop, checkpoints, resume, torchrun and export never 
 One module per method (DINOv2's layout), each registering its class in `base.METHODS` (the core's
 `Registry`): `slotmim.py`, `mae.py`, `dino.py`, `ibot.py`; losses in `loss_*.py`, heads in `heads.py`,
 SlotMIM's cross-view alignment in `alignment.py`; the blocks they share in `slotmim.layers`. Adding a
-method: its module (imported below), its config section and settings check (`slotmim.method_config`).
+method: its module (imported below) and its torch-free config module (`slotmim.method_config.<name>`: its
+section(s) and settings check, registered there; docs/methods.md "Adding a method").
 """
 
 from __future__ import annotations

@@ -151,3 +151,81 @@ def test_load_chain_base_must_be_a_name(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_chain("a", lambda name: tmp_path / f"{name}.toml")
     assert str(info.value) == f"{tmp_path / 'a.toml'}: base must be the name of another preset (a string), got 3"
+
+
+# ------------------------------------------------------------------- the typed setter (slotmim.config's sections)
+
+class _Error(tomlcfg.UserError):
+    pass
+
+
+@dataclass
+class _Section:
+    size: int = 8
+    rate: float = 0.5
+    flag: bool = True
+    name: str = "a"
+    span: tuple[float, float] = tomlcfg.ranged((0.1, 0.9), tomlcfg.Range(0, 1), pair=True)
+    optional: int | None = None
+
+
+@pytest.mark.parametrize("name, value, stored", [
+    ("size", 7.0, 7),  # an integral float (a config written when the field was a float) -> int
+    ("rate", 2, 2.0),  # an integer for a float field -> float
+    ("span", [0.2, 0.3], (0.2, 0.3)),  # a TOML list for a tuple field -> tuple
+    ("optional", [1, 2], (1, 2)),  # a None field given a list -> tuple
+    ("optional", "x", "x"),  # a None field takes any value: its range or the owner's checks judge it
+    ("flag", False, False),
+    ("name", "b", "b"),
+])
+def test_set_field_coerces_as_the_config_files_need(name, value, stored):
+    section = _Section()
+    tomlcfg.set_field(section, name, value, "preset p: [s]")
+    assert getattr(section, name) == stored and type(getattr(section, name)) is type(stored)
+
+
+@pytest.mark.parametrize("name, value, message", [
+    ("flag", 1, "preset p: [s]: flag must be true or false, got 1"),
+    ("size", 7.5, "preset p: [s]: size must be int, got 7.5"),
+    ("size", "7", "preset p: [s]: size must be int, got '7'"),
+    ("rate", "fast", "preset p: [s]: rate must be float, got 'fast'"),
+    ("name", 3, "preset p: [s]: name must be str, got 3"),
+])
+def test_set_field_wrong_types_are_one_line_of_the_callers_error(name, value, message):
+    section = _Section()
+    with pytest.raises(_Error) as info:
+        tomlcfg.set_field(section, name, value, "preset p: [s]", error=_Error)
+    assert str(info.value) == message and getattr(section, name) == getattr(_Section(), name)  # left as it was
+    with pytest.raises(ConfigError, match=r"^preset p: \[s\]: unknown key 'sise' \(did you mean 'size'\?\)"):
+        tomlcfg.set_field(section, "sise", 1, "preset p: [s]", error=_Error)  # unknown keys: the loader's own error
+
+
+def test_fill_sets_a_table_in_order_and_routes_moved_keys():
+    @dataclass
+    class Moved:
+        size: int = 1
+
+    section, elsewhere = _Section(), Moved()
+    assert tomlcfg.fill(section, {"rate": 1, "size": 3.0}, "t", moved={"size": elsewhere}) is section
+    assert section.rate == 1.0 and section.size == 8 and elsewhere.size == 3
+    with pytest.raises(ConfigError, match="t: flag must be true or false, got 'yes'"):
+        tomlcfg.fill(section, {"name": "z", "flag": "yes", "rate": 9}, "t")
+    assert section.name == "z" and section.rate == 1.0  # keys before the bad one are set, none after
+
+
+def test_pairs_are_ordered_and_declared_next_to_the_field():
+    section = _Section(span=(0.9, 0.1))
+    tomlcfg.check_ranges(section, "cfg", "s.")  # each entry in range
+    with pytest.raises(_Error) as info:
+        tomlcfg.check_pairs(section, "cfg", "s.", error=_Error)
+    assert str(info.value) == "cfg: s.span is a (min, max) pair, got (0.9, 0.1)"
+
+    @dataclass
+    class Outer:
+        inner: _Section = field(default_factory=_Section)
+
+    tomlcfg.check_pairs(Outer(), "cfg")
+    with pytest.raises(ConfigError, match=r"^cfg: inner.span is a \(min, max\) pair, got \(0.5, 0.4\)$"):
+        tomlcfg.check_pairs(Outer(_Section(span=(0.5, 0.4))), "cfg")
+    with pytest.raises(TypeError, match="pair=True"):
+        tomlcfg.ranged(0.5, tomlcfg.Range(0, 1), pair=True)
