@@ -5,6 +5,10 @@ published models) ran; where the paper's text says otherwise the comment gives t
 and the `-papertext` preset collects those. The presets in `slotmim/presets/` restate the values per
 setting with the source of each. Unknown keys are errors, so a typo in a preset or in `--set` cannot
 be silently ignored.
+
+The sections every method shares are defined here (model, loss, mask, views, optim, train); each method's own
+section(s) and settings check are declared with the method, in `slotmim.method_config` (torch-free, one module
+per method), and `Config` holds whatever is registered there: this module keeps no table of methods.
 """
 
 from __future__ import annotations
@@ -145,6 +149,9 @@ def layout_before_moves(config: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+_NOT_SECTIONS = ("method", "preset", "description")  # Config's plain fields
+
+
 def method_sections() -> dict[str, Any]:
     """A fresh instance of every method's registered section (`slotmim.method_config`), in registration order."""
     return {name: section.cls() for name, section in METHOD_SECTIONS.items()}
@@ -240,9 +247,6 @@ class Config:
             raise SlotMIMError(f"{where}: unknown method {self.method!r}; expected one of "
                                f"{', '.join(sorted(METHOD_CHECKS.names()))}")
         METHOD_CHECKS.get(self.method)(self, where)
-
-
-_NOT_SECTIONS = ("method", "preset", "description")  # Config's plain fields
 
 
 def check_ranges(cfg: Config, where: str) -> None:

@@ -11,6 +11,10 @@ strict where TOML is loose for Python: ``true`` is not an integer, ``"train"`` i
 A spec value is a type (``str``, ``int``, ``float`` accepts integers, ``bool``, ``dict``), a literal (``"all"``),
 ``[T]`` (a list of T), a nested spec dict (a sub-table checked the same way), a tuple of alternatives, or a
 callable returning the checked value (raising ``ValueError`` with what was expected).
+
+A dataclass filled key by key from TOML tables, file after file (training presets, their ``base`` chain, then
+``--set``) goes through :func:`fill` / :func:`set_field`, typed by the value each field holds; its fields carry
+their ranges and (min, max) pairs (:func:`ranged`, :func:`check_ranges`, :func:`check_pairs`).
 """
 
 from __future__ import annotations

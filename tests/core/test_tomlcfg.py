@@ -10,6 +10,7 @@ from typing import Any, Literal
 import pytest
 
 from slotmim_core import tomlcfg
+from slotmim_core.errors import UserError
 from slotmim_core.tomlcfg import ConfigError, check_dataclass, check_table, check_value, dataclass_spec, load_chain
 
 
@@ -155,7 +156,7 @@ def test_load_chain_base_must_be_a_name(tmp_path):
 
 # ------------------------------------------------------------------- the typed setter (slotmim.config's sections)
 
-class _Error(tomlcfg.UserError):
+class _Error(UserError):
     pass
 
 
