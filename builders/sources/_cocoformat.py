@@ -118,11 +118,11 @@ def iter_top_level(path: Path, arrays: set[str]) -> Iterator[tuple[str, Any]]:
                         if wanted:
                             yield key, element
                         c = buf.skip_ws()
+                        if c not in (",", "]"):  # named at its own offset (before it is consumed)
+                            buf.fail("expected ',' or ']' in an array")
                         buf.pos += 1
                         if c == "]":
                             break
-                        if c != ",":
-                            buf.fail("expected ',' or ']' in an array")
             else:
                 value = buf.value()
                 if key in arrays:
@@ -130,11 +130,11 @@ def iter_top_level(path: Path, arrays: set[str]) -> Iterator[tuple[str, Any]]:
                                       f"{type(value).__name__} ({str(value)[:40]!r}); is this a COCO-format file?")
                 yield key, value
             c = buf.skip_ws()
+            if c not in (",", "}"):
+                buf.fail("expected ',' or '}'")
             buf.pos += 1
             if c == "}":
                 return
-            if c != ",":
-                buf.fail("expected ',' or '}'")
     finally:
         buf.close()
 

@@ -226,3 +226,35 @@ def test_coco_json_stream_empty_object_not_an_object_and_bad_annotations(tmp_pat
                                                    "annotations": [{"image_id": 1}, 7]}))
     with pytest.raises(LayoutError, match=r"annotations\[1\].*an object"):
         read_images_and_counts(tmp_path / "ann.json", ("file_name",))
+
+
+def test_coco_json_stream_refuses_a_missing_key_or_separator(tmp_path):
+    """A file cut after its '{', an array without a comma, two keys without one: one line naming what was expected."""
+    from builders.records import LayoutError
+    from builders.sources._cocoformat import iter_top_level
+
+    for text, expected in (("{", "expected a key at character 1"),
+                           ('{"images": [1 2]}', "expected ',' or ']' in an array at character 14"),
+                           ('{"a": 1 "images": []}', "expected ',' or '}' at character 8")):
+        path = tmp_path / "bad.json"
+        path.write_text(text)
+        with pytest.raises(LayoutError) as info:
+            list(iter_top_level(path, {"images"}))
+        assert f"{path}: not a valid COCO-format JSON file ({expected})" in str(info.value), str(info.value)
+        assert "\n" not in str(info.value)
+
+
+def test_coco_json_stream_values_across_read_chunks(tmp_path, monkeypatch):
+    """Numbers and strings cut by the read buffer's edge (8 MiB in a real file; 5 characters here) decode whole: a
+    number ending exactly at the edge is not taken before the next chunk says where it ends."""
+    from builders.sources import _cocoformat
+
+    doc = {"info": 1234567890123, "images": [{"id": 98765, "file_name": "a-long-file-name.jpg"}, 4444444],
+           "licenses": [7], "count": 31415926}
+    path = tmp_path / "chunks.json"
+    path.write_text(json.dumps(doc, separators=(",", ":")))
+    for chunk in (1, 4, 5, 7):
+        monkeypatch.setattr(_cocoformat, "CHUNK", chunk)
+        got = list(_cocoformat.iter_top_level(path, {"images"}))
+        assert got == [("info", 1234567890123), ("images", doc["images"][0]), ("images", 4444444),
+                       ("count", 31415926)], chunk
