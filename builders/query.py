@@ -217,8 +217,11 @@ def check_read_only(sql: str) -> list[str]:
         statements = duckdb.extract_statements(sql)
     except duckdb.Error as exc:
         raise QueryError(f"SQL does not parse: {_sandbox_advice(str(exc).splitlines()[0])}") from None
-    except (TypeError, UnicodeError) as exc:
-        raise QueryError(f"SQL does not parse: {exc}") from None
+    except (TypeError, UnicodeError) as exc:  # a lone surrogate: argv bytes that are not UTF-8
+        bad = [i for i, ch in enumerate(sql) if 0xD800 <= ord(ch) <= 0xDFFF] if isinstance(sql, str) else []
+        why = (f"character {bad[0]} is not text (bytes that are not UTF-8?)" if bad
+               else str(exc).splitlines()[0])  # DuckDB's TypeError lists its signature on further lines
+        raise QueryError(f"SQL does not parse: {why}; give the query as UTF-8 text") from None
     if not statements:
         raise QueryError("no SQL statement given")
     for st in statements:

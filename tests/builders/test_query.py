@@ -343,3 +343,78 @@ def test_query_cli_csv_to_a_file_and_a_table_cut_at_max_rows(demo_build, tmp_pat
     assert "(360 rows, 2 shown; --max-rows or --format csv for all)" in proc.stderr
     ids = sorted(pq.read_table(demo_build / "catalog.parquet", columns=["id"]).column("id").to_pylist())
     assert ids[0] in proc.stdout and ids[1] in proc.stdout and ids[2] not in proc.stdout
+
+
+def test_warnings_without_a_callback_are_logged_and_a_report_view_name_taken_is_skipped(demo_build, tmp_path, caplog):
+    """Without `on_warning` a skipped catalog or report is a log warning. A catalog whose view name is that of
+    another build's report (`B--duplicates` -> b__duplicates, beside build `b`'s duplicates.parquet) keeps the
+    name; the report is left out, named."""
+    from builders.query import connect, open_catalogs
+
+    out = tmp_path / "out"
+    _copy_build(demo_build, out / "B--duplicates")
+    shutil.copy(demo_build / "catalog.parquet", _copy_build(demo_build, out / "b") / "duplicates.parquet")
+    (_copy_build(demo_build, out / "broken") / "catalog.parquet").write_bytes(b"PAR1 not a parquet file")
+    with caplog.at_level("WARNING", logger="builders.query"):
+        cats = open_catalogs(out)
+    assert cats.views == {"B--duplicates": "b__duplicates", "b": "b"} and cats.reports == {}
+    taken = (f"skipping report {out / 'b' / 'duplicates.parquet'}: its view name 'b__duplicates' is already taken "
+             f"by catalog {out / 'B--duplicates'}")
+    assert cats.warnings[0] == taken and cats.warnings[1].startswith(f"skipping catalog {out / 'broken'}: ")
+    assert [r.getMessage() for r in caplog.records] == cats.warnings
+    rows = connect(out).execute("SELECT count(*) FROM b__duplicates").fetchone()[0]
+    assert rows == pq.read_metadata(demo_build / "catalog.parquet").num_rows  # the catalog, not the report
+
+
+def test_sql_that_is_not_text_is_one_line():
+    """A query from argv bytes that are not UTF-8 (a lone surrogate) was DuckDB's several-line TypeError."""
+    with pytest.raises(QueryError) as info:
+        check_read_only("SELECT 'caf\udce9'")
+    assert str(info.value) == ("SQL does not parse: character 11 is not text (bytes that are not UTF-8?); give the "
+                               "query as UTF-8 text")
+
+
+class _Connection:
+    """Stands in for a DuckDB connection inside `execute`: its query raises `error`, or (error None) ends 0.3 s
+    after interrupt() (DuckDB's own end within milliseconds, before the waiting thread looks again)."""
+
+    def __init__(self, error=None):
+        import threading
+
+        self.error, self.interrupted, self.ended = error, threading.Event(), threading.Event()
+
+    def sql(self, query):
+        import time
+
+        import duckdb
+
+        try:
+            if self.error is not None:
+                raise self.error
+            self.interrupted.wait(10)
+            time.sleep(0.3)
+            raise duckdb.InterruptException("INTERRUPT Error: Interrupted!")
+        finally:
+            self.ended.set()
+
+    def interrupt(self):
+        self.interrupted.set()
+
+
+def test_ctrl_c_waits_for_the_interrupted_query_and_other_errors_pass_through():
+    import _thread
+    import threading
+
+    from builders.query import execute
+
+    con = _Connection()
+    timer = threading.Timer(0.3, _thread.interrupt_main)
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        execute(con, "SELECT 1")
+    timer.join()
+    assert con.interrupted.is_set() and con.ended.is_set()  # interrupted, and ended before Ctrl-C went on up
+    bug = RuntimeError("not an SQL error")
+    with pytest.raises(RuntimeError) as info:
+        execute(_Connection(bug), "SELECT 1")
+    assert info.value is bug  # a bug keeps its own exception (and traceback), not a QueryError
