@@ -246,3 +246,55 @@ def test_rich_reporter_done_without_a_phase():
     rep.done()
     t = rep.progress.tasks[rep.task]
     assert (t.completed, t.total) == (3, 3)
+
+
+def test_rich_reporter_draws_phases_rates_and_messages(capsys):
+    """The terminal reporter: a bar per phase with its count and rate, message lines between; advancing before a
+    phase or by nothing draws nothing."""
+    from builders.cli import RichReporter
+
+    with RichReporter() as rep:
+        rep.advance(5)  # no phase yet
+        rep.phase("shards", total=4)
+        rep.advance(0)
+        rep.advance(4)
+        rep.message("one message line")
+        rep.done()
+    err = capsys.readouterr().err
+    assert "one message line" in err and "shards" in err and "4/4" in err and "img/s" in err, err
+    assert "5/" not in err
+
+
+def test_query_output_that_cannot_be_written_is_one_line(tmp_path):
+    """`-o` into a place that takes no new file (/proc: ENOENT, no advice of its own; /sys: refused), onto a
+    device, and stdout on a full device: one line each, exit 2."""
+    proc = run_cli("query", "SELECT 1", "--out", str(tmp_path), "-f", "csv", "-o", "/proc/self/x.csv", check=False)
+    assert_clean_error(proc, "cannot write /proc/self/x.csv (No such file or directory); nothing was written")
+    proc = run_cli("query", "SELECT 1", "--out", str(tmp_path), "-f", "csv", "-o", "/sys/x.csv", check=False)
+    assert_clean_error(proc, "cannot write /sys/", "nothing was written")
+    proc = run_cli("query", "SELECT 1", "--out", str(tmp_path), "-o", "/dev/null", check=False)
+    assert_clean_error(proc, "--output /dev/null exists and is not a regular file")
+    import subprocess
+
+    from tests.helpers import BIN
+
+    with open("/dev/full", "w") as full:
+        proc = subprocess.run([str(BIN / "builders"), "query", "SELECT 1", "--out", str(tmp_path), "-f", "csv"],
+                              stdout=full, stderr=subprocess.PIPE, text=True)
+    assert_clean_error(proc, "no space left on", "writing standard output")
+    assert "nothing was written" not in proc.stderr
+
+
+def test_query_stdout_error_without_advice_keeps_its_traceback(tmp_path):
+    """An OSError the writing errors do not cover (stdout open read-only: EBADF) is a bug's traceback, not a
+    message that would hide it."""
+    import subprocess
+
+    from tests.helpers import BIN
+
+    (tmp_path / "stdout").write_text("")
+    with open(tmp_path / "stdout", "rb") as read_only:
+        proc = subprocess.run([str(BIN / "builders"), "query", "SELECT 1", "--out", str(tmp_path), "-f", "json"],
+                              stdout=read_only, stderr=subprocess.PIPE, text=True)
+    assert proc.returncode == 1 and "Traceback" in proc.stderr and "Bad file descriptor" in proc.stderr, proc.stderr
+    assert "error:" not in proc.stderr.splitlines()[-1]
