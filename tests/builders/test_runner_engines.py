@@ -55,3 +55,26 @@ def test_an_unpicklable_exception_arrives_as_its_type_and_text():
 def test_a_dead_worker_is_a_build_error_not_a_hang():
     with pytest.raises(BuildError, match=r"a worker process died \(exit code 7\)"):
         list(runner.run(die_on_two, [1, 2], workers=2, engine="processes"))
+
+
+def test_a_workers_report_of_nothing_leaves_the_shared_count():
+    import multiprocessing
+
+    counter = multiprocessing.get_context("spawn").Value("q", 0)
+    report = runner._SharedCount(counter)
+    report(0)
+    assert counter.value == 0
+    report(3)
+    report(2)
+    assert counter.value == 5
+
+
+def test_a_task_function_that_cannot_reach_the_workers_starts_none():
+    """The spawned workers get the task function by pickling: a lambda fails before any worker starts, and the
+    engine's clean-up has no process to wait for (none was started)."""
+    import multiprocessing
+    import pickle
+
+    with pytest.raises((AttributeError, pickle.PicklingError), match="pickle"):
+        list(runner.run(lambda x, progress: x, [1, 2], workers=2, engine="processes"))
+    assert multiprocessing.active_children() == []

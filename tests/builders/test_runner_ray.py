@@ -7,11 +7,12 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
-from builders import shard_task
+from builders import runner, shard_task
 from builders.build import BuildOptions, build
 
 ray = pytest.importorskip("ray")
@@ -49,6 +50,24 @@ def crash_once(task, progress):
         marker.touch()
         os._exit(1)
     return result
+
+
+def nap(seconds: float, progress) -> float:
+    time.sleep(seconds)
+    return seconds
+
+
+def test_the_engine_starts_and_stops_its_own_ray_and_cancels_what_is_left():
+    """No Ray instance in this process (this test runs before the module's `ray_local`): the engine starts a
+    local one and shuts it down when done; a caller that stops reading early cancels the task still running."""
+    if ray.is_initialized():
+        pytest.skip("a Ray instance already runs in this process (run this test first)")
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # nap runs on the workers
+    results = runner.RayEngine().map(nap, [0.0, 60.0])  # no on_progress: results only
+    t0 = time.monotonic()
+    assert next(results) == 0.0 and ray.is_initialized()
+    results.close()  # the caller stops: the 60 s task is cancelled, the engine's Ray is stopped
+    assert not ray.is_initialized() and time.monotonic() - t0 < 50
 
 
 def test_ray_engine_equals_local_byte_for_byte_resumes_and_retries(ray_local, sample_root, tmp_path):
