@@ -151,3 +151,32 @@ def test_load_chain_base_must_be_a_name(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_chain("a", lambda name: tmp_path / f"{name}.toml")
     assert str(info.value) == f"{tmp_path / 'a.toml'}: base must be the name of another preset (a string), got 3"
+
+
+def test_load_toml_of_a_missing_file_a_folder_and_a_fifo(tmp_path):
+    import os
+
+    from tests.helpers import one_line_error
+
+    load = tomlcfg.load_toml
+    assert one_line_error(ConfigError, load, tmp_path / "nope.toml") == f"{tmp_path / 'nope.toml'}: no such file"
+    assert one_line_error(ConfigError, load, tmp_path) == f"{tmp_path} is a folder, not a file; give a TOML file"
+    os.mkfifo(tmp_path / "pipe.toml")  # never opened: the read would block
+    assert one_line_error(ConfigError, tomlcfg.load_toml, tmp_path / "pipe.toml") == (
+        f"{tmp_path / 'pipe.toml'} is a FIFO (named pipe), not a file; give a TOML file")
+
+
+def test_ranged_wants_an_immutable_default_and_field_range_a_known_field():
+    from slotmim_core.tomlcfg import Range, field_range, ranged
+
+    with pytest.raises(TypeError, match="give a tuple"):
+        ranged([1, 2], Range(0, None))
+
+    @dataclass
+    class Rates:
+        lr: float = ranged(1e-3, Range(0, None, True))
+        name: str = "x"
+
+    assert field_range(Rates, "lr").contains(0.5) and field_range(Rates, "name") is None
+    with pytest.raises(KeyError, match="momentum"):
+        field_range(Rates(), "momentum")
