@@ -88,3 +88,25 @@ def test_command_modules_form_no_import_circle():
     code = ("import sys, evals.manipulation.cli; assert 'evals.cli' not in sys.modules, 'circle'; "
             "import evals.cli_common")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_a_suite_that_lacks_the_interface_is_not_available(monkeypatch):
+    """A registered suite module without the whole interface is left out of available_suites(), and asking for it
+    names what it lacks; suite_of() finds a task's suite among the others."""
+    import types
+
+    import slotmim_core.robots as robots
+    from slotmim_core.registry import Registry
+
+    partial = types.ModuleType("half_written_suite")
+    partial.NAME, partial.TASKS = "partial", {"hammer-v3": None}
+    suites = Registry("robot suite", error=RobotError)
+    suites.add("partial", partial, "a suite half written")
+    suites.add("metaworld", robots.SUITES.get("metaworld"), "Meta-World")
+    monkeypatch.setattr(robots, "SUITES", suites)
+    assert robots.available_suites() == ["metaworld"]
+    with pytest.raises(RobotError) as info:
+        robots.get_suite("partial")
+    assert str(info.value) == ("robot suite 'partial' is not available here (half_written_suite lacks ACTION_DIM, "
+                               "make_env, make_expert of the suite interface)")
+    assert robots.suite_of("hammer-v3") == "metaworld"  # the half-written suite is not asked
