@@ -199,9 +199,7 @@ class Ego4D(Source):
                 info = probe(root / version / "full_scale" / fname)
                 # An unreadable file keeps one candidate (t = 0), so a build that samples it records
                 # why it could not be used instead of silently skipping it.
-                duration = None if isinstance(info, Reject) else info.duration_s
-                if duration is not None and not math.isfinite(duration):
-                    duration = None
+                duration = None if isinstance(info, Reject) else info.duration_s  # finite: int ticks x Fraction
                 if duration is not None:
                     duration = min(duration, MAX_DURATION_S)
             for t_ms in candidate_times_ms(duration, interval_ms):

@@ -617,3 +617,24 @@ def test_ego4d_durations_options_and_folders(tmp_path):
     (folder / "b.txt").write_text("x")
     (folder / "c.MP4").write_bytes(b"x")
     assert get_source("ego4d").video_files(tmp_path) == {"c": ("v1", "c.MP4")}
+
+
+def test_a_metadata_file_that_is_no_file_is_one_line(tmp_path):
+    """ego4d.json as a folder, or v2/ego4d.json (the next place looked at) as a FIFO that would block the read."""
+    import os
+
+    from builders.records import LayoutError
+    from builders.sources import get_source
+
+    source = get_source("ego4d")
+    assert source.metadata_path(tmp_path) is None
+    (tmp_path / "v2").mkdir()
+    os.mkfifo(tmp_path / "v2" / "ego4d.json")
+    for path, kind in ((tmp_path / "v2" / "ego4d.json", "is a FIFO (named pipe), not a file"),
+                       (tmp_path / "ego4d.json", "is a folder, not a file")):
+        if kind.startswith("is a folder"):
+            path.mkdir()
+        with pytest.raises(LayoutError) as info:
+            source.metadata_path(tmp_path)
+        assert str(info.value) == (f"source 'ego4d': metadata file {path} {kind}; put the ego4d.json of your Ego4D "
+                                   "download there")
