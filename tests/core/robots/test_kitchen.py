@@ -197,3 +197,63 @@ def test_unknown_task_and_camera_are_one_line_errors():
         KitchenEnv("kettle")
     with pytest.raises(RobotError, match="the kitchen has no camera 'top'"):
         KitchenEnv("micro_open", "top")
+
+
+def test_pixels_without_a_camera_and_a_task_body_the_model_lacks_are_one_line_errors():
+    import dataclasses
+
+    with KitchenEnv("light_on") as env:  # physics only
+        with pytest.raises(KitchenError, match=r"KitchenEnv\(light_on\) was made without a camera; pass camera= to"):
+            env.render()
+        with pytest.raises(KitchenError, match=r"made without a camera; pass camera= for masks"):
+            env.role_mask()
+        assert env.role_geoms()["object"].size > 0
+        env.spec = dataclasses.replace(env.spec, bodies=(*env.spec.bodies, "no_such_body"))
+        lacks = r"the kitchen model lacks a body of .*'no_such_body'.* \(task light_on\)"
+        with pytest.raises(KitchenError, match=lacks):
+            env.role_geoms()
+
+
+def test_left_door_script_and_a_task_without_one():
+    """The left door's script (the planner's task, so no demo runs it) plans its arc, and its first action moves the
+    arm within the action bounds; a task without a script is refused when the expert first plans."""
+    from slotmim_core.robots.kitchen import KitchenExpert
+
+    with KitchenEnv("ldoor_open") as env:
+        env.reset(3)
+        expert = KitchenExpert("ldoor_open")
+        action = expert(env)
+        assert action.shape == (9,) and np.all(np.abs(action) <= 1) and np.any(action[:7] != 0)
+        assert len(expert.waypoints) > 13  # approach, grasp and the 13 points of the arc
+        with pytest.raises(ValueError, match="no scripted expert for kitchen task 'kettle'"):
+            KitchenExpert("kettle")(env)
+
+
+def test_unguided_planner_reaches_then_plans_and_run_planner_is_its_loop():
+    """ldoor_open's planner (not guided by a script): straight joint-space reaching until the reach pose or
+    REACH_STEPS, then sampled plans (2 samples, 1 round here); run_planner is the same loop, recorded."""
+    from slotmim_core.robots.kitchen.planner import REACH_STEPS, _Points, run_planner
+
+    steps = REACH_STEPS + 2
+    with KitchenEnv("ldoor_open") as env:
+        actions, success, gym = run_planner(env, 5, horizon=steps, samples=2, iterations=1)
+        assert actions.shape == (steps, 9) and actions.dtype == np.float32 and success.shape == gym.shape == (steps,)
+        env.reset(5)
+        planner = Planner(env, 5, samples=2, iterations=1)
+        assert not planner.guided
+        manual = []
+        for _ in range(steps):
+            manual.append(planner(env))
+            env.step(manual[-1])
+        assert not planner.reaching and planner.t == steps
+        np.testing.assert_array_equal(actions, np.asarray(manual, dtype=np.float32))
+        # the approach point: at the handle, then behind the door once it is open past the switch angle
+        import mujoco
+
+        points = _Points(env)
+        env.reset(5)
+        np.testing.assert_allclose(points(env.data), env.data.site_xpos[points.site] + points.handle)
+        env.data.qpos[points.index] = -0.8
+        mujoco.mj_forward(env.model, env.data)
+        door = env.data.xpos[points.door] + env.data.xmat[points.door].reshape(3, 3) @ points.behind
+        np.testing.assert_allclose(points(env.data), door)
