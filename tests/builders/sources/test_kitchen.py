@@ -215,3 +215,36 @@ def test_kitchen_expert_failure_and_a_replay_that_diverges(tmp_path):
     assert [(r.frame_index, getattr(p, "reason", "image")) for r, p in got] == [
         (0, "image"), (2, "replay diverged"), (3, "replay diverged")]
     assert "!= recorded [0.0" in got[1][1].detail
+
+
+def test_a_planned_episode_is_replayed_by_its_actions_and_a_changed_flag_is_rejected(tmp_path, monkeypatch):
+    """The left door's planner episode (4 steps: the reach only, no sampling) is replayed from its recorded
+    actions, frames 1 and 3 rendered; a recorded success flag the replay does not give rejects that frame on."""
+    import dataclasses
+
+    from builders.records import Record, Reject
+    from builders.sources import get_source
+    from slotmim_core.robots.kitchen import TASKS as KITCHEN_TASKS
+    from slotmim_core.robots.kitchen import KitchenEnv, demonstrate
+    from slotmim_core.robots.rendering import RenderSettings
+
+    monkeypatch.setenv("SLOTMIM_CACHE", str(tmp_path / "cache"))  # load()'s episode cache: not ~/.cache
+    task, seed, horizon = "ldoor_open", 11, 4
+    with KitchenEnv(task) as env:
+        episode = demonstrate(env, seed, horizon, tmp_path / "cache")
+    assert episode.demonstrator == "planner"
+    uid = f"kitchen/{task}/000"
+    meta = {"task": task, "camera": KITCHEN_TASKS[task].camera, "render": RenderSettings(32, 32).to_dict(),
+            "demonstrator": "planner", "episode_seed": seed, "horizon": horizon}
+    records = [Record(id=f"{uid}/{t:03d}", source="kitchen", source_split="train", source_path=uid, video_uid=uid,
+                      frame_index=t, meta={**meta, "action": [round(float(a), 6) for a in episode.actions[t]],
+                                           "success": bool(episode.success[t])}) for t in (1, 3)]
+    source = get_source("kitchen", {"tasks": [{"name": task}]})
+    got = list(source.load(tmp_path, records))
+    assert [r.id for r, _ in got] == [f"{uid}/001", f"{uid}/003"]
+    assert all(not isinstance(frame, Reject) and frame.size == (32, 32) for _, frame in got)
+    flipped = dataclasses.replace(records[0], meta={**records[0].meta, "success": not records[0].meta["success"]})
+    got = list(source.load(tmp_path, [flipped, records[1]]))
+    assert [(r.id, type(v).__name__) for r, v in got] == [(f"{uid}/001", "Reject"), (f"{uid}/003", "Reject")]
+    assert got[0][1].reason == "replay diverged" and got[0][1].detail == (
+        f"{uid}/001: replayed success {records[0].meta['success']} != recorded {flipped.meta['success']}")
