@@ -248,3 +248,11 @@ def test_a_planned_episode_is_replayed_by_its_actions_and_a_changed_flag_is_reje
     assert [(r.id, type(v).__name__) for r, v in got] == [(f"{uid}/001", "Reject"), (f"{uid}/003", "Reject")]
     assert got[0][1].reason == "replay diverged" and got[0][1].detail == (
         f"{uid}/001: replayed success {records[0].meta['success']} != recorded {flipped.meta['success']}")
+
+
+@pytest.mark.xfail(strict=True, reason="bug, not fixed here (builders/sources/kitchen.py is another helper's file): "
+                   "the documented option episode_cache is missing from Kitchen.known_options")
+def test_the_documented_episode_cache_option_is_accepted():
+    from builders.sources import get_source
+
+    get_source("kitchen", {"tasks": [{"name": TASK}], "episode_cache": False}).check_options()
