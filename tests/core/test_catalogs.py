@@ -119,3 +119,12 @@ def test_a_catalog_whose_pages_are_damaged_is_one_line(demo_build, tmp_path):
     damaged = catalogs.Catalog.open(copy)
     message = one_line_error(catalogs.BadCatalog, damaged.read_table, ["id"])
     assert message.startswith(f"catalog {damaged.path} could not be read as Parquet (") and "builders build" in message
+
+
+def test_a_shard_name_that_is_a_symlink_loop_is_one_line(tmp_path):
+    (tmp_path / "shards").mkdir()
+    (tmp_path / "shards" / "loop.tar").symlink_to(tmp_path / "shards" / "loop.tar")
+    with pytest.raises(catalogs.BadCatalog) as info:
+        catalogs.shard_path(tmp_path, "loop.tar")
+    assert str(info.value).startswith(f"catalog {tmp_path}: shard 'loop.tar' cannot be resolved (")
+    assert str(info.value).endswith("); rebuild it with `builders build`") and "\n" not in str(info.value)

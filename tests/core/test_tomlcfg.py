@@ -180,3 +180,11 @@ def test_ranged_wants_an_immutable_default_and_field_range_a_known_field():
     assert field_range(Rates, "lr").contains(0.5) and field_range(Rates, "name") is None
     with pytest.raises(KeyError, match="momentum"):
         field_range(Rates(), "momentum")
+
+
+def test_load_toml_of_a_file_whose_read_fails_is_one_line():
+    """/proc/self/mem: a regular file (size 0) whose read fails with EIO at offset 0."""
+    from tests.helpers import one_line_error
+
+    assert one_line_error(ConfigError, tomlcfg.load_toml, "/proc/self/mem") == (
+        "/proc/self/mem: cannot be read (Input/output error)")
