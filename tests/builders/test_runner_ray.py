@@ -14,6 +14,7 @@ import pytest
 
 from builders import runner, shard_task
 from builders.build import BuildOptions, build
+from builders.records import LayoutError
 
 ray = pytest.importorskip("ray")
 pytestmark = pytest.mark.ray
@@ -120,3 +121,18 @@ class Progress:
 
     def message(self, text):
         pass
+
+
+def fail_on_two(x: int, progress) -> int:
+    if x == 2:
+        raise LayoutError(f"task {x}: bad layout")
+    progress(1)
+    return x
+
+
+def test_a_ray_task_exception_reaches_the_caller_as_itself(ray_local):
+    """As on the local engines: the task's own exception type and message (not Ray's wrapper), not retried."""
+    seen: list[int] = []
+    with pytest.raises(LayoutError, match="task 2: bad layout"):
+        list(runner.RayEngine().map(fail_on_two, [1, 2], on_progress=seen.append))
+    assert sum(seen) <= 1
