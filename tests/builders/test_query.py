@@ -348,19 +348,23 @@ def test_query_cli_csv_to_a_file_and_a_table_cut_at_max_rows(demo_build, tmp_pat
 def test_warnings_without_a_callback_are_logged_and_a_report_view_name_taken_is_skipped(demo_build, tmp_path, caplog):
     """Without `on_warning` a skipped catalog or report is a log warning. A catalog whose view name is that of
     another build's report (`B--duplicates` -> b__duplicates, beside build `b`'s duplicates.parquet) keeps the
-    name; the report is left out, named."""
+    name; the report is left out, named, and so is a report file that does not read."""
     from builders.query import connect, open_catalogs
 
     out = tmp_path / "out"
     _copy_build(demo_build, out / "B--duplicates")
     shutil.copy(demo_build / "catalog.parquet", _copy_build(demo_build, out / "b") / "duplicates.parquet")
+    (out / "b" / "leakage.parquet").write_bytes(b"PAR1 cut short")  # a damaged report: skipped, named
     (_copy_build(demo_build, out / "broken") / "catalog.parquet").write_bytes(b"PAR1 not a parquet file")
     with caplog.at_level("WARNING", logger="builders.query"):
         cats = open_catalogs(out)
     assert cats.views == {"B--duplicates": "b__duplicates", "b": "b"} and cats.reports == {}
     taken = (f"skipping report {out / 'b' / 'duplicates.parquet'}: its view name 'b__duplicates' is already taken "
              f"by catalog {out / 'B--duplicates'}")
-    assert cats.warnings[0] == taken and cats.warnings[1].startswith(f"skipping catalog {out / 'broken'}: ")
+    assert cats.warnings[0] == taken and len(cats.warnings) == 3
+    assert cats.warnings[1].startswith(f"skipping report {out / 'b' / 'leakage.parquet'}: it does not read (")
+    assert cats.warnings[2].startswith(f"skipping catalog {out / 'broken'}: ")
+    assert "b__leakage" not in {r[0] for r in cats.con.execute("SELECT view_name FROM duckdb_views()").fetchall()}
     assert [r.getMessage() for r in caplog.records] == cats.warnings
     rows = connect(out).execute("SELECT count(*) FROM b__duplicates").fetchone()[0]
     assert rows == pq.read_metadata(demo_build / "catalog.parquet").num_rows  # the catalog, not the report
