@@ -28,3 +28,24 @@ def test_triton_first_without_triton_and_with_a_broken_install(tmp_path, monkeyp
     rendering.import_triton_first()
     assert "triton" not in sys.modules  # its import was tried and failed
     assert importlib.util.find_spec("triton").origin == str(tmp_path / "triton" / "__init__.py")
+
+
+def test_rendering_without_a_gl_context_is_one_line():
+    """MUJOCO_GL=glfw with no display (a desktop setting on a headless machine): the first render is one line
+    saying which backends work headless, not MuJoCo's FatalError."""
+    import os
+    import subprocess
+
+    code = ("import mujoco\n"
+            "from slotmim_core.robots.rendering import Camera, RenderSettings, RobotError\n"
+            "model = mujoco.MjModel.from_xml_string('<mujoco><worldbody><camera name=\"eye\"/></worldbody></mujoco>')\n"
+            "try:\n"
+            "    Camera(model, mujoco.MjData(model), 'eye', RenderSettings(16, 16)).render()\n"
+            "except RobotError as exc:\n"
+            "    print(exc)\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    proc = subprocess.run([sys.executable, "-c", code], env={**env, "MUJOCO_GL": "glfw"}, capture_output=True,
+                          text=True, timeout=300)
+    lines = proc.stdout.strip().splitlines()
+    assert proc.returncode == 0 and len(lines) == 1, (proc.stdout, proc.stderr)
+    assert lines[0].startswith("offscreen rendering failed with MUJOCO_GL=glfw (") and "MUJOCO_GL=egl" in lines[0]
