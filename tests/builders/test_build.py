@@ -278,3 +278,18 @@ def test_build_refuses_when_decontamination_removes_every_image(tmp_path):
     with pytest.raises(BuildError, match="recipe valonly: every image was removed as a duplicate or evaluation"):
         build(BuildOptions(str(recipe), tmp_path, tmp_path / "out", workers=1, decontaminate=True))
     assert not (tmp_path / "out" / "valonly" / "build.json").exists()
+
+
+def test_a_missing_data_root_with_a_source_that_does_not_exist(tmp_path):
+    """Whether a recipe builds without raw data is asked of its sources; a source name that does not exist needs
+    raw data as far as the data root check knows (the unknown name is refused once a data root is there)."""
+    from builders.build import BuildError, BuildOptions, build
+
+    recipe = tmp_path / "typo.toml"
+    recipe.write_text('name = "typo"\n[[components]]\nsource = "imagenett"\n')
+    with pytest.raises(BuildError, match=f"data root {tmp_path / 'none'} does not exist; pass --data-root DIR"):
+        build(BuildOptions(recipe=str(recipe), data_root=tmp_path / "none", out=tmp_path / "out", workers=1))
+    (tmp_path / "data").mkdir()
+    with pytest.raises(BuildError, match="imagenett"):
+        build(BuildOptions(recipe=str(recipe), data_root=tmp_path / "data", out=tmp_path / "out", workers=1))
+    assert not (tmp_path / "out" / "typo").exists()
