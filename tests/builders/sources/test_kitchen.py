@@ -219,9 +219,8 @@ def test_kitchen_expert_failure_and_a_replay_that_diverges(tmp_path):
 
 def test_a_planned_episode_is_replayed_by_its_actions_and_a_changed_flag_is_rejected(tmp_path, monkeypatch):
     """The left door's planner episode (4 steps: the reach only, no sampling) is replayed from its recorded
-    actions, frames 1 and 3 rendered; a recorded success flag the replay does not give rejects that frame on."""
-    import dataclasses
-
+    actions, frames 1 and 3 rendered; in a copy whose recorded success flag at frame 1 the replay does not give,
+    that frame and the later ones are rejected."""
     from builders.records import Record, Reject
     from builders.sources import get_source
     from slotmim_core.robots.kitchen import TASKS as KITCHEN_TASKS
@@ -231,23 +230,24 @@ def test_a_planned_episode_is_replayed_by_its_actions_and_a_changed_flag_is_reje
     monkeypatch.setenv("SLOTMIM_CACHE", str(tmp_path / "cache"))  # load()'s episode cache: not ~/.cache
     task, seed, horizon = "ldoor_open", 11, 4
     with KitchenEnv(task) as env:
-        episode = demonstrate(env, seed, horizon, tmp_path / "cache")
+        episode = demonstrate(env, seed, horizon)
     assert episode.demonstrator == "planner"
-    uid = f"kitchen/{task}/000"
     meta = {"task": task, "camera": KITCHEN_TASKS[task].camera, "render": RenderSettings(32, 32).to_dict(),
             "demonstrator": "planner", "episode_seed": seed, "horizon": horizon}
-    records = [Record(id=f"{uid}/{t:03d}", source="kitchen", source_split="train", source_path=uid, video_uid=uid,
+
+    def record(uid: str, t: int, flip: bool = False) -> Record:
+        return Record(id=f"{uid}/{t:03d}", source="kitchen", source_split="train", source_path=uid, video_uid=uid,
                       frame_index=t, meta={**meta, "action": [round(float(a), 6) for a in episode.actions[t]],
-                                           "success": bool(episode.success[t])}) for t in (1, 3)]
-    source = get_source("kitchen", {"tasks": [{"name": task}]})
-    got = list(source.load(tmp_path, records))
-    assert [r.id for r, _ in got] == [f"{uid}/001", f"{uid}/003"]
-    assert all(not isinstance(frame, Reject) and frame.size == (32, 32) for _, frame in got)
-    flipped = dataclasses.replace(records[0], meta={**records[0].meta, "success": not records[0].meta["success"]})
-    got = list(source.load(tmp_path, [flipped, records[1]]))
-    assert [(r.id, type(v).__name__) for r, v in got] == [(f"{uid}/001", "Reject"), (f"{uid}/003", "Reject")]
-    assert got[0][1].reason == "replay diverged" and got[0][1].detail == (
-        f"{uid}/001: replayed success {records[0].meta['success']} != recorded {flipped.meta['success']}")
+                                           "success": bool(episode.success[t]) != flip})
+
+    kept, changed = f"kitchen/{task}/000", f"kitchen/{task}/001"
+    records = [record(kept, 1), record(kept, 3), record(changed, 1, flip=True), record(changed, 3)]
+    got = list(get_source("kitchen", {"tasks": [{"name": task}]}).load(tmp_path, records))  # one environment
+    assert [r.id for r, _ in got] == [r.id for r in records]
+    assert all(not isinstance(frame, Reject) and frame.size == (32, 32) for _, frame in got[:2])
+    assert [(v.reason, v.detail) for _, v in got[2:]] == [("replay diverged", f"{changed}/001: replayed success "
+                                                           f"{bool(episode.success[1])} != recorded "
+                                                           f"{not episode.success[1]}")] * 2
 
 
 @pytest.mark.xfail(strict=True, reason="bug, not fixed here (builders/sources/kitchen.py is another helper's file): "
