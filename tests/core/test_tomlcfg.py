@@ -230,3 +230,38 @@ def test_pairs_are_ordered_and_declared_next_to_the_field():
         tomlcfg.check_pairs(Outer(_Section(span=(0.5, 0.4))), "cfg")
     with pytest.raises(TypeError, match="pair=True"):
         tomlcfg.ranged(0.5, tomlcfg.Range(0, 1), pair=True)
+def test_load_toml_of_a_missing_file_a_folder_and_a_fifo(tmp_path):
+    import os
+
+    from tests.helpers import one_line_error
+
+    load = tomlcfg.load_toml
+    assert one_line_error(ConfigError, load, tmp_path / "nope.toml") == f"{tmp_path / 'nope.toml'}: no such file"
+    assert one_line_error(ConfigError, load, tmp_path) == f"{tmp_path} is a folder, not a file; give a TOML file"
+    os.mkfifo(tmp_path / "pipe.toml")  # never opened: the read would block
+    assert one_line_error(ConfigError, tomlcfg.load_toml, tmp_path / "pipe.toml") == (
+        f"{tmp_path / 'pipe.toml'} is a FIFO (named pipe), not a file; give a TOML file")
+
+
+def test_ranged_wants_an_immutable_default_and_field_range_a_known_field():
+    from slotmim_core.tomlcfg import Range, field_range, ranged
+
+    with pytest.raises(TypeError, match="give a tuple"):
+        ranged([1, 2], Range(0, None))
+
+    @dataclass
+    class Rates:
+        lr: float = ranged(1e-3, Range(0, None, True))
+        name: str = "x"
+
+    assert field_range(Rates, "lr").contains(0.5) and field_range(Rates, "name") is None
+    with pytest.raises(KeyError, match="momentum"):
+        field_range(Rates(), "momentum")
+
+
+def test_load_toml_of_a_file_whose_read_fails_is_one_line():
+    """/proc/self/mem: a regular file (size 0) whose read fails with EIO at offset 0."""
+    from tests.helpers import one_line_error
+
+    assert one_line_error(ConfigError, tomlcfg.load_toml, "/proc/self/mem") == (
+        "/proc/self/mem: cannot be read (Input/output error)")
