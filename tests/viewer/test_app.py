@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 from types import SimpleNamespace
+from urllib.parse import unquote
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -239,3 +240,157 @@ def test_app_page_size_results_without_folder_and_hosts(tmp_path, demo_build):
     assert _cache_headers(SimpleNamespace(sha256="ab" * 32, ident="x"))["ETag"] == f'"{"ab" * 32}"'
     assert HostCheck.host_of("[::1]:8000") == "[::1]" and HostCheck.host_of("[::1") == "[::1"
     assert HostCheck.host_of("Example.org:80") == "example.org"
+
+
+@pytest.fixture(scope="module")
+def odd_root(demo_build, tmp_path_factory):
+    """An output root: `demo`; `odd`, a copy whose first rows are broken in one way each (meta that is not
+    JSON, a shard file that is gone, a shard path that leaves shards/, a byte range that is no image) and whose
+    duplicates report lacks the column the image page looks for; `nosplit`, a copy without `source_split`."""
+    out = tmp_path_factory.mktemp("odd") / "cats"
+    shutil.copytree(demo_build, out / "demo")
+    shutil.copytree(demo_build, out / "odd")
+    tbl = pq.read_table(out / "odd" / "catalog.parquet").sort_by("id")
+    cols = {c: tbl.column(c).to_pylist() for c in ("meta", "shard", "offset", "size")}
+    cols["meta"][0] = "{not json"
+    cols["shard"][1] = "gone.tar"
+    cols["shard"][2] = "../escape.tar"
+    cols["offset"][3], cols["size"][3] = 0, 512  # the shard's first tar header: bytes, but no image
+    for name, typ in (("meta", pa.string()), ("shard", pa.string()), ("offset", pa.int64()), ("size", pa.int64())):
+        tbl = tbl.set_column(tbl.schema.get_field_index(name), name, pa.array(cols[name], typ))
+    write_catalog(out / "odd", tbl)
+    ids = tbl.column("id").to_pylist()
+    pq.write_table(pa.table({"id": [ids[0]], "kept": [ids[5]]}), out / "odd" / "duplicates.parquet")
+    shutil.copytree(demo_build, out / "nosplit")
+    plain = pq.read_table(out / "nosplit" / "catalog.parquet")
+    write_catalog(out / "nosplit", plain.drop_columns(["source_split"]))
+    return out, ids
+
+
+@pytest.fixture(scope="module")
+def odd(odd_root):
+    out, ids = odd_root
+    return TestClient(create_app(out, encoders=["timm:vit_tiny_patch16_224"])), ids
+
+
+def _error(page: str) -> str:
+    return html.unescape(re.search(r'<p class="error"[^>]*>(.*?)</p>', page, re.S).group(1))
+
+
+def test_image_pages_of_broken_rows_say_what_is_wrong(odd):
+    c, ids = odd
+    page = c.get("/image/odd", params={"id": ids[0]})
+    assert page.status_code == 200 and '<pre id="meta">{not json</pre>' in page.text  # shown as it is
+    assert "duplicates.parquet does not read (KeyError)" in page.text  # the report that lacks duplicate_of
+    escape = c.get("/image/odd", params={"id": ids[2]})
+    assert escape.status_code == 200 and "'../escape.tar' leaves the catalog's shards/ folder" in _error(escape.text)
+    gone = c.get("/img/odd", params={"id": ids[1]})
+    assert gone.status_code == 422 and "gone.tar" in gone.text
+    junk = c.get("/thumb/odd", params={"id": ids[3]})
+    assert junk.status_code == 422 and junk.text == f"{ids[3]}: not a decodable image (UnidentifiedImageError)"
+    assert c.get("/image/odd").status_code == 400 and "which image?" in c.get("/image/odd").text
+    for url in ("/img/odd", "/thumb/odd"):
+        r = c.get(url)
+        assert r.status_code == 404 and r.text == "which image? pass ?id=..."
+
+
+def test_a_thumbnail_the_browser_has_is_not_sent_again(odd):
+    c, ids = odd
+    row = _rows(c.app.state.app.store.build_dir("demo"))[ids[40]]
+    r = c.get("/thumb/demo", params={"id": ids[40]}, headers={"If-None-Match": f'"{row["sha256"]}"'})
+    assert r.status_code == 304 and r.content == b"" and r.headers["etag"] == f'"{row["sha256"]}"'
+    fresh = c.get("/thumb/demo", params={"id": ids[40]}, headers={"If-None-Match": '"other"'})
+    assert fresh.status_code == 200 and fresh.content[:2] == b"\xff\xd8"
+
+
+def test_a_catalog_without_a_column_is_one_line_per_page(odd):
+    c, _ = odd
+    index = c.get("/").text
+    assert re.search(r"BadCatalog: [^<]*nosplit[^<]*no column source_split", html.unescape(index))
+    assert 'href="/catalog/demo"' in index  # the other catalogs are listed as usual
+    page = c.get("/catalog/nosplit")
+    assert page.status_code == 500 and _error(page.text).startswith("nosplit: stats do not compute (BadCatalog: ")
+    explore = c.get("/catalog/nosplit/explore")
+    why = _error(explore.text)
+    assert explore.status_code == 422 and why.startswith("nosplit: cannot be explored (BinderException") and \
+        "source_split" in why
+    bad_page = c.get("/catalog/demo/explore", params={"page": "-1"})
+    assert bad_page.status_code == 400 and "page must be a whole number" in _error(bad_page.text)
+    nope = c.get("/catalog/nope/explore")
+    assert nope.status_code == 404 and _error(nope.text) == "no catalog named 'nope'"
+
+
+def test_similar_page_refusals_before_any_encoder_is_loaded(odd):
+    c, ids = odd
+    r = c.get("/similar/demo")
+    assert r.status_code == 400 and "which image? pass ?id=..." in r.text
+    r = c.get("/similar/nope", params={"id": ids[0]})
+    assert r.status_code == 404 and "no catalog named" in _error(r.text)
+    assert c.app.state.app.similar._encoders == {}  # nothing was loaded for a refusal
+
+
+def test_sql_page_counts_without_charts_and_when_the_result_cannot_be_grouped(odd):
+    c, _ = odd
+    r = c.get("/sql", params={"q": "SELECT 1 AS x", "charts": "0"})
+    assert r.status_code == 200 and 'of <b id="sql-total">1</b>' in r.text and 'id="chart-' not in r.text
+    # A chart column of another type: the grouping fails, the count is made without charts.
+    r = c.get("/sql", params={"q": "SELECT [1, 2] AS num_objects, 'x' AS id"})
+    assert r.status_code == 200 and 'of <b id="sql-total">1</b>' in r.text and 'id="chart-objects"' not in r.text
+    for q, words in (("SELECT * FROM nope", "does not exist! (views: demo, "),
+                     ("SELECT CAST('x' AS INT) AS v", "Conversion Error: Could not convert string 'x' to INT32")):
+        r = c.get("/sql", params={"q": q})
+        assert r.status_code == 400 and words in _error(r.text), q
+
+
+def test_sql_page_of_a_result_too_large_to_count_in_time(serve_root):
+    """The first rows come back at once; counting all of them runs past the time limit: the page shows the rows
+    with no total and no charts, and does not fail."""
+    app = create_app(serve_root)
+    app.state.app.store.sql_timeout_s = 0.5
+    r = TestClient(app).get("/sql", params={"q": "SELECT range AS id FROM range(1000000000000)", "per": "25"})
+    assert r.status_code == 200 and 'id="sql-total"' not in r.text and 'id="chart-' not in r.text
+    assert r.text.count("<tr><td>") == 25 and 'id="next"' in r.text
+
+
+def test_report_that_breaks_after_start_up(demo_build, tmp_path):
+    """A report file rewritten with garbage while the server runs (the build's identity covers build.json and
+    catalog.parquet only): the explorer goes on without its status arm, its pairs page is one line (422)."""
+    out = tmp_path / "cats"
+    shutil.copytree(demo_build, out / "demo")
+    pq.write_table(pa.table({"id": ["a"], "other_id": ["b"]}), out / "demo" / "near_duplicates.parquet")
+    c = TestClient(create_app(out))
+    (out / "demo" / "near_duplicates.parquet").write_bytes(b"garbage")
+    page = c.get("/catalog/demo/explore")
+    assert page.status_code == 200 and 'id="facet-status"' in page.text and "near-duplicate" not in page.text
+    pairs = c.get("/catalog/demo/pairs", params={"kind": "near_duplicates"})
+    assert pairs.status_code == 422 and "near_duplicates.parquet: does not read (ArrowInvalid: " in _error(pairs.text)
+
+
+def test_a_result_picture_removed_after_the_listing(tmp_path, demo_build):
+    res = make_results(tmp_path / "results")
+    c = TestClient(create_app(demo_build.parent, res))
+    assert 'src="/results/file/0"' in c.get("/results").text
+    (res / "pictures" / "maps.png").unlink()
+    r = c.get("/results/file/0")
+    assert r.status_code == 404 and _error(r.text) == "maps.png: No such file or directory"
+
+
+def test_text_cells_decontamination_counts_and_sql_literals():
+    from viewer.app import _decontaminated, _sql_lit, _text
+
+    assert _text("a\udcffb") == "a\\xffb"  # a non-UTF-8 file name's byte
+    assert _text("a\ud800b") == "a\\ud800b"  # a surrogate no byte gives
+    assert _decontaminated({"leakage": {"checked": True}}) is None
+    st = {"leakage": {"decontaminated": True, "eval_sets": {
+        "voc": {"by_source": {"coco": 2, "imagenet": 1}}, "cub": {"by_source": {"coco": 3, "odd": "n/a"}},
+        "empty": None}}}
+    assert _decontaminated(st) == {"coco": 5, "imagenet": 1}
+    assert _sql_lit("it's") == "'it''s'" and _sql_lit("a\x00b") == "NULL"
+
+
+def test_explorer_sql_of_a_chosen_value_with_a_nul(odd):
+    c, _ = odd
+    r = c.get("/catalog/demo/explore", params={"source": "co\x00co"})
+    link = html.unescape(re.search(r'href="/sql\?q=([^"]*)" id="as-sql"', r.text).group(1))
+    assert r.status_code == 200
+    assert unquote(link) == "SELECT * FROM demo WHERE coalesce(source, '(none)') IN (NULL) LIMIT 100"
