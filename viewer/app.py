@@ -50,6 +50,7 @@ SECURITY_HEADERS = {"Content-Security-Policy": CSP, "X-Content-Type-Options": "n
                     "Cross-Origin-Resource-Policy": "same-origin"}
 MAX_CELL = 300  # characters of one table cell shown in result tables
 MAX_PAGE = 10**9  # page numbers beyond this are refused (400), whatever the page size
+assert MAX_PAGE * max(PAGE_SIZES) <= MAX_OFFSET  # so every page number allowed can be skipped to
 EXPLORE_SIZES = (24, 48, 96, 192)
 
 
@@ -364,9 +365,6 @@ class App:
             first = self.store.names[0] if self.store.names else None
             ctx["q"] = f"SELECT * FROM {self.store.view(first)} LIMIT 100" if first else "SELECT 1"
             return self.page("sql.html", **ctx)
-        if page * per > MAX_OFFSET:
-            ctx["error"] = f"page out of range: at most {MAX_OFFSET:,} rows can be skipped"
-            return self.page("sql.html", status=400, **ctx)
         t0 = time.perf_counter()
         try:
             tbl, has_more = self.store.sql(q, limit=per, offset=page * per)

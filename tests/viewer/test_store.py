@@ -72,3 +72,101 @@ def test_store_thumbnail_from_cache_and_from_a_request_already_making_it(store):
         assert store.thumbnail(other) == b"made elsewhere"  # joins the request in flight, makes nothing
     finally:
         store._inflight.clear()
+
+
+def test_store_refuses_what_the_pages_never_ask(store):
+    from builders.query import QueryError
+    from viewer.store import MAX_OFFSET, NotFound
+
+    for limit, offset in ((10, MAX_OFFSET + 1), (0, 0), (10_001, 0)):
+        with pytest.raises(QueryError, match="page out of range"):
+            store.sql("SELECT 1", limit=limit, offset=offset)
+    with pytest.raises(QueryError, match="one statement at a time"):
+        store.grouped("SELECT 1; SELECT 2", {})
+    for call in (store.build_dir, store.view, store.ident):
+        with pytest.raises(NotFound, match="no catalog named 'nope'"):
+            call("nope")
+
+
+def test_store_sql_errors_are_one_line_with_a_hint(store):
+    from builders.query import QueryError
+
+    with pytest.raises(QueryError) as info:
+        store.sql("SELECT * FROM nope", limit=10)
+    assert str(info.value).endswith("does not exist! (views: demo, plus 'catalogs')")
+    with pytest.raises(QueryError, match=r"^Conversion Error: Could not convert string 'x' to INT32$"):
+        store.sql("SELECT CAST('x' AS INT) AS v", limit=10)
+    total, groups = store.grouped("SELECT range AS n FROM range(7)", {"odd": "n % 2 = 1"})
+    assert total == 7 and sorted(groups["odd"]) == [(False, 4), (True, 3)]
+
+
+def test_store_runaway_statements_are_stopped(demo_build, tmp_path):
+    import shutil
+
+    from builders.query import QueryError
+    from viewer.store import Store
+
+    shutil.copytree(demo_build, tmp_path / "demo")
+    s = Store(tmp_path, sql_timeout_s=0.3)
+    huge = "SELECT count(*) AS n FROM range(1000000000000) a, range(1000) b"
+    with pytest.raises(QueryError, match="ran longer than 0.3 s and was stopped"):
+        s.sql(huge, limit=10)
+    with pytest.raises(QueryError, match="ran longer than 0.3 s and was stopped"):
+        s.grouped("SELECT range AS n FROM range(1000000000000)", {"n": "n % 2"})
+    assert s.sql("SELECT 1 AS x")[0].to_pylist() == [{"x": 1}]  # the cursor is usable again
+
+
+def test_store_build_record_that_no_longer_reads(demo_build, tmp_path, caplog):
+    """build.json rewritten while the generation that found it is still current: an empty record and one
+    warning naming the file, not an exception on the page."""
+    import shutil
+
+    from slotmim_core.catalogs import BuildInfo
+    from viewer.store import Store
+
+    shutil.copytree(demo_build, tmp_path / "demo")
+    s = Store(tmp_path)
+    assert s.build_info("demo").recipe == "demo"
+    (tmp_path / "demo" / "build.json").write_text("{ not json")
+    with caplog.at_level("WARNING", logger="viewer.store"):
+        assert s.build_info("demo") == BuildInfo()
+    assert any("build.json" in r.getMessage() for r in caplog.records)
+
+
+def test_store_warnings_are_said_once_across_reopenings(demo_build, tmp_path):
+    import json
+    import shutil
+
+    from viewer.store import Store
+
+    shutil.copytree(demo_build, tmp_path / "demo")
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "build.json").write_text(json.dumps({"recipe": "x"}))
+    (tmp_path / "broken" / "catalog.parquet").write_bytes(b"not parquet")
+    said: list[str] = []
+    s = Store(tmp_path, on_warning=said.append)
+    assert len(said) == 1 and "skipping catalog" in said[0] and "broken" in said[0]
+    shutil.copytree(demo_build, tmp_path / "second")
+    assert s.refresh().cats.views.keys() == {"demo", "second"}  # a new generation, the broken one still there
+    assert len(said) == 1 and s.warnings == said  # not said again, still listed for the front page
+
+
+def test_store_starts_over_a_catalog_whose_rows_do_not_read(demo_build, tmp_path, caplog):
+    """A catalog.parquet whose footer reads but whose data pages are garbage: the view is made, the warm-up
+    query fails, the store starts and says which view."""
+    import shutil
+    import struct
+
+    from viewer.store import Store
+
+    shutil.copytree(demo_build, tmp_path / "demo")
+    path = tmp_path / "demo" / "catalog.parquet"
+    data = bytearray(path.read_bytes())
+    footer = struct.unpack("<i", data[-8:-4])[0]
+    end = len(data) - 8 - footer
+    data[4:end] = b"\xff" * (end - 4)
+    path.write_bytes(bytes(data))
+    with caplog.at_level("WARNING", logger="viewer.store"):
+        s = Store(tmp_path)
+    assert s.names == ["demo"]
+    assert [r.getMessage().split(":")[0] for r in caplog.records] == ["view demo does not read"]
