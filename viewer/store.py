@@ -57,7 +57,7 @@ def build_identity(build_dir: Path) -> str | None:
     for name in (BUILD_FILE, CATALOG_FILE):
         try:
             st = os.stat(build_dir / name)
-        except OSError:
+        except OSError:  # pragma: no cover - a build removed between the listing and this stat (a race)
             return None
         parts.append(f"{st.st_dev}.{st.st_ino}.{st.st_size}.{st.st_mtime_ns}")
     return "-".join(parts)
@@ -156,7 +156,7 @@ class Store:
         idents = {}
         for name, path in built_catalogs(self.out).items():
             ident = build_identity(path.parent)
-            if ident is not None:
+            if ident is not None:  # pragma: no branch - None only in the race above
                 idents[name] = ident
         return idents
 
@@ -177,7 +177,7 @@ class Store:
             except duckdb.Error as exc:  # its pages say so when asked; the server still starts
                 log.warning("view %s does not read: %s", view, str(exc).splitlines()[0])
         res = self.cursor().sql("SELECT 1 AS x").arrow()  # nor the first Arrow export (~0.5 s of imports)
-        if hasattr(res, "read_all"):
+        if hasattr(res, "read_all"):  # pragma: no branch - a duckdb whose arrow() gives a Table
             res.read_all()
 
     def refresh(self) -> Generation:
@@ -186,7 +186,7 @@ class Store:
         idents = self._scan()
         if idents != self.gen.idents:
             with self._reopen:
-                if idents != self.gen.idents:
+                if idents != self.gen.idents:  # pragma: no branch - false when another request reopened first
                     self.gen = self._open(idents)
                     log.info("builds under %s changed: %d catalogs now", self.out, len(self.gen.cats.views))
         return self.gen
@@ -251,7 +251,7 @@ class Store:
     def _relation(self, cur, query: str):
         try:
             return cur.sql(query)  # a SELECT or EXPLAIN SELECT (checked): always a relation
-        except duckdb.InterruptException:
+        except duckdb.InterruptException:  # pragma: no cover - binding runs nothing: the timer cannot stop it here
             raise
         except duckdb.Error as exc:
             raise self.sql_error(exc) from None
@@ -264,7 +264,8 @@ class Store:
             raise
         except duckdb.Error as exc:
             raise self.sql_error(exc) from None
-        except (ArithmeticError, ValueError, TypeError) as exc:  # a value Arrow cannot hold
+        except (ArithmeticError, ValueError, TypeError) as exc:  # pragma: no cover - a value Arrow cannot hold (none
+            # found: duckdb 1.4 exports every type, or raises its own Error)
             raise QueryError(f"the result holds a value that cannot be shown ({type(exc).__name__}: "
                              f"{str(exc).splitlines()[0] if str(exc) else ''}); cast it to VARCHAR") from None
 
@@ -318,7 +319,7 @@ class Store:
             ungrouped = [i for i, f in enumerate(flags) if f == 0]
             if not ungrouped:
                 total = n
-            elif len(ungrouped) == 1:
+            else:  # grouping sets of one expression each: exactly one is not rolled up
                 out[names[ungrouped[0]]].append((values[ungrouped[0]], n))
         return total, out
 

@@ -394,3 +394,20 @@ def test_explorer_sql_of_a_chosen_value_with_a_nul(odd):
     link = html.unescape(re.search(r'href="/sql\?q=([^"]*)" id="as-sql"', r.text).group(1))
     assert r.status_code == 200
     assert unquote(link) == "SELECT * FROM demo WHERE coalesce(source, '(none)') IN (NULL) LIMIT 100"
+
+
+def test_a_page_of_broken_tiles_prefetches_quietly(odd, caplog):
+    """The thumbnails a page is about to ask for are made in the background; one that fails is left for the
+    browser's own request to report (a debug line, nothing raised)."""
+    import time
+
+    c, ids = odd
+    with caplog.at_level("DEBUG", logger="viewer.store"):
+        r = c.get("/sql", params={"q": f"SELECT id, 'odd' AS catalog FROM odd WHERE id IN ('{ids[1]}', '{ids[3]}')"})
+        assert r.status_code == 200 and r.text.count('<img src="/thumb/odd?id=') == 2
+        deadline = time.time() + 60
+        while time.time() < deadline and len([m for m in caplog.messages if m.startswith("prefetch of odd/")]) < 2:
+            time.sleep(0.05)
+    got = sorted(m for m in caplog.messages if m.startswith("prefetch of odd/"))
+    assert len(got) == 2 and got[0].startswith(f"prefetch of odd/{ids[1]}: ") and "gone.tar" in got[0]
+    assert got[1].startswith(f"prefetch of odd/{ids[3]}: ")
