@@ -215,3 +215,29 @@ def test_any_facet_combination_answers(client):
         assert r.status_code == 200, params
     assert _total(client.get("/catalog/demo/explore", params={"source": "nope"}).text) == 0
     assert SYNSETS["n01440764"] in client.get("/catalog/demo/explore").text
+
+
+def test_status_arms_only_for_reports_with_their_columns():
+    from viewer.explore import status_expr
+
+    reports = {"leakage": "d__leakage", "duplicates": "d__duplicates", "near_duplicates": "d__near_duplicates"}
+    assert status_expr(reports, {}) is None  # no report: no status facet at all
+    assert status_expr(reports, {"leakage": {"eval_path"}, "duplicates": {"id"}, "near_duplicates": {"id"}}) is None
+    only_near = status_expr(reports, {"leakage": set(), "near_duplicates": {"id", "other_id"}})
+    assert only_near == ('CASE WHEN id IN (SELECT id FROM "d__near_duplicates" UNION ALL SELECT other_id FROM '
+                         '"d__near_duplicates") THEN \'near-duplicate pair\' ELSE \'clean\' END')
+    con = duckdb.connect()
+    con.execute("CREATE VIEW d__near_duplicates AS SELECT 'b' AS id, 'c' AS other_id")
+    got = con.execute(f"SELECT id, {only_near} AS s FROM (VALUES ('a'), ('b'), ('c')) t(id) ORDER BY id").fetchall()
+    assert got == [("a", "clean"), ("b", "near-duplicate pair"), ("c", "near-duplicate pair")]
+
+
+def test_toggle_only_and_page_links_of_no_pages():
+    from viewer.explore import pages, toggle_url
+
+    chosen = {"source": ["coco", "imagenet"], "label": ["n1"]}
+    assert toggle_url("/x", chosen, {"per": "24"}, "source", "lvis", only=True) == \
+        "/x?source=lvis&label=n1&per=24"  # one value instead of the facet's others
+    assert chosen["source"] == ["coco", "imagenet"]  # the request's own selection is left as it was
+    assert toggle_url("/x", {}, {}, "label", "n1") == "/x?label=n1"
+    assert pages(0, 0, str) == [{"n": 1, "url": "0", "current": True}]  # never a link to page -1
