@@ -22,7 +22,7 @@ def pictures(root: Path) -> list[Path]:
         try:
             if p.is_file() and p.resolve().is_relative_to(root):
                 found.append(p)
-        except OSError:
+        except OSError:  # pragma: no cover - a stat refused (EACCES) in a folder that lists; never for root
             continue
         if len(found) >= MAX_PICTURES:
             break

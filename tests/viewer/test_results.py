@@ -39,3 +39,24 @@ def test_results_load_without_records_or_without_a_scatter(tmp_path):
     got = results.load(tmp_path)
     assert got["records"] == 1 and len(got["tables"]) == 1 and got["scatter"] is None
     assert got["tables"][0]["rows"][0]["cells"] == ["40.0"]
+
+
+def test_results_folder_removed_while_the_server_runs(tmp_path, demo_build):
+    """The page says what is wrong in one line (and lists nothing) instead of failing."""
+    from starlette.testclient import TestClient
+
+    from tests.helpers.serve_data import make_results
+    from viewer import results
+    from viewer.app import create_app
+
+    res = make_results(tmp_path / "results")
+    c = TestClient(create_app(demo_build.parent, res))
+    assert "41.0" in c.get("/results").text
+    for p in sorted(res.rglob("*"), reverse=True):
+        p.rmdir() if p.is_dir() else p.unlink()
+    res.rmdir()
+    got = results.load(res)
+    assert got["error"] == f"result path {res} does not exist; pass result JSON files or folders holding them"
+    assert (got["records"], got["tables"], got["files"]) == (0, [], [])
+    page = c.get("/results")
+    assert page.status_code == 200 and f"result path {res} does not exist" in page.text and "41.0" not in page.text
