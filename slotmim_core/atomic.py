@@ -54,11 +54,17 @@ def current_umask() -> int:
     """This process's umask, read without changing it (``/proc``), else by setting and restoring it."""
     try:
         with open("/proc/self/status") as f:
-            for line in f:
+            for line in f:  # pragma: no branch - Linux lists Umask: here since 4.7
                 if line.startswith("Umask:"):
                     return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
+    except (OSError, ValueError, IndexError):  # pragma: no cover - no /proc (another OS, a chroot without it)
         pass
+    return umask_by_setting()  # pragma: no cover - as above
+
+
+def umask_by_setting() -> int:
+    """This process's umask, read by setting it and setting it back (a moment where another thread creating a
+    file would get 0o022: the reason /proc is read first)."""
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
@@ -138,9 +144,9 @@ def pid_alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:  # exists, owned by someone else
+    except PermissionError:  # pragma: no cover - exists, owned by someone else (never so for root)
         return True
-    except OSError as exc:
+    except OSError as exc:  # pragma: no cover - kill(pid, 0) fails with ESRCH or EPERM only, on Linux
         return exc.errno != errno.ESRCH
     return True
 

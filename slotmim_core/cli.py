@@ -10,16 +10,16 @@ from typer.core import TyperGroup
 
 try:  # recent typer carries its own copy of click
     from typer._click.exceptions import ClickException
-except ImportError:  # older typer runs on click itself
+except ImportError:  # pragma: no cover - older typer runs on click itself
     from click.exceptions import ClickException
 try:
     from click.exceptions import Abort as ClickAbort
     from click.exceptions import Exit as ClickExit
-except ImportError:
+except ImportError:  # pragma: no cover - a typer without click installed beside it
     ClickAbort = ClickExit = typer.Exit  # type: ignore[assignment,misc]
 try:  # click >= 8.2: a group called without arguments raises this to print its help
     from typer._click.exceptions import NoArgsIsHelpError
-except ImportError:
+except ImportError:  # pragma: no cover - older typer (on click itself)
     try:
         from click.exceptions import NoArgsIsHelpError
     except ImportError:  # older click prints the help itself

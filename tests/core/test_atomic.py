@@ -69,3 +69,26 @@ def test_stale_temps_of_dead_processes_are_swept(tmp_path):
         p.write_text("x")
     assert atomic.sweep_stale_temps(tmp_path) == [stale]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([live.name, other.name])
+
+
+def test_fsync_dir_of_a_missing_folder_or_one_that_cannot_be_synced(tmp_path):
+    """Nothing raised, nothing made: a folder gone before its rename is synced, a file system whose folders
+    refuse fsync (procfs answers EINVAL)."""
+    atomic.fsync_dir(tmp_path / "gone")
+    with pytest.raises(OSError):  # what fsync_dir meets there, and absorbs
+        fd = os.open("/proc", os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    atomic.fsync_dir("/proc")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_umask_by_setting_reads_it_and_leaves_it():
+    previous = os.umask(0o027)
+    try:
+        assert atomic.umask_by_setting() == 0o027 == atomic.current_umask()
+        assert atomic.umask_by_setting() == 0o027  # set back after the read
+    finally:
+        os.umask(previous)

@@ -57,3 +57,29 @@ def test_run_usage_errors_are_one_line_and_bugs_keep_their_traceback(capsys):
     assert "a toy command" in capsys.readouterr().out
     with pytest.raises(RuntimeError, match="a bug keeps its traceback"):
         app.run(["--fail", "bug"], prog_name="toy")
+
+
+def test_an_error_without_a_context_and_an_exit_code_from_the_command(capsys, monkeypatch):
+    """A ClickException a command raises itself (no usage context): one line without the help hint. typer.Exit
+    from a command: its code. Without rich (typer-slim): the same line, plain."""
+    import sys
+
+    from slotmim_core.cli import ClickException, print_error
+
+    app = App(help="a toy command")
+
+    @app.command("boom")
+    def boom():
+        raise ClickException("plain trouble")
+
+    @app.command("leave")
+    def leave():
+        raise typer.Exit(code=4)
+
+    with pytest.raises(SystemExit) as info:
+        app(["boom"], prog_name="toy")
+    assert info.value.code == 1 and capsys.readouterr().err == "error: plain trouble\n"
+    assert app.run(["leave"], prog_name="toy") == 4
+    monkeypatch.setitem(sys.modules, "rich.console", None)
+    print_error("no\nrich here")
+    assert capsys.readouterr().err == "error: no rich here\n"

@@ -74,3 +74,11 @@ def test_ranges_next_to_fields_are_checked_with_dotted_names(change, message):
     with pytest.raises(ConfigError, match=r"lr must be a finite number above 0, got 0"):
         check_ranges(Config(lr=0), "x")
     assert field_range(Model, "depth") == Range(1, 64) and field_range(Model, "name") is None
+
+
+@pytest.mark.parametrize("name", ["", 3, None])
+def test_registry_names_are_non_empty_strings(name):
+    reg: Registry[int] = Registry("widget")
+    with pytest.raises(TypeError, match=f"widget names are non-empty strings, got {name!r}"):
+        reg.add(name, 1)
+    assert len(reg) == 0
