@@ -20,3 +20,12 @@ def test_missing_serve_extra_names_the_module_and_the_extra(monkeypatch):
     got = missing_extra()
     assert got.startswith("builders serve needs the serve extra (module 'jinja2' is not importable") and \
         got.endswith("install it with: pip install 'slotmim-data[serve]'")
+
+
+def test_allowed_hosts_for_the_bound_address():
+    from viewer import allowed_hosts_for
+
+    for everywhere in ("0.0.0.0", "::", ""):
+        assert allowed_hosts_for(everywhere, 8000) is None  # bound to all interfaces: any Host header
+    assert allowed_hosts_for("::1", 8000) == ["127.0.0.1", "[::1]", "localhost"]
+    assert allowed_hosts_for("box.lan", 8000) == ["127.0.0.1", "[::1]", "box.lan", "localhost"]
