@@ -134,7 +134,7 @@ class App(typer.Typer):
                 message = one_line(message)
             print(f"{prog}: error: {message}", file=sys.stderr)
             return 2
-        except (typer.Exit, ClickExit) as exc:
+        except (typer.Exit, ClickExit) as exc:  # pragma: no cover - click's main returns an Exit's code itself
             return exc.exit_code
         except ClickException as exc:  # usage errors: unknown option, missing value, ...
             print(f"{prog}: error: {exc.format_message()}", file=sys.stderr)

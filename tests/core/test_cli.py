@@ -80,6 +80,12 @@ def test_an_error_without_a_context_and_an_exit_code_from_the_command(capsys, mo
         app(["boom"], prog_name="toy")
     assert info.value.code == 1 and capsys.readouterr().err == "error: plain trouble\n"
     assert app.run(["leave"], prog_name="toy") == 4
+
+    @app.command("stop")
+    def stop():
+        raise typer.Abort()
+
+    assert app.run(["stop"], prog_name="toy") == 130 and capsys.readouterr().err == "toy: interrupted\n"
     monkeypatch.setitem(sys.modules, "rich.console", None)
     print_error("no\nrich here")
     assert capsys.readouterr().err == "error: no rich here\n"
