@@ -1,4 +1,4 @@
-"""What the ``slotmim-eval`` commands share: option types, error handling, progress, encoder loading, labels.
+"""What the ``slotmim-eval`` commands share: option types, error handling, progress, labels.
 
 Every command module (:mod:`evals.cli`, :mod:`evals.manipulation.cli`) imports from here and nothing from
 another command module, so the command modules form no import circle. The option types are
@@ -207,16 +207,6 @@ class Progress:
             self.bar.update(self.tasks[name], completed=done)
 
         return update
-
-
-def load_encoder(encoder: str, img_size: int, device: str, threads: Optional[int]):
-    import torch
-
-    from evals.encoders import load_encoder as load  # start-up time: loads torch and timm
-
-    if threads:
-        torch.set_num_threads(threads)
-    return load(encoder, device=device, img_size=img_size)
 
 
 def labels(enc, method: Optional[str], pretrain_dataset: Optional[str]) -> tuple[str, str]:
