@@ -7,11 +7,14 @@
 
 Runs the same under `torchrun --nproc_per_node N [--nnodes ...] -m slotmim ...`. Bad input ends with
 one `slotmim-train: error: ...` line and exit status 2.
+
+This module is the front (options, help text, option checks, the config from a preset and the command line);
+the bodies are in :mod:`slotmim.commands`, imported when a command runs (it loads torch).
 """
 
 from __future__ import annotations
 
-import os
+import functools
 import sys
 from pathlib import Path
 from typing import Optional
@@ -39,6 +42,13 @@ def default_preset(catalog_name: str, num_rows: int) -> str:
 def _presets_text() -> str:
     width = max(len(n) for n in list_presets())
     return "\n".join(f"  {name:<{width}}  {desc}" for name, desc in list_presets().items())
+
+
+def commands():
+    """:mod:`slotmim.commands`, the commands' bodies (training, export)."""
+    from slotmim import commands  # start-up time: it loads torch and timm; `slotmim-train --help` must not
+
+    return commands
 
 
 app = App(
@@ -101,19 +111,9 @@ def train_command(
         raise SlotMIMError(f"--stop-at must be a step of 1 or more, got {stop_at}")
     if allow_other_catalog and not resume:
         raise SlotMIMError("--allow-other-catalog only applies with --resume")
-    from slotmim.loader import open_catalog  # start-up time: torch loads only when a command needs it
-    from slotmim.train import train  # start-up time, as above
-
-    opened = open_catalog(catalog)
-    cfg = build_config(preset, overrides, epochs, max_steps, batch_size, opened.name, opened.num_rows)
-    if not preset:
-        print(f"{PROG}: no --preset given; using {cfg.preset} for {opened.num_rows:,} images in {opened.name}",
-              file=sys.stderr)
-    out = out or Path("runs") / f"{cfg.preset}-{opened.name}"
-    summary = train(cfg, str(opened.path), out, resume=resume, stop_at=stop_at,
-                    allow_other_catalog=allow_other_catalog)
-    if summary and os.environ.get("RANK", "0") == "0":
-        print(f"{PROG}: step {summary['step']} loss {summary['loss']:.4f} -> {out / 'checkpoints' / 'last.pt'}")
+    commands().train(catalog, functools.partial(build_config, preset, overrides, epochs, max_steps, batch_size),
+                     preset_given=bool(preset), out=out, resume=resume, stop_at=stop_at,
+                     allow_other_catalog=allow_other_catalog)
 
 
 @app.command("export")
@@ -124,10 +124,7 @@ def export_command(
                                "in .safetensors writes the older file pair instead"),
 ) -> None:
     """Write the teacher backbone as a timm model folder (and its heads beside it)."""
-    from slotmim.export import export_teacher  # start-up time: torch and timm load only for an export
-
-    backbone, heads = export_teacher(checkpoint, out)
-    print(f"{PROG}: wrote {backbone}" + (f" and {heads}" if heads else ""))
+    commands().export(checkpoint, out)
 
 
 @app.command("presets")

@@ -16,7 +16,8 @@ import typer
 from rich.markup import escape
 
 from builders import cli as builders_cli
-from builders.cli import console, default_out, fail
+from builders.cli import default_out
+from builders.output import console, fail
 from viewer import allowed_hosts_for, listen_socket, missing_extra
 
 

@@ -3,8 +3,8 @@
 The encoders are the ones given on the command line (`builders serve --encoder SPEC`, any spec that
 `slotmim-eval` accepts: `timm:<arch>[@weights]`, `slotmim:<run|export>`); a page never names a file. The
 features of a catalog are computed once per (build, encoder) with the evaluations' own code
-(`evals.encoders.load_encoder`, `evals.catalogs.CatalogImages`, `evals.knn.extract_features`: the k-NN
-evaluation's resize/crop and its L2-normalised mean-pooled features), in one background thread, and
+(:mod:`viewer.features`: the k-NN evaluation's resize/crop and its L2-normalised mean-pooled features, loaded on
+the first request), in one background thread, and
 cached next to the catalog in `<build>/.cache/serve-embeddings/<digest>.npz` (ids + float32 features,
 written through a temporary name and a rename; where the build folder is read-only they stay in memory).
 The digest covers the spec and the build's identity, so a rebuilt catalog is computed again. A query is
@@ -28,6 +28,13 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 CACHE_DIR = ".cache/serve-embeddings"
+
+
+def _features():
+    """:mod:`viewer.features`: the encoder and the catalog's features."""
+    from viewer import features  # start-up time: torch, timm and evals load only when similarity is asked for
+
+    return features
 
 
 class Similarity:
@@ -75,30 +82,17 @@ class Similarity:
         return True
 
     def _encoder(self, spec: str):
-        # evals (torch, timm) is needed only when similarity is asked for: imported here, not at start-up
-        from evals.encoders import load_encoder  # start-up: torch and timm, only when similarity is asked for
         if spec not in self._encoders:
-            self._encoders[spec] = load_encoder(spec, "cpu")
+            self._encoders[spec] = _features().encoder(spec)
         return self._encoders[spec]
 
     def _compute(self, key, build_dir: Path, path: Path, job: dict) -> None:
-        # see _encoder: the evaluations' catalog reader and feature extraction, imported on first use
-        import torch
-
-        from evals.catalogs import CatalogImages, read_catalog  # start-up: torch (see _encoder)
-        from evals.knn import extract_features  # start-up: torch (see _encoder)
         _, _, spec = key
         try:
-            if self.threads:
-                torch.set_num_threads(self.threads)
             enc = self._encoder(spec)
-            rows = read_catalog(build_dir / "catalog.parquet")
-            job["total"] = len(rows.ids)
-            ds = CatalogImages(rows, img_size=enc.img_size)
-            feats, _ = extract_features(enc, ds, pool="mean", batch_size=self.batch_size,
-                                        progress=lambda done, total: job.update(done=done))
-            feats = feats.numpy().astype(np.float32)
-            ids = list(rows.ids)
+            ids, feats = _features().catalog_features(
+                enc, build_dir / "catalog.parquet", batch_size=self.batch_size, threads=self.threads,
+                on_total=lambda total: job.update(total=total), progress=lambda done, total: job.update(done=done))
             self._save(path, ids, feats)
             with self._lock:
                 self._ready[key] = (ids, feats, {i: n for n, i in enumerate(ids)})

@@ -218,11 +218,11 @@ def test_an_unknown_reader_option_is_refused_by_every_reader(sample_root, tmp_pa
 def test_stats_printer_without_dedup_table_with_near_and_absent_eval_sets(monkeypatch):
     from rich.console import Console
 
-    from builders import cli
+    from builders import commands
 
     buf = io.StringIO()
-    monkeypatch.setattr(cli, "out_console", Console(file=buf, width=200))
-    cli._print_dedup_and_leakage({"sources": {"coco": {"offered": 3}},
+    monkeypatch.setattr(commands, "out_console", Console(file=buf, width=200))
+    commands._print_dedup_and_leakage({"sources": {"coco": {"offered": 3}},
                                   "dedup": {"near": {"mode": "report", "hash": "phash64", "max_distance": 3,
                                                      "pairs": 4, "cross_source_pairs": 1}},
                                   "leakage": {"checked": True, "hash": "sha256",
@@ -232,12 +232,12 @@ def test_stats_printer_without_dedup_table_with_near_and_absent_eval_sets(monkey
     assert "near duplicates (phash64, <= 3 bits): 4 pairs, 1 across sources, 0 removed" in text
     assert "voc2012-val" in text and "not under the data root" in text
     buf.truncate(0)
-    cli._print_dedup_and_leakage({"leakage": {}})
+    commands._print_dedup_and_leakage({"leakage": {}})
     assert "evaluation overlap: not checked" in buf.getvalue() and "near duplicates" not in buf.getvalue()
 
 
 def test_rich_reporter_done_without_a_phase():
-    from builders.cli import RichReporter
+    from builders.output import RichReporter
 
     rep = RichReporter()
     rep.done()  # no phase started: nothing to close
