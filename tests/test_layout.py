@@ -8,6 +8,9 @@ only go down: never up, never sideways (`builders` and `slotmim` do not import e
 module gets loaded counts: module-level, function-level and `TYPE_CHECKING` imports, and string loads through
 `importlib.import_module` / `__import__` (the registries').
 
+Function-level imports of the packages' own modules stay under a cap (`FUNCTION_LEVEL_IMPORTS_CAP`), each with
+a one-line reason comment on its line (`function_level_imports`).
+
 The flow is reader -> plan -> content checks -> shard writer -> catalog, with `build.py` as the
 driver. Groups and what each may import (besides the standard library and third-party packages):
 
@@ -24,6 +27,9 @@ driver. Groups and what each may import (besides the standard library and third-
 from __future__ import annotations
 
 import ast
+import io
+import re
+import tokenize
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -439,3 +445,94 @@ def test_the_stack_checker_sees_every_kind_of_load(tmp_path):
     (tmp_path / "study").mkdir()  # the top of the stack, beside the viewer: the viewer may not import it
     (tmp_path / "study" / "__init__.py").write_text("import viewer\nimport evals\n")
     assert stack_violations(tmp_path)[-1] == "study/__init__.py:1: study imports viewer (module-level; sideways)"
+
+
+# Function-level imports of the packages' own modules over all of them (issue 20: 96, then 37, now 8). Each one
+# hides an edge of the import graph, so each says why on its line; lower the cap when one goes away.
+FUNCTION_LEVEL_IMPORTS_CAP = 8
+_DIRECTIVES = re.compile(r"noqa(:\s*[A-Z]+[0-9]+(\s*,\s*[A-Z]+[0-9]+)*)?"  # noqa: X123, Y4
+                         r"|type:\s*ignore(\[[^\]]*\])?|pragma:\s*no\s+cover")
+
+
+def _reason(comment: str | None) -> str | None:
+    """A comment's reason: its text without linter directives (`noqa: X`, `type: ignore`, `pragma: no cover`),
+    when at least two words remain."""
+    if comment is None:
+        return None
+    text = _DIRECTIVES.sub("", comment.lstrip("#")).strip(" -:;,")
+    return text if len(re.findall(r"[A-Za-z]{2,}", text)) >= 2 else None
+
+
+def function_level_imports(root: Path, packages: tuple[str, ...] = ALL_PACKAGES) -> list[tuple[str, str | None]]:
+    """("path:line", reason or None) for every import of the packages' own modules (a relative import is one)
+    inside a function, in path and line order. The reason is the comment on the import's first line, which
+    for ``from x import (`` is the line of the opening parenthesis."""
+    found = []
+    for package in packages:
+        for f in sorted((root / package).rglob("*.py")):
+            text = f.read_text()
+            comments = {tok.start[0]: tok.string for tok in tokenize.generate_tokens(io.StringIO(text).readline)
+                        if tok.type == tokenize.COMMENT}
+            lines = set()
+            for fn in ast.walk(ast.parse(text, filename=str(f))):
+                if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+                    continue
+                for node in ast.walk(fn):
+                    own = (isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").split(".")[0]
+                                                                  in packages)) or \
+                        (isinstance(node, ast.Import) and any(a.name.split(".")[0] in packages for a in node.names))
+                    if own:
+                        lines.add(node.lineno)  # a function nested in another is walked twice: once per line
+            found.extend((f"{f.relative_to(root).as_posix()}:{line}", _reason(comments.get(line)))
+                         for line in sorted(lines))
+    return found
+
+
+def test_function_level_imports_of_own_modules_are_few_and_each_says_why():
+    found = function_level_imports(REPO)
+    silent = [where for where, reason in found if reason is None]
+    assert not silent, ("function-level imports of the project's own modules without a one-line reason comment "
+                        "on their line (an optional extra, start-up time; never a circle): " + ", ".join(silent))
+    assert len(found) <= FUNCTION_LEVEL_IMPORTS_CAP, (
+        f"{len(found)} function-level imports of own modules, more than the cap {FUNCTION_LEVEL_IMPORTS_CAP}: import "
+        "at the top of the module (a CLI keeps torch off its start-up by loading its commands module once):\n"
+        + "\n".join(f"{where}  # {reason}" for where, reason in found))
+
+
+def test_the_function_level_import_checker_on_a_throwaway_tree(tmp_path):
+    """The checker itself: own imports inside functions (absolute, relative, in a method, in a nested function,
+    multi-line) are found with their reasons; one without a comment, with a linter directive only or with the
+    comment on a later line of a multi-line import has none; module-level, `TYPE_CHECKING` and third-party
+    imports are not counted."""
+    files = {
+        "builders/__init__.py": "",
+        "builders/cli.py": (
+            "import json\nfrom builders import records\n\n\n"
+            "def run():\n"
+            "    import torch  # third party: not counted\n"
+            "    from builders import build  # start-up time: the driver loads pyarrow\n"
+            "    from . import plan\n"
+            "    from builders.query import (  # start-up time: duckdb\n        run,\n    )\n"
+            "    from builders.stats import (\n        stats,  # duckdb, said too late\n    )\n"
+            "    import builders.verify  # noqa: PLC0415\n"
+            "    return torch, build, plan, run, stats, builders.verify\n"),
+        "slotmim/__init__.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from slotmim import x\n",
+        "slotmim/train.py": (
+            "class Loop:\n"
+            "    def step(self):\n"
+            "        def inner():\n"
+            "            from slotmim_core import log  # noqa: PLC0415 - an optional extra\n"
+            "            return log\n"
+            "        return inner\n"),
+    }
+    for rel, text in files.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    assert function_level_imports(tmp_path) == [
+        ("builders/cli.py:7", "start-up time: the driver loads pyarrow"),
+        ("builders/cli.py:8", None),
+        ("builders/cli.py:9", "start-up time: duckdb"),
+        ("builders/cli.py:12", None),
+        ("builders/cli.py:15", None),
+        ("slotmim/train.py:4", "an optional extra"),
+    ]
