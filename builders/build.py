@@ -138,10 +138,9 @@ def build(opts: BuildOptions, reporter: Reporter | None = None) -> dict:
     rep = reporter or Reporter()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    try:  # a Recipe object as it is (a demo catalog's restricted recipe), else a recipe name or .toml path
-        recipe = opts.recipe if isinstance(opts.recipe, Recipe) else get_recipe(opts.recipe)
-    except (TypeError, ValueError, AttributeError) as exc:  # a malformed recipe file (a RecipeError passes through)
-        raise BuildError(str(exc)) from None
+    # A Recipe object as it is (a demo catalog's restricted recipe), else a recipe name or .toml path (a broken
+    # file's RecipeError or ConfigError passes through: one line, exit 2).
+    recipe = opts.recipe if isinstance(opts.recipe, Recipe) else get_recipe(opts.recipe)
     if opts.size is not None and opts.size <= 0:
         raise BuildError(f"--size must be a positive number of images, got {opts.size}")
     shard_size_mb = opts.shard_size_mb

@@ -25,8 +25,7 @@ from slotmim_core.atomic import atomic_path, write_error
 from slotmim_core.catalogs import BadCatalog, BuildInfo
 from slotmim_core.errors import UserError
 
-from .build import BuildOptions
-from .build import build as run_build
+from . import build as driver
 from .output import console, fail, out_console, reporter
 from .query import QueryError, python_rows, run
 from .recipes import all_recipes
@@ -73,14 +72,14 @@ def build(recipe: str, data_root: Path, out: Path, workers: int, seed: int, size
           shard_size_mb: Optional[float], quality: int, decode_check: bool, name: Optional[str], check_leakage: bool,
           decontaminate: bool, near_dups: Optional[str], near_dup_distance: Optional[int], engine: str,
           ray_address: Optional[str]) -> None:
-    opts = BuildOptions(recipe=recipe, data_root=data_root, out=out,
-                        workers=workers, seed=seed, size=size, max_side=max_side, shard_size_mb=shard_size_mb,
-                        quality=quality, decode_check=decode_check, name=name,
-                        check_leakage=check_leakage, decontaminate=decontaminate, near_duplicates=near_dups,
-                        near_max_distance=near_dup_distance, engine=engine, ray_address=ray_address)
+    opts = driver.BuildOptions(recipe=recipe, data_root=data_root, out=out,
+                               workers=workers, seed=seed, size=size, max_side=max_side,
+                               shard_size_mb=shard_size_mb, quality=quality, decode_check=decode_check, name=name,
+                               check_leakage=check_leakage, decontaminate=decontaminate, near_duplicates=near_dups,
+                               near_max_distance=near_dup_distance, engine=engine, ray_address=ray_address)
     try:
         with reporter() as rep:
-            info = run_build(opts, rep)
+            info = driver.build(opts, rep)  # looked up per call (a test replaces it)
     except UserError as exc:  # BuildError, RecipeError, BadName, LayoutError: one line, exit 2
         fail(str(exc))
     except KeyboardInterrupt:

@@ -138,20 +138,17 @@ class Recipe:
 
 
 def parse(path: Path) -> Recipe:
-    """Read and check one recipe file strictly: unknown keys and wrong types are one line, naming the key."""
-    try:
-        data = check_table(load_toml(path), dataclass_spec(Recipe), f"recipe {path}:",
-                           required=("name", "components"))
-        if not data["components"]:
-            raise RecipeError(f"recipe {path}: components is empty; a recipe needs at least one [[components]]")
-        comps = []
-        for i, table in enumerate(data["components"], 1):
-            c = check_dataclass(table, Component, f"recipe {path}: [[components]] #{i}")
-            if "source" not in c:
-                raise ConfigError(f"recipe {path}: [[components]] #{i}: missing key 'source'")
-            comps.append(Component(**{**c, "options": dict(c.get("options", {}))}))
-    except ConfigError as exc:  # the strict loader's generic error, named as the recipe's: scan_recipes keeps a
-        raise RecipeError(str(exc)) from None  # RecipeError per broken file (not a re-wrap of a RecipeError)
+    """Read and check one recipe file strictly: unknown keys and wrong types are one line, naming the key
+    (the strict loader's :class:`ConfigError`, passed through; the recipe's own rules are :class:`RecipeError`)."""
+    data = check_table(load_toml(path), dataclass_spec(Recipe), f"recipe {path}:", required=("name", "components"))
+    if not data["components"]:
+        raise RecipeError(f"recipe {path}: components is empty; a recipe needs at least one [[components]]")
+    comps = []
+    for i, table in enumerate(data["components"], 1):
+        c = check_dataclass(table, Component, f"recipe {path}: [[components]] #{i}")
+        if "source" not in c:
+            raise RecipeError(f"recipe {path}: [[components]] #{i}: missing key 'source'")
+        comps.append(Component(**{**c, "options": dict(c.get("options", {}))}))
     return Recipe(name=data["name"], description=data.get("description", ""), type=data.get("type", ""),
                   provenance=data.get("provenance", ""), components=tuple(comps),
                   data_subdir=data.get("data_subdir", ""), dedup=dict(data.get("dedup", {})),
@@ -169,15 +166,16 @@ def recipe_files() -> list[Path]:
     return files
 
 
-def scan_recipes() -> tuple[dict[str, Recipe], dict[Path, RecipeError]]:
-    """Every readable recipe by name (first in priority order wins) and the files that failed to parse.
-    A broken file breaks only a build that asks for it, not the others."""
+def scan_recipes() -> tuple[dict[str, Recipe], dict[Path, UserError]]:
+    """Every readable recipe by name (first in priority order wins) and the files that failed to parse, each with
+    its one-line error (:class:`RecipeError` or the strict loader's :class:`ConfigError`). A broken file breaks
+    only a build that asks for it, not the others."""
     found: dict[str, Recipe] = {}
-    broken: dict[Path, RecipeError] = {}
+    broken: dict[Path, UserError] = {}
     for path in recipe_files():
         try:
             recipe = parse(path)
-        except RecipeError as exc:
+        except (RecipeError, ConfigError) as exc:
             broken[path] = exc
             continue
         found.setdefault(recipe.name, recipe)

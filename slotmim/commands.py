@@ -13,10 +13,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Optional
 
+from slotmim import train as training
 from slotmim.config import Config
 from slotmim.export import export_teacher
 from slotmim.loader import open_catalog
-from slotmim.train import train as run_training
 
 PROG = "slotmim-train"  # as slotmim.cli.PROG (this module cannot import the front: no circle)
 
@@ -31,8 +31,8 @@ def train(catalog: str, configure: Callable[[str, int], Config], preset_given: b
         print(f"{PROG}: no --preset given; using {cfg.preset} for {opened.num_rows:,} images in {opened.name}",
               file=sys.stderr)
     out = out or Path("runs") / f"{cfg.preset}-{opened.name}"
-    summary = run_training(cfg, str(opened.path), out, resume=resume, stop_at=stop_at,
-                           allow_other_catalog=allow_other_catalog)
+    summary = training.train(cfg, str(opened.path), out, resume=resume, stop_at=stop_at,  # looked up per call
+                             allow_other_catalog=allow_other_catalog)
     if summary and os.environ.get("RANK", "0") == "0":
         print(f"{PROG}: step {summary['step']} loss {summary['loss']:.4f} -> {out / 'checkpoints' / 'last.pt'}")
 

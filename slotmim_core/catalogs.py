@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import operator
 import os
 import re
 import stat
@@ -38,6 +39,7 @@ from slotmim_core.errors import UserError
 CATALOG_FILE = "catalog.parquet"
 BUILD_FILE = "build.json"
 SHARD_DIR = "shards"
+MAX_IMAGE_BYTES = 256 << 20  # no stored image is near this; a larger `size` is a corrupt row
 ENV_CATALOGS = "SLOTMIM_CATALOGS"
 ENV_DATA = "SLOTMIM_DATA"
 
@@ -384,7 +386,7 @@ class Catalog:
         self.info = info
         self.path = Path(path) if path is not None else self.dir / CATALOG_FILE  # the catalog.parquet
         self._counts: dict[str, int] | None = None
-        self._fds: dict[str, int] = {}
+        self._fds: dict[object, tuple[int, int]] = {}  # shard -> (descriptor, file size)
         self._pid = os.getpid()
 
     @classmethod
@@ -489,27 +491,59 @@ class Catalog:
 
     # -- bytes
     def read_image(self, row: Mapping[str, Any]) -> bytes:
-        """The stored JPEG bytes of a catalog row (its ``shard``, ``offset`` and ``size``): one ``pread`` at the tar
-        member's data offset. The shard passes the containment rule; a short read is a one-line
-        :class:`BadCatalog` (`builders verify` finds every such row)."""
-        shard, offset, size = row["shard"], row["offset"], row["size"]
-        if os.getpid() != self._pid:  # a forked worker: its own descriptors
-            self._fds, self._pid = {}, os.getpid()
-        fd = self._fds.get(shard)
-        if fd is None:
-            path = self.shard_path(shard)
-            try:
-                fd = self._fds[shard] = os.open(path, os.O_RDONLY)
-            except OSError as exc:
-                raise BadCatalog(f"catalog {self.dir}: shard {shard} cannot be opened ({exc.strerror or exc}); "
-                                 "rebuild or copy the shards folder") from None
-        data = os.pread(fd, int(size), int(offset))
-        if len(data) != int(size):
-            raise BadCatalog(f"shard {self.shard_dir / shard} is truncated at image {row.get('id', '?')}")
+        """The stored JPEG bytes of a catalog row (its ``shard``, ``offset`` and ``size``), by :meth:`read_bytes`."""
+        return self.read_bytes(row["shard"], row["offset"], row["size"], item=f"image {row.get('id', '?')}")
+
+    def read_bytes(self, shard: object, offset: object, size: object, *, max_bytes: int = MAX_IMAGE_BYTES,
+                   item: str = "a row") -> bytes:
+        """``size`` bytes at ``offset`` of the shard ``shard``: one ``pread`` at a tar member's data offset, the one
+        reader of stored image bytes (training's evaluations, the viewer). Each step is checked, and each failure
+        is a one-line :class:`BadCatalog` naming ``item`` (`builders verify` finds every such row): the shard name
+        passes the containment rule; the range is whole numbers, ``offset >= 0`` and ``0 < size <= max_bytes``
+        (a larger ``size`` is a corrupt row, never an allocation); the shard is opened without following a
+        link and without blocking (a FIFO never hangs a reader) and is a regular file; the range lies inside it.
+        The shard stays open for the next read (one descriptor per shard and process)."""
+        try:
+            start, count = operator.index(offset), operator.index(size)  # ints, numpy ints; not "3", 3.0, None
+        except TypeError:
+            start = count = -1
+        if start < 0 or not 0 < count <= max_bytes:
+            raise BadCatalog(f"catalog {self.dir}: {item}: byte range {offset!r}+{size!r} is not valid (at most "
+                             f"{max_bytes} bytes from an offset of 0 or more); run `builders verify`")
+        offset, size = start, count
+        fd, length = self._open_shard(shard)
+        if offset + size > length:
+            raise BadCatalog(f"shard {self.shard_dir / shard} is truncated at {item}")
+        data = os.pread(fd, size, offset)
+        if len(data) != size:
+            raise BadCatalog(f"shard {self.shard_dir / shard} is truncated at {item}")
         return data
 
+    def _open_shard(self, shard: object) -> tuple[int, int]:
+        """(descriptor, file size) of a shard, opened once per process (a forked worker opens its own)."""
+        if os.getpid() != self._pid:
+            self._fds, self._pid = {}, os.getpid()
+        got = self._fds.get(shard) if isinstance(shard, str) else None  # not a str: shard_path says why
+        if got is not None:
+            return got
+        path = self.shard_path(shard)
+        try:
+            fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+        except OSError as exc:
+            raise BadCatalog(f"catalog {self.dir}: shard {shard} cannot be opened ({exc.strerror or exc}); "
+                             "rebuild or copy the shards folder") from None
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            os.close(fd)
+            raise BadCatalog(f"catalog {self.dir}: shard {shard} is not a regular file; rebuild or copy the "
+                             "shards folder")
+        kept = self._fds.setdefault(shard, (fd, st.st_size))  # two threads opening the same shard: one fd stays
+        if kept[0] != fd:
+            os.close(fd)
+        return kept
+
     def close(self) -> None:
-        for fd in self._fds.values():
+        for fd, _ in self._fds.values():
             try:
                 os.close(fd)
             except OSError:

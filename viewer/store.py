@@ -17,7 +17,6 @@ import contextlib
 import io
 import logging
 import os
-import stat
 import threading
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -28,11 +27,10 @@ import duckdb
 from PIL import Image
 
 from builders.query import UNION_VIEW, Catalogs, QueryError, built_catalogs, check_read_only, open_catalogs, quote_ident
-from slotmim_core.catalogs import BUILD_FILE, CATALOG_FILE, BadCatalog, BuildInfo, shard_path
+from slotmim_core.catalogs import BUILD_FILE, CATALOG_FILE, MAX_IMAGE_BYTES, BadCatalog, BuildInfo, Catalog, shard_path
 
 log = logging.getLogger(__name__)
 
-MAX_IMAGE_BYTES = 256 << 20  # no stored image is near this; a larger `size` is a corrupt row
 LOCATION_COLUMNS = ("id", "shard", "offset", "size", "sha256")
 PREFETCH_MAX = 200  # thumbnails started per page
 MAX_OFFSET = 1 << 40  # rows skipped by paging; DuckDB's LIMIT/OFFSET are 64-bit, a larger page is refused
@@ -43,7 +41,8 @@ class NotFound(Exception):
 
 
 class BadRow(Exception):
-    """A catalog row whose location cannot be served (shard outside the build, range outside the file)."""
+    """What the viewer cannot serve for a row or report beyond the core's checks (a report table that does not
+    read, an image over the pixel budget); a row's shard or byte range is the core's :class:`BadCatalog`."""
 
 
 class TooLarge(BadRow):
@@ -64,12 +63,13 @@ def build_identity(build_dir: Path) -> str | None:
 
 
 class Generation:
-    """One look at --out: the sandboxed connection over the builds found, their identities, and this
-    generation's per-thread cursors."""
+    """One look at --out: the sandboxed connection over the builds found, their identities, this
+    generation's per-thread cursors and its builds' shard readers."""
 
     def __init__(self, out: Path, idents: dict[str, str], on_warning=None):
         self.idents = idents
         self.cats: Catalogs = open_catalogs(out, on_warning=on_warning)
+        self.catalogs: dict[str, Catalog] = {}  # name -> the core's Catalog (image bytes), opened on first read
         self.local = threading.local()
         self.lock = threading.Lock()
 
@@ -378,36 +378,26 @@ class Store:
         return got[0]
 
     # -- bytes ------------------------------------------------------------------------------------------
+    def catalog(self, name: str) -> Catalog:
+        """The core's :class:`Catalog` of build ``name`` as this generation sees it (a rebuilt build is a new
+        generation, so a new object); its shards are opened on first read and stay open with it."""
+        gen = self.gen
+        found = gen.catalogs.get(name)
+        if found is None:
+            found = gen.catalogs.setdefault(name, Catalog(self.build_dir(name), self.build_info(name)))
+        return found
+
     def shard_path(self, catalog: str, shard: str) -> Path:
         """The shard file of a catalog row, by the core's one containment rule (inside the build's shards/
-        folder, links resolved); a row that breaks it is a BadRow (the page says why, nothing is read)."""
-        try:
-            return shard_path(self.build_dir(catalog), shard)
-        except BadCatalog as exc:
-            raise BadRow(str(exc)) from None
+        folder, links resolved); a row that breaks it is the core's one-line BadCatalog (the page says why)."""
+        return shard_path(self.build_dir(catalog), shard)
 
     def image_bytes(self, loc: Location) -> bytes:
-        path = self.shard_path(loc.catalog, loc.shard)
-        if not isinstance(loc.offset, int) or not isinstance(loc.size, int) or loc.offset < 0 \
-                or not 0 < loc.size <= MAX_IMAGE_BYTES:
-            raise BadRow(f"{loc.catalog}: {loc.id}: byte range {loc.offset}+{loc.size} is not valid")
-        try:
-            fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
-        except OSError as exc:
-            raise BadRow(f"{loc.catalog}: shard {loc.shard} cannot be opened ({exc.strerror})") from None
-        try:
-            st = os.fstat(fd)
-            if not stat.S_ISREG(st.st_mode):
-                raise BadRow(f"{loc.catalog}: shard {loc.shard} is not a regular file")
-            if loc.offset + loc.size > st.st_size:
-                raise BadRow(f"{loc.catalog}: {loc.id}: bytes {loc.offset}+{loc.size} lie past the end of "
-                             f"{loc.shard} ({st.st_size} bytes); run builders verify")
-            data = os.pread(fd, loc.size, loc.offset)
-        finally:
-            os.close(fd)
-        if len(data) != loc.size:
-            raise BadRow(f"{loc.catalog}: {loc.id}: short read from {loc.shard}")
-        return data
+        """The stored bytes of a located image, by the core's one reader (:meth:`Catalog.read_bytes`: the
+        containment rule, no link followed, a regular file, the byte range inside it and at most
+        MAX_IMAGE_BYTES)."""
+        return self.catalog(loc.catalog).read_bytes(loc.shard, loc.offset, loc.size, max_bytes=MAX_IMAGE_BYTES,
+                                                    item=f"image {loc.id}")
 
     def cached_thumbnail(self, catalog: str, id_: str) -> tuple[Location, bytes] | None:
         """A thumbnail already made for the build as it is now, without touching DuckDB (None if none)."""

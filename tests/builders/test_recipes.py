@@ -17,8 +17,9 @@ def _recipe(tmp_path: Path, text: str, name: str = "r.toml") -> Path:
 
 def test_recipe_rejects_non_string_subdir_and_empty_components(tmp_path):
     from builders.recipes import RecipeError, parse
+    from slotmim_core.tomlcfg import ConfigError
 
-    with pytest.raises(RecipeError, match="data_subdir must be a string, got 3"):
+    with pytest.raises(ConfigError, match="data_subdir must be a string, got 3"):  # the strict loader's, as it is
         parse(_recipe(tmp_path, 'name = "r"\ndata_subdir = 3\n[[components]]\nsource = "coco"\n'))
     with pytest.raises(RecipeError, match="components is empty"):
         parse(_recipe(tmp_path, 'name = "r"\ncomponents = []\n'))
