@@ -56,3 +56,58 @@ def test_build_names_are_checked():
             catalogs.check_name(bad)
     with pytest.raises(catalogs.BadName):
         catalogs.inside("/tmp", "../x")
+
+
+def test_read_bytes_is_the_one_checked_reader_of_stored_bytes(demo_build, tmp_path):
+    """`Catalog.read_bytes` (behind `read_image` and the viewer's image bytes): a row's bytes at its offset; a bad
+    byte range, a range past the end of the shard, a shard that is a folder or a FIFO (never waited on), a shard
+    name that leaves shards/ are each one line; one descriptor per shard stays open until `close`."""
+    import os
+    import shutil
+
+    import numpy as np
+
+    build = tmp_path / "demo"
+    shutil.copytree(demo_build, build)
+    cat = catalogs.Catalog.open(build)
+    row = cat.read_table(["id", "shard", "offset", "size"]).to_pylist()[0]
+    data = cat.read_image(row)
+    assert len(data) == row["size"] and data[:2] == b"\xff\xd8"  # a JPEG's start of image
+    assert cat.read_bytes(row["shard"], np.int64(row["offset"]), np.int32(row["size"])) == data  # numpy ints too
+    assert list(cat._fds) == [row["shard"]]  # opened once for both reads
+
+    def one_line(*args, **kwargs) -> str:
+        with pytest.raises(catalogs.BadCatalog) as info:
+            cat.read_bytes(*args, **kwargs)
+        assert "\n" not in str(info.value)
+        return str(info.value)
+
+    for offset, size in ((-1, 10), (0, 0), ("3", 10), (0, None), (1.0, 10), (0, 1 << 40)):
+        assert one_line(row["shard"], offset, size, item="image x") == (
+            f"catalog {build}: image x: byte range {offset!r}+{size!r} is not valid (at most "
+            f"{catalogs.MAX_IMAGE_BYTES} bytes from an offset of 0 or more); run `builders verify`")
+    assert "is not valid (at most 100 bytes" in one_line(row["shard"], 0, 101, max_bytes=100)
+    length = (build / "shards" / row["shard"]).stat().st_size
+    assert one_line(row["shard"], length - 10, 11, item="image y") == \
+        f"shard {build / 'shards' / row['shard']} is truncated at image y"
+    assert cat.read_bytes(row["shard"], length - 10, 10) == (build / "shards" / row["shard"]).read_bytes()[-10:]
+    (build / "shards" / "a-folder").mkdir()
+    os.mkfifo(build / "shards" / "a-fifo.tar")
+    for name in ("a-folder", "a-fifo.tar"):
+        assert one_line(name, 0, 10) == \
+            f"catalog {build}: shard {name} is not a regular file; rebuild or copy the shards folder"
+    assert "cannot be opened (No such file or directory)" in one_line("missing.tar", 0, 10)
+    assert "leaves the catalog's shards/ folder" in one_line("../catalog.parquet", 0, 10)
+    assert "is not a file name under shards/" in one_line(["a", "list"], 0, 10)
+    (build / "shards" / "inside-link.tar").symlink_to(build / "shards" / row["shard"])  # resolves inside: read
+    assert cat.read_bytes("inside-link.tar", row["offset"], row["size"]) == data
+    (build / "shards" / "outside-link.tar").symlink_to(build / "catalog.parquet")
+    assert "(a link out of the build)" in one_line("outside-link.tar", 0, 10)
+    assert sorted(cat._fds) == sorted([row["shard"], "inside-link.tar"])  # failures keep no descriptor
+    fds = [fd for fd, _ in cat._fds.values()]
+    cat._pid = -1  # as in a forked worker: its own descriptors
+    assert cat.read_image(row) == data and len(cat._fds) == 1
+    cat.close()
+    assert cat._fds == {}
+    for fd in fds:
+        os.close(fd)  # the parent's, as a fork would still hold them
