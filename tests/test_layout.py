@@ -536,3 +536,23 @@ def test_the_function_level_import_checker_on_a_throwaway_tree(tmp_path):
         ("builders/cli.py:15", None),
         ("slotmim/train.py:4", "an optional extra"),
     ]
+
+
+def test_the_commands_help_loads_no_heavy_package():
+    """`--help` of the three console scripts (their entry points, as pyproject.toml names them) imports neither
+    torch nor DuckDB nor pyarrow: each CLI module is a front that loads its commands module only to run one."""
+    import os
+    import subprocess
+    import sys
+    import tomllib
+
+    scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+    for name in ("builders", "slotmim-train", "slotmim-eval"):
+        module, function = scripts[name].split(":")
+        code = (f"import sys\nsys.argv = [{name!r}, '--help']\nfrom {module} import {function} as entry\n"
+                "try:\n    entry()\nexcept SystemExit as exc:\n    assert exc.code in (0, None), exc.code\n"
+                "print(sorted(m for m in ('torch', 'duckdb', 'pyarrow', 'timm') if m in sys.modules))")
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120,
+                              env={**os.environ, "PYTHONPATH": str(REPO)})
+        assert proc.returncode == 0, proc.stderr
+        assert "Usage:" in proc.stdout and proc.stdout.splitlines()[-1] == "[]", (name, proc.stdout[-300:])
