@@ -3,6 +3,7 @@
 :mod:`evals.cli` declares each command (options, help text, option checks) and calls the function of the same
 name here with its options. This module imports the evaluations (torch, timm) at the top; :mod:`evals.cli`
 imports it only when a command runs, so ``slotmim-eval --help`` and a bad option never load torch.
+:func:`load_encoder` is shared with :mod:`evals.manipulation.commands`.
 """
 
 from __future__ import annotations

@@ -41,7 +41,6 @@ def serve(
         fail(f"--results {results}: not a folder; pass the folder slotmim-eval wrote results into")
     import uvicorn
 
-    # viewer.app needs starlette and jinja2 (the serve extra): imported once missing_extra() found them
     from viewer.app import create_app  # the serve extra (starlette, jinja2), checked by missing_extra()
 
     for spec in encoder or []:
