@@ -33,7 +33,6 @@ from starlette.staticfiles import StaticFiles
 
 from builders.query import REPORT_TABLES, QueryError, quote_ident, quote_literal
 from builders.stats import catalog_stats
-from slotmim_core.catalogs import BadCatalog
 
 from . import explore
 from . import results as res
@@ -481,7 +480,7 @@ class App:
     def _check_location(self, catalog: str, row: dict) -> str | None:
         try:
             self.store.shard_path(catalog, row.get("shard"))
-        except BadCatalog as exc:
+        except BadRow as exc:
             return str(exc)
         return None
 
@@ -598,7 +597,7 @@ class App:
             data = self.store.image_bytes(loc)
         except NotFound as exc:
             return PlainTextResponse(_text(exc), status_code=404, headers=SECURITY_HEADERS)
-        except BadCatalog as exc:  # the core's one-line reason (the shard, the byte range)
+        except BadRow as exc:
             return PlainTextResponse(_text(exc), status_code=422, headers=SECURITY_HEADERS)
         return Response(data, media_type="image/jpeg", headers={**SECURITY_HEADERS, **_cache_headers(loc, request)})
 
@@ -621,7 +620,7 @@ class App:
             return PlainTextResponse(_text(exc), status_code=404, headers=SECURITY_HEADERS)
         except TooLarge as exc:
             return PlainTextResponse(f"{_text(loc.id)}: {exc}", status_code=422, headers=SECURITY_HEADERS)
-        except (BadRow, BadCatalog) as exc:
+        except BadRow as exc:
             return PlainTextResponse(_text(exc), status_code=422, headers=SECURITY_HEADERS)
         except Exception as exc:  # bytes that do not decode: the tile shows as broken, the server goes on  # noqa: BLE001
             return PlainTextResponse(f"{_text(loc.id if loc else '?')}: not a decodable image ({type(exc).__name__})",

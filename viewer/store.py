@@ -40,9 +40,9 @@ class NotFound(Exception):
     pass
 
 
-class BadRow(Exception):
-    """What the viewer cannot serve for a row or report beyond the core's checks (a report table that does not
-    read, an image over the pixel budget); a row's shard or byte range is the core's :class:`BadCatalog`."""
+# A row the viewer cannot serve: the core's one-line BadCatalog as it is (a shard outside the build, a byte range
+# outside its file: Catalog.read_bytes), and the viewer's own refusals (a report that does not read, TooLarge).
+BadRow = BadCatalog
 
 
 class TooLarge(BadRow):
