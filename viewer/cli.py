@@ -16,7 +16,8 @@ import typer
 from rich.markup import escape
 
 from builders import cli as builders_cli
-from builders.cli import console, default_out, fail
+from builders.cli import default_out
+from builders.output import console, fail
 from viewer import allowed_hosts_for, listen_socket, missing_extra
 
 
@@ -40,7 +41,6 @@ def serve(
         fail(f"--results {results}: not a folder; pass the folder slotmim-eval wrote results into")
     import uvicorn
 
-    # viewer.app needs starlette and jinja2 (the serve extra): imported once missing_extra() found them
     from viewer.app import create_app  # the serve extra (starlette, jinja2), checked by missing_extra()
 
     for spec in encoder or []:
