@@ -63,7 +63,7 @@ def rng_state() -> dict[str, Any]:
                   "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
         "torch": torch.get_rng_state(),
     }
-    if torch.cuda.is_available():
+    if torch.cuda.is_available():  # pragma: no cover - a CUDA generator exists only with a GPU
         state["cuda"] = torch.cuda.get_rng_state()
     return state
 
@@ -82,7 +82,7 @@ def set_rng_state(state: dict[str, Any]) -> None:
         kind, keys, pos, has_gauss, cached = npy
         np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
     torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
+    if "cuda" in state and torch.cuda.is_available():  # pragma: no cover - restoring it needs a GPU
         torch.cuda.set_rng_state(state["cuda"])
 
 

@@ -24,7 +24,7 @@ def world_size() -> int:
 def setup() -> torch.device:
     """Join the torchrun process group when launched by torchrun; pick this rank's device."""
     if "RANK" in os.environ and "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1:
-        if torch.cuda.is_available():
+        if torch.cuda.is_available():  # pragma: no cover - NCCL ranks need GPUs (the CPU path is gloo)
             local_rank = int(os.environ.get("LOCAL_RANK", 0))
             torch.cuda.set_device(local_rank)
             dist.init_process_group("nccl", timeout=datetime.timedelta(minutes=30))

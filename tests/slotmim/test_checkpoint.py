@@ -107,6 +107,27 @@ def test_not_a_checkpoint(tmp_path):
         "not a dict)")
 
 
+def test_a_reference_checkpoint_is_named_as_one(tmp_path):
+    path = tmp_path / "ckpt_epoch_10.pth"  # the CVMI-Lab layout: momentum encoder and patch prototypes
+    torch.save({"model": {"module.encoder_k.cls_token": torch.zeros(1, 1, 4),
+                          "module.grouping_k.prototypes_patch.weight": torch.zeros(8, 4)}, "epoch": 10}, path)
+    assert _message(SlotMIMError, read_checkpoint, path) == (
+        f"{path} is a CVMI-Lab SlotMIM checkpoint, not a slotmim-train checkpoint: evaluate it as slotmim:{path} "
+        f"or convert it with `slotmim-eval convert {path} OUT`")
+
+
+def test_config_digest_of_a_config_without_a_train_table():
+    """A checkpoint config may leave [train] out (its defaults apply): the digest is still taken, and only a
+    train table's seed is ignored."""
+    from slotmim.checkpoint import config_digest
+
+    bare = {"method": "mae", "model": {"depth": 1}}
+    assert config_digest(bare) == config_digest(json.loads(json.dumps(bare)))
+    assert len(config_digest(bare)) == 16 and config_digest(bare) != config_digest({**bare, "method": "dino"})
+    assert config_digest({**bare, "train": {"seed": 1}}) == config_digest({**bare, "train": {"seed": 2}}) == \
+        config_digest({**bare, "train": {}}) != config_digest(bare)
+
+
 def test_rng_state_version_1_lists_restore_the_same_streams():
     random.seed(11)
     np.random.seed(12)
@@ -189,6 +210,24 @@ def test_load_teacher_from_damaged_heads(files, tmp_path):
     assert _message(SlotMIMError, load_teacher, out) == (
         f"heads file {heads_path(out)}: prototype_layer.weight has shape (8, 4), its config wants "
         f"{tuple(good['prototype_layer.weight'].shape)}; the file is damaged or was edited")
+
+
+def test_load_teacher_from_converted_heads_checks_their_shapes(files, tmp_path):
+    """Heads without a config (a conversion's): the shapes define the heads, and ones that do not fit are one line."""
+    good = load_file(str(files["heads"]))
+    out = _export_copy(files, tmp_path, good)
+    teacher = load_teacher(out)  # no config: rebuilt from the tensors' shapes, the same teacher
+    native = load_teacher(files["export"]).state_dict()
+    assert teacher.state_dict().keys() == native.keys()
+    for name, tensor in teacher.state_dict().items():
+        torch.testing.assert_close(tensor, native[name])
+    out = _export_copy(files, tmp_path, {k: v for k, v in good.items() if k != "prototype_layer.weight"})
+    assert _message(SlotMIMError, load_teacher, out) == (
+        f"heads file {heads_path(out)} lacks prototype_layer.weight; write it again with `slotmim-train export`")
+    out = _export_copy(files, tmp_path, {**good, "prototype_layer.weight": torch.zeros(8, 4)})
+    assert _message(SlotMIMError, load_teacher, out) == (
+        f"heads file {heads_path(out)}: prototype_layer.weight has shape (8, 4), its projector gives 32-d "
+        "features; the file is damaged")
 
 
 # ------------------------------------------------------------------------------------- evaluation encoders

@@ -61,6 +61,7 @@ def test_collectives_are_identities_without_a_process_group():
 
     t = torch.tensor([1.0, 2.0])
     assert distributed.gather_fixed(t) is t and distributed.all_reduce_mean(t) is t
+    assert distributed.all_reduce_max(t) is t and distributed.all_reduce_min(t) is t
     assert (distributed.world_size(), distributed.rank()) == (1, 0)
 
 
