@@ -65,3 +65,32 @@ def test_the_loop_state_of_a_method_goes_through_its_own_hooks():
     dino_cfg.model.depth, dino_cfg.head.out_dim = 1, 64
     dino = build_method(dino_cfg)
     assert dino.train_state() == {} and dino.redo_metric is None and dino.log_fields() == {}
+
+
+# ------------------------------------------------------------------------------------- memory checks
+def test_meminfo_entries_are_read_in_bytes_and_missing_or_odd_ones_are_none(tmp_path):
+    from slotmim.methods import _meminfo_bytes
+
+    info = tmp_path / "meminfo"
+    info.write_text("MemTotal:       16384 kB\nMemAvailable:    8192 kB\nOdd:\n")
+    assert _meminfo_bytes("MemAvailable", str(info)) == 8192 * 1024
+    assert _meminfo_bytes("SwapTotal", str(info)) is None  # no such line
+    assert _meminfo_bytes("Odd", str(info)) is None  # a line without its number
+    assert _meminfo_bytes("MemAvailable", str(tmp_path / "none")) is None
+
+
+def test_available_memory_of_a_device_without_a_probe_and_under_a_loose_address_space_limit():
+    import resource
+
+    from slotmim.methods import _meminfo_bytes, available_memory, check_fits
+
+    assert available_memory("meta") == (None, "")
+    check_fits(load_preset("cpu-smoke"), "test", 1e9, "meta")  # nothing known about the device: not refused
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    resource.setrlimit(resource.RLIMIT_AS, (2**60, hard))  # far above what the machine has: the machine's figure
+    try:
+        have, what = available_memory("cpu")
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+    assert what == "available on this machine" and have is not None
+    assert abs(have - _meminfo_bytes("MemAvailable")) < 2**30
