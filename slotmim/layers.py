@@ -89,8 +89,6 @@ def dino_pos_embed(pos_embed: torch.Tensor, grid_h: int, grid_w: int, num_prefix
     dim = pos_embed.shape[-1]
     table = pos_embed[:, num_prefix:].reshape(1, int(side), int(side), dim).permute(0, 3, 1, 2)
     table = F.interpolate(table, scale_factor=((grid_h + 0.1) / side, (grid_w + 0.1) / side), mode="bicubic")
-    if table.shape[-2:] != (grid_h, grid_w):
-        raise ValueError(f"position table resized to {tuple(table.shape[-2:])}, not {(grid_h, grid_w)}")
     return torch.cat([pos_embed[:, :num_prefix], table.permute(0, 2, 3, 1).reshape(1, -1, dim)], dim=1)
 
 

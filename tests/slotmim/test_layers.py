@@ -41,3 +41,17 @@ def test_init_helpers_on_a_vit_without_cls_token_position_embedding_or_biases():
     _xavier_(head)
     assert head[0].bias is None and torch.equal(head[1].weight, torch.ones(4)) and head[2].bias.abs().sum() == 0
     assert head[0].weight.abs().max() <= (6 / 8) ** 0.5  # xavier-uniform bound sqrt(6 / (fan_in + fan_out))
+
+
+def test_an_arch_that_builds_but_is_no_vision_transformer_is_one_line():
+    """MLP-Mixer takes img_size, so timm builds it, but it has no patch embedding to train on."""
+    from slotmim.config import load_preset
+    from slotmim.errors import SlotMIMError
+    from slotmim.methods import build_method
+
+    cfg = load_preset("cpu-smoke")
+    cfg.model.arch, cfg.model.patch_size = "mixer_s16_224", None  # the name fixes its patch size
+    with pytest.raises(SlotMIMError) as info:
+        build_method(cfg)
+    assert str(info.value) == ("model.arch 'mixer_s16_224' is not a timm VisionTransformer (no patch_embed/blocks); "
+                               "use e.g. vit_small_patch16_224")

@@ -77,6 +77,12 @@ def test_the_checkpoint_layout_reads_back_and_a_changed_worker_count_restarts_th
         other.load_state_dict(loader_state(ckpt, rank=0))
     assert "resuming with 1 ranks x 2 workers instead of 1 x 0: the data order of this epoch restarts" in caplog.text
     assert other.state_dict()["cursors"] == {} and other.step == 13 and other.corrupt_total == 2
+    # the other ranks restart their epoch the same way, and leave the warning to rank 0 (one line per run)
+    caplog.clear()
+    second = ResumableLoader(catalog, _cfg(0), 1, 2)
+    with caplog.at_level(logging.WARNING, logger="slotmim.loader"):
+        second.load_state_dict(loader_state(ckpt, rank=1))
+    assert caplog.text == "" and second.state_dict()["cursors"] == {} and second.step == 13
 
 
 @pytest.mark.parametrize("damage, error", [
