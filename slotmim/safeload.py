@@ -45,7 +45,7 @@ def load_weights_only(path: str | Path, map_location: str | torch.device = "cpu"
             with torch.serialization.safe_globals(list(allowed_globals)):
                 return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
-        if "weights only" not in str(exc).lower():
+        if "weights only" not in str(exc).lower():  # pragma: no cover - torch 2.14 words all so (older: maybe not)
             raise SlotMIMError(f"{what} {path} could not be read ({first_line(exc)}); "
                                "is it a file torch.save wrote?") from None
         wanted = _unsafe_globals(path, exc)

@@ -47,3 +47,11 @@ def test_export_int_reads_integers_and_leaves_empty_entries_out(tmp_path):
     with pytest.raises(SlotMIMError) as info:
         export_int(meta, "bad", path)
     assert str(info.value) == f"{path}: its 'bad' metadata is '1.5', not an integer; export it again"
+
+
+def test_tensors_that_do_not_fit_the_named_architecture(tmp_path):
+    path = tmp_path / "e.safetensors"
+    text = _refusal(path, timm_model="vit_tiny_patch16_224",
+                    timm_kwargs=json.dumps({"img_size": 32, "patch_size": 8, "depth": 1}))
+    assert text.startswith(f"{path} does not fit the architecture its metadata names (Error(s) in loading state_dict")
+    assert text.endswith("; the file is damaged or was edited")
