@@ -17,11 +17,13 @@ def one_torch_thread():
 
 
 @pytest.mark.parametrize("changes, message", [
+    ({"suite": "lab"}, "suite 'lab': expected metaworld, kitchen or all"),
     ({"pool_head": "cls"}, "pool_head 'cls': expected one of map, mha"),
     ({"mlp": "deep"}, "mlp 'deep': expected one of hu, plain"),
     ({"tasks": {"lab": ["x"]}}, "tasks: unknown suite 'lab'; expected keys among metaworld, kitchen"),
     ({"demos_catalogs": {"robosuite": "x"}},
      "demos_catalogs: unknown suite 'robosuite'; expected keys among metaworld, kitchen"),
+    ({"input": "pixels"}, "input 'pixels': expected frames (an encoder's tokens) or state (the oracle)"),
     ({"threads": -1}, "threads must be 0 (torch's default) or positive, got -1"),
     ({"eval_episodes": 0}, "eval_episodes must be positive, got 0"),
     ({"seeds": []}, "seeds: at least one seed is needed"),
