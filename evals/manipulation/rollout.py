@@ -167,6 +167,8 @@ def _worker(conn, spec: dict, render: dict, codec: tuple[int, int], img_size: in
                 variants = {k: np.stack([v[k] for v in variants]) for k in (variants[0] if variants else {})}
                 conn.send(("ok", (None, np.stack(flags) if flags else np.zeros((0, task.policy_steps), bool),
                                   variants)))
+            else:  # reported to the main process, which raises it (a protocol error, not a worker to keep)
+                raise ValueError(f"unknown rollout command {command!r}")
     except (EOFError, KeyboardInterrupt):
         pass
     except BaseException:  # noqa: BLE001 - reported to the main process, which raises it
@@ -300,14 +302,15 @@ class RolloutPool:
         _, flags, self.variant_flags = self._broadcast("expert", chunks)
         return flags
 
-    def close(self) -> None:
+    def close(self, timeout: float = 10) -> None:
+        """Ask every worker to stop; one still running after `timeout` seconds is terminated."""
         for conn in self._conns:
             try:
                 conn.send(("close", None))
             except (OSError, BrokenPipeError):
                 pass
         for proc in self._procs:
-            proc.join(timeout=10)
+            proc.join(timeout=timeout)
             if proc.is_alive():
                 proc.terminate()
                 proc.join(timeout=5)
