@@ -173,3 +173,18 @@ def test_report_helpers():
     assert _mean_std([1.0, 3.0]) == (2.0, pytest.approx(math.sqrt(2)), 2)
     old = {"kind": "manipulation", "suite": "metaworld", "success_rule": "any", "steps": 10}
     assert protocol_of(old) == "suite=metaworld, success_rule_setting=any, success_rule=any, steps=10"
+
+
+def test_cells_leave_missing_and_nan_values_out_of_their_samples():
+    """A record without a value (None) or with NaN (e.g. robot objectness with no frame scored) is counted in the
+    cell's records but is no sample: the mean and n are those of the numbers."""
+    from evals.report import aggregate
+
+    enc = "timm:vit_small_patch16_224"
+    base = make_record("objectness", enc, "jaccard", 40.0, method="m", pretrain_dataset="d", task="voc2012-val")
+    records = [dict(base, encoder=f"{enc}@{i}", encoder_id=f"e{i}", value=value)
+               for i, value in enumerate([40.0, None, math.nan, 50.0])]
+    (cell,) = aggregate(records)
+    assert (cell["mean"], cell["n"], cell["records"]) == (45.0, 2, 4)
+    (empty,) = aggregate(records[1:3])
+    assert math.isnan(empty["mean"]) and (empty["n"], empty["records"]) == (0, 2)
