@@ -60,3 +60,16 @@ def test_catalog_images_errors_and_unlabelled_rows(two_colour_catalog, tmp_path)
     cut = CatalogImages(read_catalog(copy), img_size=32)
     assert _message(BadCatalog, cut.read_bytes, len(rows.ids) - 1) == \
         f"shard {copy / 'shards' / rows.shards[0]} is truncated at image {rows.ids[-1]}"
+    assert _message(BadCatalog, cut.load, len(rows.ids) - 1) == \
+        f"shard {copy / 'shards' / rows.shards[0]} is truncated at image {rows.ids[-1]}"  # the catalog's own error
+    # an image whose bytes are not an image any more, and a catalog table that is not Parquet
+    data = bytearray(shard.read_bytes())
+    start = int(rows.offsets[0])
+    data[start:start + int(rows.sizes[0])] = b"\x00" * int(rows.sizes[0])
+    (copy / "shards" / rows.shards[0]).write_bytes(bytes(data))
+    text = _message(EvalInputError, CatalogImages(read_catalog(copy), img_size=32).load, 0)
+    assert text.startswith(f"image {rows.ids[0]} in {rows.shards[0]} does not decode (") and \
+        text.endswith("); check offsets with `builders verify`")
+    (copy / "catalog.parquet").write_bytes(b"not parquet at all")
+    text = _message(EvalInputError, read_catalog, copy)
+    assert text.startswith(f"catalog {copy / 'catalog.parquet'} is not a readable Parquet file (")
