@@ -94,3 +94,19 @@ def test_available_memory_of_a_device_without_a_probe_and_under_a_loose_address_
         resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
     assert what == "available on this machine" and have is not None
     assert abs(have - _meminfo_bytes("MemAvailable")) < 2**30
+
+
+def test_the_base_method_defaults_and_what_a_method_must_implement():
+    """A method that implements none of the required hooks says so at each; the optional ones have defaults."""
+
+    class Bare(Method):
+        pass
+
+    bare = Bare(load_preset("cpu-smoke"))
+    bare.teacher = None
+    assert bare.redo_metric is None and bare.frozen_parameters() == [] and bare.export_heads() is None
+    assert bare.redo_steps(1.5, 2, 40) == "2 step(s) before step 40 redone"
+    assert (bare.log_fields(), bare.hidden_metrics(), bare.train_state()) == ({}, (), {})
+    for call in (lambda: bare.inputs({}, "cpu"), lambda: bare.compute_losses(None, 0, None), bare.export_backbone):
+        with pytest.raises(NotImplementedError):
+            call()
