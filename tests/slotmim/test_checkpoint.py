@@ -212,6 +212,21 @@ def test_load_teacher_from_damaged_heads(files, tmp_path):
         f"{tuple(good['prototype_layer.weight'].shape)}; the file is damaged or was edited")
 
 
+def test_load_teacher_from_unreadable_config_metadata_and_edited_teacher_weights(files, tmp_path):
+    out = _export_copy(files, tmp_path, load_file(str(files["heads"])), {"config": "{not json"})
+    assert _message(SlotMIMError, load_teacher, out) == (
+        f"heads file {heads_path(out)} has no readable 'config' metadata (JSONDecodeError); "
+        "write it again with `slotmim-train export`")
+    ckpt = torch.load(files["slotmim"], weights_only=True)
+    name = next(k for k in ckpt["model"] if k.startswith("teacher.prototype_layer."))
+    ckpt["model"][name] = torch.zeros(3, 3)
+    edited = tmp_path / "edited.pt"
+    torch.save(ckpt, edited)
+    text = _message(SlotMIMError, load_teacher, edited)
+    assert text.startswith(f"checkpoint {edited}: its teacher weights do not fit its own config (Error(s) in loading")
+    assert text.endswith("; the file is damaged or was edited")
+
+
 def test_load_teacher_from_converted_heads_checks_their_shapes(files, tmp_path):
     """Heads without a config (a conversion's): the shapes define the heads, and ones that do not fit are one line."""
     good = load_file(str(files["heads"]))
