@@ -55,3 +55,11 @@ def test_tensors_that_do_not_fit_the_named_architecture(tmp_path):
                     timm_kwargs=json.dumps({"img_size": 32, "patch_size": 8, "depth": 1}))
     assert text.startswith(f"{path} does not fit the architecture its metadata names (Error(s) in loading state_dict")
     assert text.endswith("; the file is damaged or was edited")
+
+
+def test_metadata_naming_an_architecture_that_takes_none_of_the_kwargs(tmp_path):
+    path = tmp_path / "e.safetensors"
+    text = _refusal(path, timm_model="resnet18", timm_kwargs=json.dumps({"patch_size": 8}))
+    assert text.startswith(f"exported backbone {path}: its timm_model/timm_kwargs metadata does not build a model "
+                           "(TypeError: ")
+    assert text.endswith("; write it again with `slotmim-train export`")
