@@ -141,3 +141,13 @@ def test_a_run_whose_slot_lists_overflow_redoes_those_steps(tiny_catalog, tmp_pa
     assert [r["step"] for r in records] == [1, 2, 3] and records[0]["slot_redone"] and "epoch" in records[0]
     assert all(r["slot_keys_global"] == r["slot_keys_local"] > 0 and r["skipped_steps"] == 0 for r in records)
     assert read_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["slot_overflow_steps"] == 1
+
+
+def test_a_run_without_the_slot_loss_logs_no_slot_list_metrics(tiny_catalog, tmp_path):
+    """With slotmim.use_slot off, the slot lists' metrics are not logged (their loss is switched off)."""
+    cfg = _tiny_cfg()
+    cfg.slotmim.use_slot, cfg.train.max_steps = False, 1
+    assert train(cfg, str(tiny_catalog), tmp_path / "run")["step"] == 1
+    (record,) = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert not {"slot_keys_local", "slot_keys_global", "slot_overflow"} & set(record)
+    assert record["step"] == 1 and record["skipped_steps"] == 0 and "loss" in record
