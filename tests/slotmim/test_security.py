@@ -396,6 +396,8 @@ def _damage(ckpt, kind):
         ckpt["kbar"] = {"total": "many", "count": 2}
     elif kind == "step-negative":
         ckpt["step"] = -5
+    elif kind == "skipped-negative":
+        ckpt["skipped_steps"] = -1
     return ckpt
 
 
@@ -407,6 +409,7 @@ def _damage(ckpt, kind):
     ("kbar-fields", "its 'kbar' entry does not fit this run"),
     ("kbar-values", "its 'kbar' entry does not fit this run"),
     ("step-negative", "its step is -5, expected 0 or more"),
+    ("skipped-negative", "its 'skipped_steps' is -1, expected a count of 0 or more"),
 ])
 def test_resume_from_a_damaged_checkpoint_is_one_line(tiny_catalog, tiny_run, tmp_path, capsys, kind, message):
     """Issue 26 items 11 and 13: each damaged entry used to be a traceback at resume (or later, at the first step);
