@@ -389,7 +389,7 @@ def _check_queryable(final_dir: Path) -> None:
 
 def _check_folder_arg(flag: str, path: Path, what: str) -> None:
     """`--out`/`--data-root` must be a folder or not exist yet, and must not lie under a file."""
-    for p in (path, *path.parents):
+    for p in (path, *path.parents):  # pragma: no branch - the walk ends at "/" or ".", which exist
         if p.exists() or p.is_symlink():
             if not p.is_dir():
                 where = "is" if p == path else f"lies under {p}, which is"

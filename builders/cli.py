@@ -107,8 +107,6 @@ def query(
                                        "(the viewer's SQL box stops at 60 s too)"),
 ):
     """Run a read-only DuckDB query over the built catalogs (Ctrl-C stops it)."""
-    if format not in ("table", "csv", "json", "parquet"):
-        fail(f"--format {format!r}: expected table, csv, json or parquet")
     if format == "parquet" and output is None:
         fail("--format parquet needs --output FILE.parquet")
     if output is not None:
@@ -118,6 +116,12 @@ def query(
 
 def _check_output_file(output: Path) -> None:
     """`-o FILE`: its folder must exist, and FILE must not be a folder (refused before the query runs)."""
+    try:
+        output.lstat()
+    except FileNotFoundError:
+        pass
+    except OSError as exc:  # a name too long, a component that is a file, a folder that cannot be searched
+        fail(f"--output {output}: {exc.strerror or exc}; pick another path")
     if output.is_dir():
         fail(f"--output {output} is a folder; give a file name inside it (e.g. {output / 'result.csv'})")
     parent = output.parent

@@ -434,8 +434,12 @@ class Catalog:
         try:
             return pq.read_schema(self.path)
         except Exception as exc:  # noqa: BLE001 - pyarrow raises its own types for every kind of damage
-            raise BadCatalog(f"catalog {self.path} could not be read as Parquet ({type(exc).__name__}: "
-                             f"{str(exc).splitlines()[0] if str(exc) else ''}); rerun `builders build`") from None
+            raise self._unreadable(exc) from None
+
+    def _unreadable(self, exc: Exception) -> BadCatalog:
+        first = str(exc).splitlines()[0] if str(exc) else ""  # pyarrow's messages can run over several lines
+        return BadCatalog(f"catalog {self.path} could not be read as Parquet ({type(exc).__name__}: {first}); "
+                          "rerun `builders build`")
 
     def read_table(self, columns: list[str] | tuple[str, ...] | None = None):
         """The catalog's rows (these columns) as a ``pyarrow.Table``; a one-line :class:`BadCatalog` when the file
@@ -449,9 +453,8 @@ class Catalog:
                                  "`builders build`")
         try:
             return pq.read_table(self.path, columns=list(columns) if columns is not None else None)
-        except Exception as exc:  # noqa: BLE001
-            raise BadCatalog(f"catalog {self.path} could not be read as Parquet ({exc}); rerun `builders build`") \
-                from None
+        except Exception as exc:  # noqa: BLE001 - as in schema()
+            raise self._unreadable(exc) from None
 
     @property
     def num_rows(self) -> int:

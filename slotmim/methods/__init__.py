@@ -73,7 +73,7 @@ def available_memory(device: torch.device | str) -> tuple[int | None, str]:
     """(bytes a new model may take, what that is) on `device`: the GPU's free memory, or the host's available
     memory, lowered to what is left under this process's address-space limit (`ulimit -v`) when there is one."""
     device = torch.device(device)
-    if device.type == "cuda":
+    if device.type == "cuda":  # pragma: no cover - CUDA only
         free, _ = torch.cuda.mem_get_info(device)
         return free, f"free on {device}"
     if device.type != "cpu":

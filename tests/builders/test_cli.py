@@ -274,6 +274,9 @@ def test_query_output_that_cannot_be_written_is_one_line(tmp_path):
     assert_clean_error(proc, "cannot write /sys/", "nothing was written")
     proc = run_cli("query", "SELECT 1", "--out", str(tmp_path), "-o", "/dev/null", check=False)
     assert_clean_error(proc, "--output /dev/null exists and is not a regular file")
+    long_name = tmp_path / ("x" * 300 + ".csv")  # was a traceback: is_dir() raises ENAMETOOLONG
+    proc = run_cli("query", "SELECT 1", "--out", str(tmp_path), "-f", "csv", "-o", str(long_name), check=False)
+    assert_clean_error(proc, f"--output {long_name}: File name too long; pick another path")
     import subprocess
 
     from tests.helpers import BIN

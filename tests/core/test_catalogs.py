@@ -103,8 +103,6 @@ def test_catalog_columns_damage_and_missing_shards_are_one_line(demo_build, tmp_
     damaged.close()
 
 
-@pytest.mark.xfail(strict=True, reason="bug, not fixed here (catalogs.py is another helper's file): read_table puts "
-                   "pyarrow's several-line message in its BadCatalog; schema()'s first-line form would fix it")
 def test_a_catalog_whose_pages_are_damaged_is_one_line(demo_build, tmp_path):
     import shutil
 
