@@ -251,7 +251,7 @@ def test_rich_reporter_done_without_a_phase():
 def test_rich_reporter_draws_phases_rates_and_messages(capsys):
     """The terminal reporter: a bar per phase with its count and rate, message lines between; advancing before a
     phase or by nothing draws nothing."""
-    from builders.cli import RichReporter
+    from builders.output import RichReporter
 
     with RichReporter() as rep:
         rep.advance(5)  # no phase yet

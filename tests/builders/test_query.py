@@ -407,16 +407,23 @@ class _Connection:
 
 def test_ctrl_c_waits_for_the_interrupted_query_and_other_errors_pass_through():
     import _thread
+    import signal
     import threading
 
     from builders.query import execute
 
     con = _Connection()
-    timer = threading.Timer(0.3, _thread.interrupt_main)
-    timer.start()
-    with pytest.raises(KeyboardInterrupt):
-        execute(con, "SELECT 1")
-    timer.join()
+    # interrupt_main does nothing while SIGINT is SIG_DFL or SIG_IGN, as code run earlier in the process may leave
+    # it: Python's own handler for the length of this test
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        timer = threading.Timer(0.3, _thread.interrupt_main)
+        timer.start()
+        with pytest.raises(KeyboardInterrupt):
+            execute(con, "SELECT 1")
+        timer.join()
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert con.interrupted.is_set() and con.ended.is_set()  # interrupted, and ended before Ctrl-C went on up
     bug = RuntimeError("not an SQL error")
     with pytest.raises(RuntimeError) as info:
