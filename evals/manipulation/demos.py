@@ -253,20 +253,33 @@ def load_suite_demos(suites: list[str], tasks: dict[str, list[str]], demos_per_t
     suite's ``tasks`` x ``demos_per_task``) on first use when ``build``."""
     out: dict[str, DemoSet] = {}
     if catalogs:
-        for path in catalogs:
-            found = read_demos(path, None, None)
-            for suite in suites:
-                in_catalog = [t for t, d in found.items() if d.suite == suite]
-                wanted = tasks.get(suite) or in_catalog
-                missing = [t for t in wanted if t not in found]
-                if missing and (strict or len(catalogs) == 1 and in_catalog):
-                    raise EvalInputError(f"catalog {path} has no demos of {', '.join(missing)}; it holds "
-                                         f"{', '.join(found)}")
-                wanted = [t for t in wanted if t in found]
-                if wanted:
-                    out.update(read_demos(path, wanted, demos_per_task))
-                elif len(catalogs) == 1:
-                    log.info("catalog %s holds no %s demos: suite %s skipped", path, suite, suite)
+        # A task may be in any of the catalogs (e.g. a suite's tasks built as two catalogs): the first that holds
+        # it is read; a task is missing only when none holds it.
+        found = [(path, read_demos(path, None, None)) for path in catalogs]
+        where = "catalog" if len(catalogs) == 1 else "catalogs"
+        for suite in suites:
+            holder: dict[str, Path] = {}
+            for path, held in found:
+                for task, demos in held.items():
+                    if demos.suite == suite:
+                        holder.setdefault(task, path)
+            wanted = tasks.get(suite) or list(holder)
+            missing = [t for t in wanted if t not in holder]
+            if missing and (strict or len(catalogs) == 1 and holder):
+                raise EvalInputError(f"{where} {', '.join(map(str, catalogs))} ha{'s' if len(catalogs) == 1 else 've'}"
+                                     f" no demos of {', '.join(missing)}; "
+                                     f"{'it holds' if len(catalogs) == 1 else 'they hold'} "
+                                     f"{', '.join(t for _, held in found for t in held)}")
+            wanted = [t for t in wanted if t in holder]
+            if not wanted:
+                log.info("%s %s hold%s no %s demos: suite %s skipped", where, ", ".join(map(str, catalogs)),
+                         "s" if len(catalogs) == 1 else "", suite, suite)
+            read = {}
+            for path in catalogs:
+                mine = [t for t in wanted if holder[t] == path]
+                if mine:
+                    read.update(read_demos(path, mine, demos_per_task))
+            out.update((t, read[t]) for t in wanted)  # in the asked-for order
         if not out:
             raise EvalInputError(f"the catalog(s) {', '.join(map(str, catalogs))} hold no demos of the suite(s) "
                                  f"{', '.join(suites)}")

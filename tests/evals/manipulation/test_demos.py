@@ -167,3 +167,50 @@ def test_load_suite_demos_by_catalog_name(catalog_dir, monkeypatch):
     assert ensure_demo_catalog(catalog_dir, "metaworld-demos", [TASK], 1) == catalog_dir
     built = load_suite_demos(["metaworld"], {}, DEMOS, catalog_names={"metaworld": catalog_dir.name})
     assert built[TASK].num_episodes == DEMOS
+
+
+def _relabelled(catalog_dir: Path, dest: Path, suite: str, tasks: list[str]) -> Path:
+    """A finished copy of the catalog whose demos are, once per task, relabelled as that task of ``suite``."""
+    def copy(task: str):
+        return lambda t: _with_meta(t, lambda i, m: None if m is None else {**m, "suite": suite, "task": task})
+
+    table = pq.read_table(catalog_dir / "catalog.parquet")
+    return _variant(catalog_dir, dest, lambda t: pa.concat_tables([copy(task)(table) for task in tasks]))
+
+
+def test_load_suite_demos_splits_tasks_over_catalogs(catalog_dir, tmp_path):
+    """A suite's tasks may sit in several catalogs (e.g. a five-task Kitchen set built as two): each task is read
+    from the first catalog holding it, in the order asked for; missing means in none of them."""
+    first = _relabelled(catalog_dir, tmp_path / "a", "metaworld", ["hammer-v3", TASK])
+    second = _relabelled(catalog_dir, tmp_path / "b", "metaworld", ["door-open-v3"])
+    wanted = ["door-open-v3", TASK, "hammer-v3"]
+    demos = load_suite_demos(["metaworld"], {"metaworld": wanted}, DEMOS, catalogs=[first, second], strict=True)
+    assert list(demos) == wanted and {t: d.catalog.parent for t, d in demos.items()} == \
+        {"door-open-v3": second, TASK: first, "hammer-v3": first}
+    assert _message(load_suite_demos, ["metaworld"], {"metaworld": ["reach-v3", TASK]}, DEMOS,
+                    catalogs=[first, second], strict=True) == \
+        f"catalogs {first}, {second} have no demos of reach-v3; they hold hammer-v3, {TASK}, door-open-v3"
+
+
+def test_suite_all_finds_thirteen_tasks_by_catalog_name(catalog_dir, tmp_path, monkeypatch):
+    """`slotmim-eval manipulation --suite all` with the paper preset and no --catalog: both suites' catalogs are
+    found by the preset's names under the catalogs root (a finished build is reused, a missing one built from the
+    preset's recipe), and the recipes hold every task of both suites' tables: 8 + 5 = 13."""
+    from builders.recipes import get_recipe
+    from evals.manipulation.presets import load_preset
+
+    config = load_preset("paper")
+    suites = selected_suites(config.suite)
+    assert suites == ["metaworld", "kitchen"] and config.tasks == {}
+    for suite in suites:  # what a first use builds: the recipe's every task
+        (component,) = get_recipe(config.demos_recipes[suite]).components
+        assert [t["name"] for t in component.options["tasks"]] == list(robots.get_suite(suite).TASKS)
+    root = tmp_path / "catalogs"
+    for suite in suites:
+        _relabelled(catalog_dir, root / config.demos_catalogs[suite], suite, list(robots.get_suite(suite).TASKS))
+    monkeypatch.setenv("SLOTMIM_CATALOGS", str(root))
+    demos = load_suite_demos(suites, config.tasks, DEMOS, catalog_names=config.demos_catalogs,
+                             recipes=config.demos_recipes)
+    kitchen = list(robots.get_suite("kitchen").TASKS)
+    assert len(demos) == 13 and list(demos) == [*robots.get_suite("metaworld").TASKS, *kitchen]
+    assert {d.suite for t, d in demos.items() if t in kitchen} == {"kitchen"}
