@@ -20,7 +20,9 @@ error of the task joint, and the distance from the end effector to the task's in
 for moving any other object joint past half its tolerance (Hu's all-joints clause), and a small effort term. For
 ``ldoor_open`` the interaction point moves (:data:`DOORS`): the handle bar's lower end while the door is nearly
 closed; once it is open past -0.55 rad, a point behind the door near its free edge (the handle is out of the
-arm's reach there, the back face is not), so the arm pushes the door on from behind.
+arm's reach there, the back face is not), so the arm pushes the door on from behind. A hand still in front of the
+door then is scored by the way round the free edge (:data:`AROUND`: to a point beyond the edge, then to the push
+point), not the straight line through the door, so the planner takes the hand round at once.
 
 Planning is deterministic: the samples come from a generator seeded by (seed, step), so the same episode seed
 gives the same actions, which the demo catalog stores (rounded to 6 decimals before they are sent, as the catalog
@@ -66,6 +68,12 @@ DOORS = {
     "ldoor_open": ("hingeleftdoor", -0.55, (0.0, 0.0, -0.13), (0.33, 0.06, -0.13)),
     "micro_open": ("microdoorroot", -np.inf, (0.0, 0.0, MICRO_GRIP), (0.42, 0.05, 0.0)),  # never: pulled all the way
 }
+# The way round a hinged door's free edge, in the door body's frame: a hand still in front of the door (the handle's
+# side, door-frame y below the plane) once the door is past its switch is scored by its distance to a point beyond
+# the free edge plus that point's distance to the push point, so going round costs less at every step of the way.
+# Scored by the straight distance, the planner kept pulling from the front, where the door moves ~0.03 rad a step
+# (pushed from behind it moves ~0.2): 8 of 30 episodes spent 6-10 steps there. (edge point, plane y)
+AROUND = {"ldoor_open": ((0.46, 0.03, -0.13), 0.03)}  # the panel's free edge is at x 0.377, its back face y 0.015
 EFFORT = 0.002
 OTHERS = 5.0  # weight of the other object joints' approach to the edge of their tolerance
 
@@ -78,10 +86,14 @@ class _Points:
         self.task, self.index = env.task, env.hu_index
         self.ee = model.site("end_effector").id
         self.site = model.site(env.spec.site).id
-        self.door = None
+        self.door = self.around = None
         if env.task in DOORS:
             body, self.switch, handle, behind = DOORS[env.task]
             self.door, self.handle, self.behind = model.body(body).id, np.array(handle), np.array(behind)
+        if env.task in AROUND:
+            self.around = True
+            edge, self.plane = AROUND[env.task]
+            self.edge = np.array(edge)
 
     def __call__(self, data) -> np.ndarray:
         if self.door is None:
@@ -89,6 +101,16 @@ class _Points:
         if data.qpos[self.index] <= self.switch:
             return data.xpos[self.door] + data.xmat[self.door].reshape(3, 3) @ self.behind
         return data.site_xpos[self.site] + self.handle
+
+    def distance(self, data) -> float:
+        """How far the end effector is from the point, round the door's free edge where it must go that way."""
+        ee = data.site_xpos[self.ee]
+        if self.around is None or data.qpos[self.index] > self.switch:
+            return float(np.linalg.norm(self(data) - ee))
+        local = data.xmat[self.door].reshape(3, 3).T @ (ee - data.xpos[self.door])
+        if local[1] >= self.plane:  # behind the door already
+            return float(np.linalg.norm(local - self.behind))
+        return float(np.linalg.norm(local - self.edge) + np.linalg.norm(self.edge - self.behind))
 
 
 class _SimView:
@@ -151,7 +173,7 @@ class Planner:
         # Positions as of the last physics step's start (mj_step computes them before integrating): 2 ms old.
         env = self.env
         goal = abs(data.qpos[env.hu_index] - self.goal) / self.joint_range
-        approach = np.linalg.norm(self.points(data) - data.site_xpos[self.points.ee])
+        approach = self.points.distance(data)
         objects = env.hu_success.joints(data.qpos)
         drift = np.abs(objects - env.hu_success.goal)[self.others] / self.tolerance[self.others]
         return GOAL_WEIGHT * goal + approach + OTHERS * float(np.sum(np.maximum(drift - 0.5, 0.0)))
