@@ -2,6 +2,7 @@
 
     python benchmarks/bench_kitchen_experts.py [--episodes 50] [--planner-episodes 10] [--tasks micro_open,...]
                                                [--seed 0] [--stream eval] [--env-seeds 1000,1001] [--cache]
+                                               [--processes 3]
     python benchmarks/bench_kitchen_experts.py --joint-speed     # the arm's top speeds under both action scales
     python benchmarks/bench_kitchen_experts.py --ldoor-reach     # how far ldoor_open's handle and door are in reach
 
@@ -11,13 +12,15 @@ catalog's attempts). Success = the flag set on more than 5 of the 50 steps (Hu e
 test (mj_envs' `solved`: every object joint within 0.15 x its range of the goal) and from gymnasium-robotics'
 rule (the element within 0.3 of its goal); `any` = the flag set on some step. Planned episodes cost about a
 second of planning per step, so they get their own (smaller) episode count; `--cache` reuses (and stores)
-them in the demo builder's episode cache. Target: >= 90% per task under Hu's test. Prints seconds per episode
-(measured here; a cached episode costs nothing) and the median task-joint position at the last step.
+them in the demo builder's episode cache; `--processes N` runs N episodes at once. Target: >= 90% per task under
+Hu's test. Prints wall seconds per episode (measured here; a cached episode costs nothing) and the median
+task-joint position at the last step.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import time
 
@@ -85,17 +88,23 @@ def ldoor_reach() -> None:
                       f"{best[1]:.2f} rad, joints 2-4 up to {best[2]:.2f}", flush=True)
 
 
+def _episode(job: tuple) -> tuple[int, int, float]:
+    """One demonstrator episode in a worker process: (Hu-solved steps, gymnasium-solved steps, final task joint)."""
+    from slotmim_core.robots.kitchen import KitchenEnv, demonstrate
+
+    task, seed, cache = job
+    with KitchenEnv(task) as env:
+        episode = demonstrate(env, seed, cache=cache)
+        final = float(episode.objects[-1][env.hu_success.task_index])  # before the last action
+    return int(episode.success.sum()), int(episode.gymnasium.sum()), final
+
+
 def main() -> None:
+    import multiprocessing
+
     import numpy as np
 
-    from slotmim_core.robots.kitchen import (
-        DEMONSTRATORS,
-        TASKS,
-        KitchenEnv,
-        default_episode_cache,
-        demonstrate,
-        episode_seed,
-    )
+    from slotmim_core.robots.kitchen import DEMONSTRATORS, TASKS, default_episode_cache, episode_seed
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=50, help="episodes per scripted task")
@@ -112,6 +121,8 @@ def main() -> None:
     parser.add_argument("--cache", action="store_true", help="read/store planned episodes in the demo builder's "
                         "episode cache ($SLOTMIM_CACHE/kitchen-episodes): with --stream demo this plans the demo "
                         "catalog's attempts ahead of `builders build kitchen-demos`")
+    parser.add_argument("--processes", type=int, default=1, help="episodes run in this many processes at once "
+                        "(planned ones: about 20 s of CPU each)")
     args = parser.parse_args()
     if args.joint_speed:
         joint_speed()
@@ -130,17 +141,19 @@ def main() -> None:
                  [episode_seed(args.seed, args.stream, task, i) for i in range(episodes)])
         episodes = len(seeds)
         hu, gym, final = [], [], []
-        with KitchenEnv(task) as env:
-            t0 = time.perf_counter()
-            for seed in seeds:
-                episode = demonstrate(env, seed, cache=cache)
-                if args.env_seeds:
-                    print(f"  {task} seed {seed}: solved on {int(episode.success.sum())} steps (Hu), "
-                          f"{int(episode.gymnasium.sum())} (gymnasium)", flush=True)
-                hu.append(int(episode.success.sum()))
-                gym.append(int(episode.gymnasium.sum()))
-                final.append(float(episode.objects[-1][env.hu_success.task_index]))  # before the last action
-            elapsed = (time.perf_counter() - t0) / episodes
+        t0 = time.perf_counter()
+        jobs = [(task, seed, cache) for seed in seeds]
+        with multiprocessing.get_context("spawn").Pool(args.processes) if args.processes > 1 else \
+                contextlib.nullcontext() as pool:
+            for seed, (solved, gym_solved, last) in zip(seeds, pool.imap(_episode, jobs) if pool else
+                                                         map(_episode, jobs)):
+                if args.env_seeds or args.processes > 1:
+                    print(f"  {task} seed {seed}: solved on {solved} steps (Hu), {gym_solved} (gymnasium)",
+                          flush=True)
+                hu.append(solved)
+                gym.append(gym_solved)
+                final.append(last)
+        elapsed = (time.perf_counter() - t0) / episodes
         hu, gym = np.array(hu), np.array(gym)
         more = TASKS[task].success_steps
         rates.append(100 * np.mean(hu > more))
