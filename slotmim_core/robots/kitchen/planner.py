@@ -72,7 +72,8 @@ DOORS = {
 # side, door-frame y below the plane) once the door is past its switch is scored by its distance to a point beyond
 # the free edge plus that point's distance to the push point, so going round costs less at every step of the way.
 # Scored by the straight distance, the planner kept pulling from the front, where the door moves ~0.03 rad a step
-# (pushed from behind it moves ~0.2): 8 of 30 episodes spent 6-10 steps there. (edge point, plane y)
+# (pushed from behind it moves ~0.2): 15 of the 30 demo attempts took 6-10 steps from -0.8 rad to Hu's region
+# (-1.0145), the 4 misses among them. (edge point, plane y)
 AROUND = {"ldoor_open": ((0.46, 0.03, -0.13), 0.03)}  # the panel's free edge is at x 0.377, its back face y 0.015
 EFFORT = 0.002
 OTHERS = 5.0  # weight of the other object joints' approach to the edge of their tolerance
