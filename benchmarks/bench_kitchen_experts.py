@@ -90,7 +90,7 @@ def ldoor_reach() -> None:
 
 def _episode(job: tuple) -> tuple[int, int, float]:
     """One demonstrator episode in a worker process: (Hu-solved steps, gymnasium-solved steps, final task joint)."""
-    from slotmim_core.robots.kitchen import KitchenEnv, demonstrate
+    from slotmim_core.robots.kitchen import KitchenEnv, demonstrate  # as main() does: MuJoCo after MUJOCO_GL is set
 
     task, seed, cache = job
     with KitchenEnv(task) as env:
