@@ -160,8 +160,8 @@ def main() -> None:
         print(f"{task:11s} {kind:12s} {rates[-1]:5.0f}% {100 * np.mean(hu > 0):5.0f}% "
               f"{100 * np.mean(gym > more):5.0f}% {100 * np.mean(gym > 0):6.0f}% {np.median(final):11.3f} "
               f"{elapsed:9.1f} {episodes:8d}", flush=True)
-    print(f"{'mean':11s} {'':12s} {np.mean(rates):5.1f}%   (Hu's test, more than 5 steps; seed {args.seed}, "
-          f"stream {args.stream})")
+    where = "the --env-seeds given" if args.env_seeds else f"seed {args.seed}, stream {args.stream}"
+    print(f"{'mean':11s} {'':12s} {np.mean(rates):5.1f}%   (Hu's test, more than 5 steps; {where})")
 
 
 if __name__ == "__main__":
