@@ -92,8 +92,8 @@ class Kitchen(Source):
     kind = "Robot"
     needs_raw_data = False
     seeded_by_build = True
-    known_options = ("tasks", "demos_per_task", "max_attempts", "width", "height", "shadows", "reflections",
-                     "multisamples", "resize")  # RenderSettings' keys from width on
+    known_options = ("tasks", "demos_per_task", "max_attempts", "episode_cache", "width", "height", "shadows",
+                     "reflections", "multisamples", "resize")  # RenderSettings' keys from width on
 
     def check(self, root: Path, splits: Iterable[str]) -> None:
         _config(self.options, self.seed)

@@ -297,7 +297,7 @@ def evaluate_manipulation(encoder: Encoder, demo_sets: dict[str, DemoSet], confi
                     f"({rule.name}), last {run.last_success_rate:.1f}% -> {path}")
             timings[task] = {"features_s": round(features_s, 2), **{k: round(v, 2) for k, v in pool.stats.items()}}
         del tokens
-        if device.type == "cuda":
+        if device.type == "cuda":  # pragma: no cover - CUDA only
             torch.cuda.empty_cache()
     means = {seed: float(np.mean(list(v.values()))) for seed, v in per_seed.items() if v}
     values = list(means.values())

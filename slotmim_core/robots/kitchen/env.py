@@ -235,7 +235,8 @@ class KitchenEnv:
         self.kitchen = self.gym_env.unwrapped
         self.robot = self.kitchen.robot_env
         model = _model_with_cameras(self.robot.fullpath)
-        if model.nq != self.robot.model.nq or model.nbody != self.robot.model.nbody:
+        # pragma below: only another gymnasium-robotics version's model can differ
+        if model.nq != self.robot.model.nq or model.nbody != self.robot.model.nbody:  # pragma: no cover
             raise KitchenError("the kitchen model compiled with the added cameras differs from gymnasium-robotics' "
                                f"(nq {model.nq} vs {self.robot.model.nq}); check the gymnasium-robotics version")
         data = mujoco.MjData(model)

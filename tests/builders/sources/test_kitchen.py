@@ -250,8 +250,6 @@ def test_a_planned_episode_is_replayed_by_its_actions_and_a_changed_flag_is_reje
                                                            f"{not episode.success[1]}")] * 2
 
 
-@pytest.mark.xfail(strict=True, reason="bug, not fixed here (builders/sources/kitchen.py is another helper's file): "
-                   "the documented option episode_cache is missing from Kitchen.known_options")
 def test_the_documented_episode_cache_option_is_accepted():
     from builders.sources import get_source
 
