@@ -36,6 +36,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from slotmim.config import Config
 from slotmim.errors import SlotMIMError
 from slotmim.masking import BlockMasking
+from slotmim.method_config import model_patch_size
 from slotmim.views import TwoViewTransform
 from slotmim_core.catalogs import Catalog
 
@@ -93,7 +94,7 @@ class TwoViewStream(IterableDataset):
         self.seed = cfg.train.seed
         self.shuffle_buffer = cfg.train.shuffle_buffer
         self.open_shards = cfg.train.open_shards or 1
-        grid = cfg.model.img_size // (cfg.model.patch_size or _arch_patch_size(cfg.model.arch))
+        grid = cfg.model.img_size // model_patch_size(cfg.model)
         masking = None
         if cfg.mask.enabled:
             masking = BlockMasking((grid, grid), cfg.mask.ratio_min, cfg.mask.ratio_max, cfg.mask.min_patches,
@@ -221,15 +222,6 @@ class TwoViewStream(IterableDataset):
             batch["mask1"] = torch.from_numpy(np.stack([it.masks[0] for it in items]))
             batch["mask2"] = torch.from_numpy(np.stack([it.masks[1] for it in items]))
         return batch
-
-
-def _arch_patch_size(arch: str) -> int:
-    import re
-
-    match = re.search(r"patch(\d+)", arch)
-    if not match:
-        raise SlotMIMError(f"cannot tell the patch size of {arch!r}; set model.patch_size in the preset")
-    return int(match.group(1))
 
 
 def steps_per_epoch(catalog: Catalog, global_batch: int) -> int:

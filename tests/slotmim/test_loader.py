@@ -10,7 +10,7 @@ import torch
 
 from slotmim.config import load_preset
 from slotmim.errors import SlotMIMError
-from slotmim.loader import StreamPlan, _arch_patch_size, make_loader, open_catalog, steps_per_epoch
+from slotmim.loader import StreamPlan, make_loader, open_catalog, steps_per_epoch
 from slotmim_core.catalogs import BadCatalog, BuildInfo, shard_path
 from slotmim_core.errors import UserError
 from tests.helpers.slotmim_catalogs import write_catalog
@@ -222,13 +222,6 @@ def test_catalog_rows_without_a_shard(tmp_path):
     with pytest.raises(BadCatalog) as info:
         open_catalog(path)
     assert str(info.value) == f"catalog {path} has rows without a shard; rebuild it with `builders build`"
-
-
-def test_patch_size_from_the_arch_name():
-    assert _arch_patch_size("vit_small_patch14_dinov2") == 14
-    with pytest.raises(SlotMIMError) as info:
-        _arch_patch_size("deit_tiny")
-    assert str(info.value) == "cannot tell the patch size of 'deit_tiny'; set model.patch_size in the preset"
 
 
 def test_samples_without_an_image_are_skipped_and_counted(tmp_path):

@@ -15,7 +15,7 @@ import pytest
 
 from slotmim.config import Config
 from slotmim.errors import SlotMIMError
-from slotmim.method_config import METHOD_SECTIONS, MAEConfig
+from slotmim.method_config import METHOD_SECTIONS, MAEConfig, arch_patch_size
 from tests.helpers.method_configs import method_cfg as _method_cfg
 
 
@@ -171,3 +171,11 @@ def test_the_sections_of_a_written_config_keep_their_order():
         cfg.maee = MAEConfig()
     again = pickle.loads(pickle.dumps(cfg))
     assert again == cfg and copy.deepcopy(cfg).to_dict() == cfg.to_dict() and copy.deepcopy(cfg).mae is not cfg.mae
+
+
+def test_patch_size_from_the_arch_name():
+    """The one patch-size rule (the loader's mask grid and the config's ViT-grid checks both use it)."""
+    assert arch_patch_size("vit_small_patch14_dinov2") == 14
+    with pytest.raises(SlotMIMError) as info:
+        arch_patch_size("deit_tiny")
+    assert str(info.value) == "cannot tell the patch size of 'deit_tiny'; set model.patch_size in the preset"
