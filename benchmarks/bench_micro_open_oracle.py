@@ -32,8 +32,8 @@ ARC_POSES = 8  # the micro_open arc's poses in expert.py
 class StateArcExpert(script.KitchenExpert):
     """The committed script up to the grasp; on the arc, the target is the door angle's point of the arc."""
 
-    def __init__(self, lead: float):
-        self.lead = lead
+    def __init__(self, lead: float, grasp_tolerance: float = 0.0):
+        self.lead, self.grasp_tolerance = lead, grasp_tolerance
         super().__init__(TASK)
 
     def __call__(self, env: KitchenEnv) -> np.ndarray:
@@ -45,6 +45,9 @@ class StateArcExpert(script.KitchenExpert):
             self.angles = np.array([step * k / pieces for k in range(1, pieces + 1)]
                                    + [step * k for k in range(2, ARC_POSES + 1)])
             self.qs = np.stack([w[0] for w in self.waypoints[self.arc0:]])
+            if self.grasp_tolerance:  # the fingers close when the arm is this close to the handle's waypoint
+                q, fingers, steps, _ = self.waypoints[self.arc0 - 2]
+                self.waypoints[self.arc0 - 2] = (q, fingers, steps, self.grasp_tolerance)
         if self.index < self.arc0:
             return super().__call__(env)
         theta = np.clip(env.task_joint() - self.lead, script.MICRO_OPENED, 0.0)
@@ -66,14 +69,16 @@ def episode(env: KitchenEnv, seed: int, act) -> tuple[np.ndarray, np.ndarray, in
     return np.stack(states), np.stack(actions), solved
 
 
-def make_expert(variant: str, lead: float):
-    return script.KitchenExpert(TASK) if variant == "orig" else StateArcExpert(lead)
+def make_expert(variant: str, lead: float, grasp_tolerance: float):
+    return script.KitchenExpert(TASK) if variant == "orig" else StateArcExpert(lead, grasp_tolerance)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--variant", choices=("orig", "state-arc"), default="state-arc")
     parser.add_argument("--lead", type=float, default=0.3, help="rad of door angle the arc's target leads by")
+    parser.add_argument("--grasp-tolerance", type=float, default=0.0,
+                        help="state-arc: rad per joint at the handle before the fingers close (0: the script's)")
     parser.add_argument("--demos", type=int, default=25)
     parser.add_argument("--steps", default="1000,2000,3000,4000", help="training steps to evaluate at")
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per point")
@@ -84,18 +89,20 @@ def main() -> None:
     with KitchenEnv(TASK) as env:
         demos, attempt = [], 0
         while len(demos) < args.demos and attempt < 2 * args.demos:
-            expert = make_expert(args.variant, args.lead)
+            expert = make_expert(args.variant, args.lead, args.grasp_tolerance)
             x, a, solved = episode(env, episode_seed(0, "demo", TASK, attempt), lambda e, s: expert(e))
             attempt += 1
             if solved > 5:
                 demos.append((x, a))
         actions = np.stack([a for _, a in demos])
         change = np.abs(np.diff(actions[:, :, :script.ARM], axis=1)).mean()
-        print(f"{args.variant} (lead {args.lead}): {len(demos)} demos from {attempt} attempts, mean |a_t - a_t-1| "
+        grasp = args.grasp_tolerance or "as scripted"
+        print(f"{args.variant} (lead {args.lead}, grasp tolerance {grasp}): {len(demos)} demos from {attempt} "
+              "attempts, mean |a_t - a_t-1| "
               f"(arm) {change:.3f}")
         solved_eval = []
         for k in range(25):
-            expert = make_expert(args.variant, args.lead)
+            expert = make_expert(args.variant, args.lead, args.grasp_tolerance)
             solved_eval.append(episode(env, episode_seed(0, "eval", TASK, k), lambda e, s: expert(e))[2])
         print(f"  expert, 25 evaluation episodes: {sum(s > 5 for s in solved_eval)}/25 under Hu's rule, solved "
               f"steps {min(solved_eval)}-{max(solved_eval)}")
