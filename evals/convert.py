@@ -116,13 +116,15 @@ def _convert(src: Path, out: Path, arch, method, pretrain_dataset) -> dict[str, 
     if arch:
         if not timm.is_model(arch):
             raise EvalInputError(f"--arch {arch!r} is not a timm architecture")
-        with torch.device("meta"):  # its class only: no memory, no init
-            _refuse_non_vit(timm.create_model(arch, pretrained=False, num_classes=0), arch, src)
+        with torch.device("meta"):  # its class only (before ViT arguments reach it): no memory, no init
+            probe = timm.create_model(arch, pretrained=False, num_classes=0)
+        if not isinstance(probe, VisionTransformer):
+            raise EvalInputError(f"convert writes ViT exports; {arch} is a {type(probe).__name__}: evaluate it as "
+                                 f"timm:{arch}@{src} instead")
         name, kwargs = arch, (infer_vit(state, str(src), None)[1] if "pos_embed" in state else {})
     else:
         name, kwargs = infer_vit(state, f"weights file {src}", hint)
-    model = timm.create_model(name, pretrained=False, num_classes=0, **kwargs)
-    _refuse_non_vit(model, name, src)
+    model = timm.create_model(name, pretrained=False, num_classes=0, **kwargs)  # a ViT: infer_vit names only ViTs
     load_timm_weights(model, state, src)  # every backbone tensor present, shapes checked
     own = model.state_dict()
     dropped = _prefix_list([k for k in state if k not in own])
@@ -130,12 +132,6 @@ def _convert(src: Path, out: Path, arch, method, pretrain_dataset) -> dict[str, 
     meta = {**_labels(stated, method, pretrain_dataset, src), "source_format": fmt}
     backbone_file, heads_file = write_export(out, model, name=name, kwargs=kwargs, meta=meta)
     return _summary(fmt, meta, backbone_file, heads_file, dropped)
-
-
-def _refuse_non_vit(model: Any, name: str, src: Path) -> None:
-    if not isinstance(model, VisionTransformer):
-        raise EvalInputError(f"convert writes ViT exports; {name} is a {type(model).__name__}: evaluate it as "
-                             f"timm:{name}@{src} instead")
 
 
 def _from_export(src: Path, out: Path, method, pretrain_dataset) -> dict[str, Any]:

@@ -74,9 +74,6 @@ def create_vit(cfg: ModelConfig, drop_path_rate: float = 0.0, dynamic_img_size: 
     return model
 
 
-POS_INTERPS = ("dino", "timm")
-
-
 def dino_pos_embed(pos_embed: torch.Tensor, grid_h: int, grid_w: int, num_prefix: int = 1) -> torch.Tensor:
     """DINO's (and iBOT's) `interpolate_pos_encoding` for a grid_h x grid_w patch grid: the patch table
     resized bicubically by the scale factor (grid + 0.1) / old grid (the +0.1 keeps the floor of the
