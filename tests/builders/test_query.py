@@ -413,8 +413,8 @@ def test_ctrl_c_waits_for_the_interrupted_query_and_other_errors_pass_through():
     from builders.query import execute
 
     con = _Connection()
-    # interrupt_main does nothing while SIGINT is SIG_DFL or SIG_IGN, as code run earlier in the process may leave
-    # it: Python's own handler for the length of this test
+    # interrupt_main does nothing while SIGINT is SIG_IGN, as a process started in the background (`cmd &` from a
+    # script) inherits it: Python's own handler for the length of this test
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         timer = threading.Timer(0.3, _thread.interrupt_main)
